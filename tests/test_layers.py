@@ -1,0 +1,130 @@
+"""Layering: the core (geometry, collision, solvers, models, planners) never imports adapters or I/O libraries.
+
+Every ``.py`` file under the core packages is parsed with ``ast``; absolute and relative imports, and
+``importlib.import_module`` / ``__import__`` calls with a literal name, are resolved to module names
+and checked against the forbidden list.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CORE = ("geometry", "collision", "solvers", "models", "planners")
+FORBIDDEN_TOP = {"pymavlink", "mavsdk", "zenoh", "rerun", "sim"}
+FORBIDDEN_FLIGHTSTACK = {"link", "bus", "record", "onboard", "commands", "cli"}
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _resolve_relative(module: str | None, level: int, current: str, is_package: bool) -> str:
+    base = current.split(".")
+    if not is_package:
+        base = base[:-1]
+    if level > 1:
+        base = base[: len(base) - (level - 1)]
+    return ".".join(base + ([module] if module else []))
+
+
+def imported_modules(source: str, current: str = "flightstack.x.y", is_package: bool = False) -> set[str]:
+    """All module names imported by ``source`` (including ``from X import name`` as ``X.name``)."""
+    tree = ast.parse(source)
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            mod = node.module or ""
+            if node.level:
+                mod = _resolve_relative(node.module, node.level, current, is_package)
+            out.add(mod)
+            out.update(f"{mod}.{alias.name}" for alias in node.names if alias.name != "*")
+        elif isinstance(node, ast.Call):
+            fn = node.func
+            name = fn.attr if isinstance(fn, ast.Attribute) else fn.id if isinstance(fn, ast.Name) else ""
+            if name in ("import_module", "__import__") and node.args:
+                arg = node.args[0]
+                if isinstance(arg, ast.Constant) and isinstance(arg.value, str):
+                    out.add(arg.value)
+    return out
+
+
+def forbidden(mods: set[str]) -> list[str]:
+    bad = []
+    for m in sorted(mods):
+        parts = m.split(".")
+        if (
+            parts[0] in FORBIDDEN_TOP
+            or parts[0] == "flightstack"
+            and len(parts) > 1
+            and parts[1] in FORBIDDEN_FLIGHTSTACK
+        ):
+            bad.append(m)
+    return bad
+
+
+def _core_files() -> list[Path]:
+    files = []
+    for pkg in CORE:
+        files.extend(sorted((ROOT / "flightstack" / pkg).rglob("*.py")))
+    return files
+
+
+def test_core_packages_exist():
+    for pkg in CORE:
+        assert (ROOT / "flightstack" / pkg / "__init__.py").is_file(), pkg
+    assert len(_core_files()) >= len(CORE)
+
+
+@pytest.mark.parametrize("path", _core_files(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_core_module_imports_no_adapter(path: Path):
+    src = path.read_text(encoding="utf-8")
+    mods = imported_modules(src, _module_name(path), path.name == "__init__.py")
+    bad = forbidden(mods)
+    assert not bad, f"{path.relative_to(ROOT)} imports {bad}; the core layers may not import adapters or I/O"
+
+
+@pytest.mark.parametrize(
+    "src",
+    [
+        "import zenoh",
+        "import rerun as rr",
+        "from pymavlink import mavutil",
+        "import mavsdk.asyncio",
+        "from flightstack.link.frames import enu_to_ned",
+        "from flightstack import bus",
+        "import flightstack.cli",
+        "from sim.plant import Plant",
+        "from ...record import recorder",
+        "from ... import onboard",
+        "def f():\n    import zenoh\n",
+        "import importlib\nimportlib.import_module('rerun')",
+        "__import__('pymavlink.mavutil')",
+    ],
+)
+def test_checker_catches_forbidden_imports(src: str):
+    assert forbidden(imported_modules(src, "flightstack.planners.sub.mod")), src
+
+
+@pytest.mark.parametrize(
+    "src",
+    [
+        "import numpy as np\nimport scipy.optimize\nimport torch\nimport piqp",
+        "from flightstack.geometry import Polytope",
+        "from ..collision import scale",
+        "from . import base",
+        "import simpy",  # not 'sim'
+        "from flightstack.linkage import x",  # not 'link'
+    ],
+)
+def test_checker_allows_core_imports(src: str):
+    assert not forbidden(imported_modules(src, "flightstack.planners.mod")), src
