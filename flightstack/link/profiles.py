@@ -1,0 +1,268 @@
+"""Autopilot personalities: how PX4 and ArduPilot copter encode flight modes and accept commands.
+
+PX4 packs ``custom_mode`` as ``main_mode << 16 | sub_mode << 24`` (``px4_custom_mode`` union: two
+reserved bytes, then main mode, then sub mode). ArduPilot uses the copter mode number directly.
+Offboard control is ``OFFBOARD`` on PX4 (main mode 6) and ``GUIDED`` (4) on ArduPilot.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+# MAVLink constants used here (values from common.xml; kept local so this module imports no pymavlink).
+MAV_AUTOPILOT_GENERIC = 0
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_PX4 = 12
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_CMD_DO_SET_MODE = 176
+MAV_FRAME_LOCAL_NED = 1
+
+# POSITION_TARGET_TYPEMASK bits (a set bit means "ignore this field")
+TYPE_MASK_X_IGNORE = 1
+TYPE_MASK_Y_IGNORE = 2
+TYPE_MASK_Z_IGNORE = 4
+TYPE_MASK_VX_IGNORE = 8
+TYPE_MASK_VY_IGNORE = 16
+TYPE_MASK_VZ_IGNORE = 32
+TYPE_MASK_AX_IGNORE = 64
+TYPE_MASK_AY_IGNORE = 128
+TYPE_MASK_AZ_IGNORE = 256
+TYPE_MASK_FORCE_SET = 512
+TYPE_MASK_YAW_IGNORE = 1024
+TYPE_MASK_YAW_RATE_IGNORE = 2048
+TYPE_MASK_POSITION_IGNORE = TYPE_MASK_X_IGNORE | TYPE_MASK_Y_IGNORE | TYPE_MASK_Z_IGNORE
+TYPE_MASK_VELOCITY_IGNORE = TYPE_MASK_VX_IGNORE | TYPE_MASK_VY_IGNORE | TYPE_MASK_VZ_IGNORE
+TYPE_MASK_ACCELERATION_IGNORE = TYPE_MASK_AX_IGNORE | TYPE_MASK_AY_IGNORE | TYPE_MASK_AZ_IGNORE
+TYPE_MASK_ALL_IGNORE = 0xFFF & ~TYPE_MASK_FORCE_SET
+
+# ATTITUDE_TARGET_TYPEMASK bits
+ATT_MASK_BODY_ROLL_RATE_IGNORE = 1
+ATT_MASK_BODY_PITCH_RATE_IGNORE = 2
+ATT_MASK_BODY_YAW_RATE_IGNORE = 4
+ATT_MASK_THRUST_BODY_SET = 32
+ATT_MASK_THROTTLE_IGNORE = 64
+ATT_MASK_ATTITUDE_IGNORE = 128
+ATT_MASK_RATES_IGNORE = 1 | 2 | 4
+
+
+class FlightMode(enum.Enum):
+    """Autopilot-independent flight modes (MAVSDK-like names)."""
+
+    UNKNOWN = "unknown"
+    MANUAL = "manual"
+    STABILIZED = "stabilized"
+    ACRO = "acro"
+    ALTCTL = "altctl"
+    POSCTL = "posctl"
+    OFFBOARD = "offboard"
+    HOLD = "hold"  # PX4 AUTO.LOITER, ArduPilot LOITER
+    TAKEOFF = "takeoff"
+    LAND = "land"
+    RTL = "rtl"
+    MISSION = "mission"
+    READY = "ready"
+    BRAKE = "brake"
+
+
+class LandedState(enum.IntEnum):
+    """MAV_LANDED_STATE."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class ModeError(ValueError):
+    """A flight mode this autopilot cannot be put in, or a custom mode it does not define."""
+
+
+# PX4 main modes and AUTO sub modes (px4_custom_mode.h)
+PX4_MAIN_MANUAL = 1
+PX4_MAIN_ALTCTL = 2
+PX4_MAIN_POSCTL = 3
+PX4_MAIN_AUTO = 4
+PX4_MAIN_ACRO = 5
+PX4_MAIN_OFFBOARD = 6
+PX4_MAIN_STABILIZED = 7
+PX4_AUTO_READY = 1
+PX4_AUTO_TAKEOFF = 2
+PX4_AUTO_LOITER = 3
+PX4_AUTO_MISSION = 4
+PX4_AUTO_RTL = 5
+PX4_AUTO_LAND = 6
+
+# ArduCopter modes (ArduCopter/mode.h)
+APM_STABILIZE = 0
+APM_ACRO = 1
+APM_ALT_HOLD = 2
+APM_AUTO = 3
+APM_GUIDED = 4
+APM_LOITER = 5
+APM_RTL = 6
+APM_LAND = 9
+APM_POSHOLD = 16
+APM_BRAKE = 17
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """Pack PX4 (main, sub) into the HEARTBEAT ``custom_mode`` uint32."""
+    if not (0 <= main_mode <= 255 and 0 <= sub_mode <= 255):
+        raise ModeError(f"px4 mode: main/sub must be 0..255, got main={main_mode} sub={sub_mode}")
+    return (main_mode << 16) | (sub_mode << 24)
+
+
+def px4_unpack_custom_mode(custom_mode: int) -> tuple[int, int]:
+    """HEARTBEAT ``custom_mode`` -> PX4 (main, sub)."""
+    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
+
+
+@dataclass(frozen=True)
+class SetModeCommand:
+    """A MAV_CMD_DO_SET_MODE (176) command: params 1..7."""
+
+    params: tuple[float, float, float, float, float, float, float]
+    command: int = MAV_CMD_DO_SET_MODE
+
+
+class AutopilotProfile:
+    """Base class; see :class:`PX4Profile` and :class:`ArduCopterProfile`."""
+
+    name = "generic"
+    mav_autopilot = MAV_AUTOPILOT_GENERIC
+    offboard_mode = FlightMode.OFFBOARD
+    needs_setpoint_stream_before_offboard = True
+
+    def custom_mode(self, mode: FlightMode) -> int:
+        raise NotImplementedError
+
+    def decode_mode(self, custom_mode: int, base_mode: int = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
+        raise NotImplementedError
+
+    def set_mode_command(self, mode: FlightMode) -> SetModeCommand:
+        raise NotImplementedError
+
+    def takeoff_params(self, altitude_rel_m: float, home_amsl_m: float | None) -> tuple[float, ...]:
+        """MAV_CMD_NAV_TAKEOFF (22) params 1..7."""
+        raise NotImplementedError
+
+
+class PX4Profile(AutopilotProfile):
+    name = "px4"
+    mav_autopilot = MAV_AUTOPILOT_PX4
+    offboard_mode = FlightMode.OFFBOARD
+    needs_setpoint_stream_before_offboard = True
+
+    MODES: dict[FlightMode, tuple[int, int]] = {
+        FlightMode.MANUAL: (PX4_MAIN_MANUAL, 0),
+        FlightMode.ALTCTL: (PX4_MAIN_ALTCTL, 0),
+        FlightMode.POSCTL: (PX4_MAIN_POSCTL, 0),
+        FlightMode.ACRO: (PX4_MAIN_ACRO, 0),
+        FlightMode.OFFBOARD: (PX4_MAIN_OFFBOARD, 0),
+        FlightMode.STABILIZED: (PX4_MAIN_STABILIZED, 0),
+        FlightMode.READY: (PX4_MAIN_AUTO, PX4_AUTO_READY),
+        FlightMode.TAKEOFF: (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF),
+        FlightMode.HOLD: (PX4_MAIN_AUTO, PX4_AUTO_LOITER),
+        FlightMode.MISSION: (PX4_MAIN_AUTO, PX4_AUTO_MISSION),
+        FlightMode.RTL: (PX4_MAIN_AUTO, PX4_AUTO_RTL),
+        FlightMode.LAND: (PX4_MAIN_AUTO, PX4_AUTO_LAND),
+    }
+    _BY_CODE = {v: k for k, v in MODES.items()}
+
+    def main_sub(self, mode: FlightMode) -> tuple[int, int]:
+        try:
+            return self.MODES[mode]
+        except KeyError:
+            raise ModeError(f"px4: flight mode {mode.name} has no PX4 custom mode") from None
+
+    def custom_mode(self, mode: FlightMode) -> int:
+        return px4_custom_mode(*self.main_sub(mode))
+
+    def decode_mode(self, custom_mode: int, base_mode: int = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
+        if not base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return FlightMode.UNKNOWN
+        main, sub = px4_unpack_custom_mode(custom_mode)
+        if main != PX4_MAIN_AUTO:
+            sub = 0
+        return self._BY_CODE.get((main, sub), FlightMode.UNKNOWN)
+
+    def set_mode_command(self, mode: FlightMode) -> SetModeCommand:
+        main, sub = self.main_sub(mode)
+        return SetModeCommand((float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub), 0.0, 0.0, 0.0, 0.0))
+
+    def takeoff_params(self, altitude_rel_m: float, home_amsl_m: float | None) -> tuple[float, ...]:
+        # PX4: param7 is the AMSL altitude; NaN = use MIS_TAKEOFF_ALT. Lat/lon NaN = current position.
+        alt = math.nan if home_amsl_m is None else float(home_amsl_m) + float(altitude_rel_m)
+        return (-1.0, 0.0, 0.0, math.nan, math.nan, math.nan, alt)
+
+
+class ArduCopterProfile(AutopilotProfile):
+    name = "ardupilot"
+    mav_autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
+    offboard_mode = FlightMode.OFFBOARD  # maps to GUIDED
+    needs_setpoint_stream_before_offboard = False
+
+    MODES: dict[FlightMode, int] = {
+        FlightMode.STABILIZED: APM_STABILIZE,
+        FlightMode.ACRO: APM_ACRO,
+        FlightMode.ALTCTL: APM_ALT_HOLD,
+        FlightMode.MISSION: APM_AUTO,
+        FlightMode.OFFBOARD: APM_GUIDED,
+        FlightMode.HOLD: APM_LOITER,
+        FlightMode.RTL: APM_RTL,
+        FlightMode.LAND: APM_LAND,
+        FlightMode.POSCTL: APM_POSHOLD,
+        FlightMode.BRAKE: APM_BRAKE,
+    }
+    _BY_CODE = {v: k for k, v in MODES.items()}
+
+    def custom_mode(self, mode: FlightMode) -> int:
+        try:
+            return self.MODES[mode]
+        except KeyError:
+            raise ModeError(f"ardupilot: flight mode {mode.name} has no copter mode number") from None
+
+    def decode_mode(self, custom_mode: int, base_mode: int = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
+        return self._BY_CODE.get(int(custom_mode), FlightMode.UNKNOWN)
+
+    def set_mode_command(self, mode: FlightMode) -> SetModeCommand:
+        return SetModeCommand((float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(self.custom_mode(mode)),
+                               0.0, 0.0, 0.0, 0.0, 0.0))
+
+    def takeoff_params(self, altitude_rel_m: float, home_amsl_m: float | None) -> tuple[float, ...]:
+        # ArduCopter (GUIDED): param7 is the altitude above home.
+        return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(altitude_rel_m))
+
+
+def profile_for(name_or_autopilot: str | int) -> AutopilotProfile:
+    """``"px4"`` / ``"ardupilot"`` or a HEARTBEAT ``autopilot`` field value -> profile."""
+    key = name_or_autopilot
+    if key in ("px4", MAV_AUTOPILOT_PX4):
+        return PX4Profile()
+    if key in ("ardupilot", "apm", "arducopter", MAV_AUTOPILOT_ARDUPILOTMEGA):
+        return ArduCopterProfile()
+    raise ModeError(f"autopilot profile: unknown {key!r}; expected 'px4', 'ardupilot' or MAV_AUTOPILOT 12 / 3")
+
+
+def position_type_mask(pos_set: tuple[bool, bool, bool] | bool, vel_set: tuple[bool, bool, bool] | bool,
+                       acc_set: tuple[bool, bool, bool] | bool, yaw_set: bool, yaw_rate_set: bool) -> int:
+    """SET_POSITION_TARGET_LOCAL_NED ``type_mask`` (set bit = ignore) from which fields are given.
+
+    Per-axis flags are (x, y, z) in the *NED* field order (x north, y east, z down)."""
+
+    def axes(flag, bits):
+        flags = (flag,) * 3 if isinstance(flag, bool) else tuple(bool(f) for f in flag)
+        return sum(b for f, b in zip(flags, bits, strict=True) if not f)
+
+    mask = axes(pos_set, (TYPE_MASK_X_IGNORE, TYPE_MASK_Y_IGNORE, TYPE_MASK_Z_IGNORE))
+    mask |= axes(vel_set, (TYPE_MASK_VX_IGNORE, TYPE_MASK_VY_IGNORE, TYPE_MASK_VZ_IGNORE))
+    mask |= axes(acc_set, (TYPE_MASK_AX_IGNORE, TYPE_MASK_AY_IGNORE, TYPE_MASK_AZ_IGNORE))
+    if not yaw_set:
+        mask |= TYPE_MASK_YAW_IGNORE
+    if not yaw_rate_set:
+        mask |= TYPE_MASK_YAW_RATE_IGNORE
+    return mask

@@ -1,0 +1,580 @@
+"""Simulated quadrotor plant: rotorpy's Multirotor plus the autopilot's tracking controller.
+
+Frames (checked against rotorpy 3.0's source): rotorpy's world is z-up with gravity along -z and its
+quaternions are scipy's scalar-last ``[x, y, z, w]`` for the body-to-world rotation; the body frame has
+thrust along +z and the heading along +x (the controller builds ``b1`` from ``(cos yaw, sin yaw, 0)``),
+i.e. rotorpy's world is our ENU and its body is our FLU. The only conversion at this boundary is the
+quaternion order: ``quat_wxyz = (w, x, y, z)``.
+
+Setpoints follow PX4's trajectory-setpoint semantics (NaN = not set, per axis):
+
+- position set: position feedback, velocity (feed-forward) default 0;
+- position NaN, velocity set: velocity tracking only on that axis;
+- position and velocity NaN, acceleration set: acceleration feed-forward only;
+- nothing set on an axis: brake (velocity 0);
+- yaw NaN and yaw rate NaN: hold the yaw captured when the setpoint arrived; yaw NaN with a yaw rate:
+  the yaw target is integrated at that rate.
+
+The tracking controller is rotorpy's ``SE3Control`` (geometric controller, Lee et al. 2010) with the
+position error saturated (like PX4's velocity/tilt limits) so large steps do not flip the vehicle.
+Integration: fixed-step RK4 of rotorpy's ``Multirotor._s_dot_fn`` (rotor dynamics, parasitic and rotor
+drag, translational lift; by default a lean re-implementation of the same equations, see ``_LeanModel``)
+with the controller's motor command held over each step (as rotorpy's ``simulate`` does), substepped so
+the motor time constant stays resolved. ``acc_enu_mps2`` is the mean acceleration over the last step.
+Deterministic: the only
+randomness (optional wind gusts) comes from ``numpy.random.default_rng(seed)``.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+GRAVITY_MPS2 = 9.81  # rotorpy's value
+
+
+class PlantError(ValueError):
+    """Invalid plant input (shape, non-finite value, unknown option)."""
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """Ground-truth plant state. ENU world, FLU body, quaternion (w, x, y, z) body -> world."""
+
+    t_s: float
+    pos_enu_m: np.ndarray  # (3,)
+    vel_enu_mps: np.ndarray  # (3,)
+    quat_wxyz: np.ndarray  # (4,)
+    omega_flu_radps: np.ndarray  # (3,) body rates in the body frame
+    acc_enu_mps2: np.ndarray  # (3,) kinematic acceleration (gravity included)
+    on_ground: bool = False
+    armed: bool = True
+    rotor_speeds_radps: np.ndarray = field(default_factory=lambda: np.zeros(4))
+
+    @property
+    def yaw_rad(self) -> float:
+        """Heading in ENU (0 = east, counter-clockwise positive)."""
+        return yaw_from_quat_wxyz(self.quat_wxyz)
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """What the lockstep simulator and the mock autopilot drive."""
+
+    def reset(self, pos_enu_m: Sequence[float], yaw_rad: float = 0.0) -> PlantState: ...
+
+    def set_setpoint(self, setpoint: Any) -> None: ...
+
+    def step(self, dt_s: float) -> PlantState: ...
+
+    @property
+    def state(self) -> PlantState: ...
+
+
+def yaw_from_quat_wxyz(q: Sequence[float]) -> float:
+    """ENU yaw (rotation about world z) of a body -> world quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in q)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def quat_wxyz_from_yaw(yaw_rad: float) -> np.ndarray:
+    return np.array([math.cos(yaw_rad / 2.0), 0.0, 0.0, math.sin(yaw_rad / 2.0)])
+
+
+def _vec(name: str, value: Any, n: int, *, allow_nan: bool) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise PlantError(f"{name}: expected {n} numbers, got {value!r}") from exc
+    if arr.shape != (n,):
+        raise PlantError(f"{name}: expected shape ({n},), got {arr.shape}")
+    if allow_nan:
+        if np.isinf(arr).any():
+            raise PlantError(f"{name}: infinite entries in {arr.tolist()} (NaN means 'not set')")
+    elif not np.isfinite(arr).all():
+        raise PlantError(f"{name}: expected finite values, got {arr.tolist()}")
+    return arr
+
+
+def _scalar(name: str, value: Any, *, allow_nan: bool) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise PlantError(f"{name}: expected a number, got {value!r}") from exc
+    if math.isinf(v) or (math.isnan(v) and not allow_nan):
+        raise PlantError(f"{name}: expected a finite number, got {v}")
+    return v
+
+
+def _pack(state: dict[str, np.ndarray]) -> np.ndarray:
+    return np.concatenate([state["x"], state["v"], state["q"], state["w"], state["wind"], state["rotor_speeds"]])
+
+
+def _quat_xyzw_to_R(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array([
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+        [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+        [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+    ])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+class _LeanModel:
+    """rotorpy 3.0's ``Multirotor._s_dot_fn``, ``SE3Control.update`` and the ``cmd_ctatt`` attitude loop, written
+    without per-call scipy/array-API overhead (about 5x faster). Same equations and parameters; the tests compare
+    each function with rotorpy's own at random states (agreement to ~1e-12)."""
+
+    def __init__(self, vehicle: Any, controller: Any) -> None:
+        v = vehicle
+        self.m = float(v.mass)
+        self.g = float(v.g)
+        self.I = np.array(v.inertia, dtype=float)
+        self.I_inv = np.array(v.inv_inertia, dtype=float)
+        self.k_eta, self.k_m = float(v.k_eta), float(v.k_m)
+        self.k_h, self.k_flap = float(v.k_h), float(v.k_flap)
+        self.rotor_drag = np.array([v.k_d, v.k_d, v.k_z], dtype=float)
+        self.c_d = np.array([v.c_Dx, v.c_Dy, v.c_Dz], dtype=float)
+        self.tau_m = float(v.tau_m)
+        self.r = np.array(v.rotor_geometry, dtype=float)  # (4, 3) rotor positions, body
+        self.rx, self.ry, self.rz = (self.r[:, i].copy() for i in range(3))
+        self.rotor_dir = np.asarray(v.rotor_dir, dtype=float)
+        self.aero = bool(v.aero)
+        self.ground = bool(v._enable_ground)
+        self.veh_TM_to_f = np.array(v.TM_to_f, dtype=float)
+        self.veh_kp_att, self.veh_kd_att = float(v.kp_att), float(v.kd_att)
+        c = controller
+        self.kp_pos = np.asarray(c.kp_pos, dtype=float)
+        self.kd_pos = np.asarray(c.kd_pos, dtype=float)
+        self.kp_att, self.kd_att = float(c.kp_att), float(c.kd_att)
+        self.ctl_TM_to_f = np.array(c.TM_to_f, dtype=float)
+
+    def s_dot(self, s: np.ndarray, cmd: np.ndarray) -> np.ndarray:
+        """d/dt of rotorpy's packed state (x, v, q_xyzw, w, wind, rotor speeds) for constant motor commands."""
+        v, q, w, wind, rs = s[3:6], s[6:10], s[10:13], s[13:16], s[16:20]
+        R = _quat_xyzw_to_R(q)
+        out = np.empty(20)
+        out[0:3] = v
+        q0, q1, q2, q3 = q
+        wx, wy, wz = w
+        out[6] = 0.5 * (q3 * wx - q2 * wy + q1 * wz)
+        out[7] = 0.5 * (q2 * wx + q3 * wy - q0 * wz)
+        out[8] = 0.5 * (-q1 * wx + q0 * wy + q3 * wz)
+        out[9] = 0.5 * (-q0 * wx - q1 * wy - q2 * wz)
+        va = R.T @ (v - wind)
+        rx, ry, rz = self.rx, self.ry, self.rz
+        # local airspeed at each rotor hub: va + w x r_k (components, (4,) each)
+        lax = va[0] + (wy * rz - wz * ry)
+        lay = va[1] + (wz * rx - wx * rz)
+        laz = va[2] + (wx * ry - wy * rx)
+        rs2 = rs * rs
+        Fz = self.k_eta * rs2  # per-rotor body force components
+        if self.aero:
+            kd, kz = self.rotor_drag[0], self.rotor_drag[2]
+            Fx = -kd * rs * lax
+            Fy = -kd * rs * lay
+            Fz = Fz - kz * rs * laz + self.k_h * (lax * lax + lay * lay)
+            D = -math.sqrt(float(va @ va)) * self.c_d * va
+            m_flap_x = -self.k_flap * float(rs @ lay)
+            m_flap_y = self.k_flap * float(rs @ lax)
+        else:
+            Fx = Fy = np.zeros(4)
+            D = np.zeros(3)
+            m_flap_x = m_flap_y = 0.0
+        M = np.array([
+            float(ry @ Fz - rz @ Fy) + m_flap_x,
+            float(rz @ Fx - rx @ Fz) + m_flap_y,
+            float(rx @ Fy - ry @ Fx) + self.k_m * float(self.rotor_dir @ rs2),
+        ])
+        FB = np.array([Fx.sum(), Fy.sum(), Fz.sum()]) + D
+        Fw = R @ FB
+        if self.ground and s[2] <= 0.001:
+            total_z = Fw[2] - self.m * self.g
+            if total_z < 0.0:
+                Fw[2] -= total_z
+        out[3:6] = Fw / self.m
+        out[5] -= self.g
+        out[10:13] = self.I_inv @ (M - _cross(w, self.I @ w))
+        out[13:16] = 0.0
+        out[16:20] = (cmd - rs) / self.tau_m
+        return out
+
+    @staticmethod
+    def _speeds(TM_to_f: np.ndarray, TM: np.ndarray, k_eta: float) -> np.ndarray:
+        f = TM_to_f @ TM / k_eta
+        return np.sign(f) * np.sqrt(np.abs(f))
+
+    def _att_moment(self, R: np.ndarray, R_des: np.ndarray, w: np.ndarray, w_des: np.ndarray, kp: float,
+                    kd: float) -> np.ndarray:
+        S = 0.5 * (R_des.T @ R - R.T @ R_des)
+        att_err = np.array([-S[1, 2], S[0, 2], -S[0, 1]])
+        return self.I @ (-kp * att_err - kd * (w - w_des)) + _cross(w, self.I @ w)
+
+    def se3(self, s: np.ndarray, x_des: np.ndarray, v_des: np.ndarray, a_des: np.ndarray, yaw: float,
+            yaw_dot: float) -> np.ndarray:
+        """SE3Control.update(...)["cmd_motor_speeds"]."""
+        F_des = self.m * (-self.kp_pos * (s[0:3] - x_des) - self.kd_pos * (s[3:6] - v_des) + a_des)
+        F_des[2] += self.m * self.g
+        R = _quat_xyzw_to_R(s[6:10])
+        u1 = float(F_des @ R[:, 2])
+        b3 = F_des / math.sqrt(F_des @ F_des)
+        b2 = _cross(b3, np.array([math.cos(yaw), math.sin(yaw), 0.0]))
+        b2 /= math.sqrt(b2 @ b2)
+        b1 = _cross(b2, b3)
+        R_des = np.stack([b1, b2, b3], axis=1)
+        u2 = self._att_moment(R, R_des, s[10:13], np.array([0.0, 0.0, yaw_dot]), self.kp_att, self.kd_att)
+        return self._speeds(self.ctl_TM_to_f, np.array([u1, u2[0], u2[1], u2[2]]), self.k_eta)
+
+    def ctatt(self, s: np.ndarray, q_des_xyzw: np.ndarray, thrust_n: float) -> np.ndarray:
+        """Multirotor.get_cmd_motor_speeds for control_abstraction='cmd_ctatt'."""
+        R = _quat_xyzw_to_R(s[6:10])
+        R_des = _quat_xyzw_to_R(np.asarray(q_des_xyzw, dtype=float))
+        u2 = self._att_moment(R, R_des, s[10:13], np.zeros(3), self.veh_kp_att, self.veh_kd_att)
+        return self._speeds(self.veh_TM_to_f, np.array([thrust_n, u2[0], u2[1], u2[2]]), self.k_eta)
+
+
+@dataclass
+class _TrajectoryTarget:
+    pos: np.ndarray
+    vel: np.ndarray
+    acc: np.ndarray
+    yaw: float  # NaN = not set
+    yaw_rate: float  # NaN = not set
+
+
+@dataclass
+class _AttitudeTarget:
+    quat_wxyz: np.ndarray
+    thrust_acc_mps2: float
+
+
+class RotorpyPlant:
+    """rotorpy Multirotor (AscTec Hummingbird parameters by default) + SE3 tracking controller.
+
+    Args:
+        seed: seeds the wind gusts (the only randomness).
+        wind: ``None`` (calm), a constant wind vector (3,) in ENU m/s, or a rotorpy-style wind object
+            with ``update(t_s, pos_enu_m) -> (3,)``.
+        rate_hz: controller rate (one motor command per ``1/rate_hz``); the integrator substeps so its
+            step is at most ``max_integration_step_s``.
+        gust_std_mps: standard deviation of a seeded Ornstein-Uhlenbeck gust added to ``wind``.
+        gust_tau_s: gust correlation time.
+        quad_params: rotorpy parameter dict (default: rotorpy's hummingbird, 0.5 kg, 0.34 m motor to motor).
+        max_pos_err_xy_m, max_pos_err_z_m: saturation of the position error fed to the controller.
+        ki_vel: integral gain on the velocity-loop error (PX4-like; removes the drag/wind offset),
+            its acceleration contribution saturated at ``max_integral_acc_mps2``; frozen on the ground and
+            while the position error is saturated (anti-windup). Defaults: PX4's MPC_XY/Z_VEL_I_ACC.
+        record: keep the ground-truth trajectory (t, pos, quat) at plant rate, see ``history()``.
+        dynamics: ``"lean"`` (default: rotorpy's equations re-implemented without per-call overhead, checked
+            against rotorpy in the tests) or ``"rotorpy"`` (call rotorpy's own functions; about 5x slower).
+    """
+
+    def __init__(
+        self,
+        seed: int = 0,
+        wind: Any = None,
+        rate_hz: float = 200.0,
+        *,
+        gust_std_mps: float = 0.0,
+        gust_tau_s: float = 2.0,
+        quad_params: dict | None = None,
+        max_pos_err_xy_m: float = 1.5,
+        max_pos_err_z_m: float = 1.0,
+        ki_vel: Sequence[float] = (0.4, 0.4, 2.0),
+        max_integral_acc_mps2: float = 3.0,
+        max_integration_step_s: float = 0.0025,
+        aero: bool = True,
+        record: bool = False,
+        dynamics: str = "lean",
+    ) -> None:
+        from rotorpy.controllers.quadrotor_control import SE3Control
+        from rotorpy.vehicles.hummingbird_params import quad_params as hummingbird
+        from rotorpy.vehicles.multirotor import Multirotor
+
+        rate_hz = _scalar("rate_hz", rate_hz, allow_nan=False)
+        if rate_hz <= 0.0 or rate_hz > 10_000.0:
+            raise PlantError(f"rate_hz: expected 0 < rate_hz <= 10000, got {rate_hz}")
+        if gust_std_mps < 0.0 or gust_tau_s <= 0.0:
+            raise PlantError(f"gust: expected std >= 0 and tau > 0, got {gust_std_mps}, {gust_tau_s}")
+        self.seed = int(seed)
+        self.rate_hz = rate_hz
+        self.dt_s = 1.0 / rate_hz
+        self.params = copy.deepcopy(quad_params if quad_params is not None else hummingbird)
+        self.mass_kg = float(self.params["mass"])
+        self._vehicle = Multirotor(self.params, control_abstraction="cmd_motor_speeds", aero=aero,
+                                   enable_ground=True)
+        self._controller = SE3Control(self.params)
+        if dynamics not in ("lean", "rotorpy"):
+            raise PlantError(f"dynamics: {dynamics!r}, expected 'lean' or 'rotorpy'")
+        self._lean = _LeanModel(self._vehicle, self._controller) if dynamics == "lean" else None
+        self._hover_speed = math.sqrt(self.mass_kg * GRAVITY_MPS2 / (4.0 * float(self.params["k_eta"])))
+        self.max_thrust_acc_mps2 = (4.0 * float(self.params["k_eta"]) * float(self.params["rotor_speed_max"]) ** 2
+                                    / self.mass_kg)
+        self._n_sub = max(1, math.ceil(self.dt_s / max_integration_step_s - 1e-9))
+        self._max_err = np.array([max_pos_err_xy_m, max_pos_err_z_m])
+        self._ki = _vec("ki_vel", ki_vel, 3, allow_nan=False)
+        self._max_int = float(max_integral_acc_mps2)
+        self._kp = np.asarray(self._controller.kp_pos, dtype=float)
+        self._kd = np.asarray(self._controller.kd_pos, dtype=float)
+        if wind is None:
+            self._wind_fn = None
+            self._wind_const = np.zeros(3)
+        elif hasattr(wind, "update"):
+            self._wind_fn = wind
+            self._wind_const = np.zeros(3)
+        else:
+            self._wind_fn = None
+            self._wind_const = _vec("wind", wind, 3, allow_nan=False)
+        self._gust_std = float(gust_std_mps)
+        self._gust_tau = float(gust_tau_s)
+        self._record = record
+        self.reset(np.zeros(3))
+
+    # ------------------------------------------------------------------ state
+    def reset(self, pos_enu_m: Sequence[float], yaw_rad: float = 0.0, *, armed: bool = True) -> PlantState:
+        """Place the vehicle at rest at ``pos_enu_m`` with rotors at hover speed, holding that pose."""
+        pos = _vec("pos_enu_m", pos_enu_m, 3, allow_nan=False)
+        yaw = _scalar("yaw_rad", yaw_rad, allow_nan=False)
+        pos[2] = max(pos[2], 0.0)
+        q = quat_wxyz_from_yaw(yaw)
+        self._s = {
+            "x": pos.copy(),
+            "v": np.zeros(3),
+            "q": np.array([q[1], q[2], q[3], q[0]]),
+            "w": np.zeros(3),
+            "wind": np.zeros(3),
+            "rotor_speeds": np.full(4, self._hover_speed if armed else 0.0),
+        }
+        self._t = 0.0
+        self._rng = np.random.default_rng(self.seed)
+        self._gust = np.zeros(3)
+        self._armed = bool(armed)
+        self._traj = _TrajectoryTarget(pos.copy(), np.zeros(3), np.zeros(3), yaw, math.nan)
+        self._yaw_target = yaw
+        self._att: _AttitudeTarget | None = None
+        self._int_acc = np.zeros(3)
+        self._cmd = np.full(4, self._hover_speed if armed else 0.0)
+        self._hist_t: list[float] = []
+        self._hist_pos: list[np.ndarray] = []
+        self._hist_q: list[np.ndarray] = []
+        self._s["wind"] = self._wind(self._t, self._s["x"])
+        self._acc = np.zeros(3)
+        self._log_sample()
+        return self.state
+
+    @property
+    def state(self) -> PlantState:
+        s, t, acc = self._s, self._t, self._acc  # the step replaces these objects whole (never mutates them)
+        q = s["q"]
+        return PlantState(
+            t_s=t,
+            pos_enu_m=s["x"].copy(),
+            vel_enu_mps=s["v"].copy(),
+            quat_wxyz=np.array([q[3], q[0], q[1], q[2]]),
+            omega_flu_radps=s["w"].copy(),
+            acc_enu_mps2=acc.copy(),
+            on_ground=bool(s["x"][2] <= 1e-3),
+            armed=self._armed,
+            rotor_speeds_radps=s["rotor_speeds"].copy(),
+        )
+
+    @property
+    def hover_speed_radps(self) -> float:
+        return self._hover_speed
+
+    @property
+    def armed(self) -> bool:
+        return self._armed
+
+    def set_armed(self, armed: bool) -> None:
+        """Disarmed: motors commanded to zero (the vehicle drops and rests on the ground)."""
+        if armed and not self._armed:
+            # arm holding the current pose
+            st = self.state
+            self._traj = _TrajectoryTarget(st.pos_enu_m, np.zeros(3), np.zeros(3), st.yaw_rad, math.nan)
+            self._yaw_target = st.yaw_rad
+            self._att = None
+        self._armed = bool(armed)
+
+    # -------------------------------------------------------------- setpoints
+    def set_setpoint(self, setpoint: Any) -> None:
+        """PX4 trajectory setpoint (``TrajectorySetpoint``-like: ``pos_enu_m``, ``vel_enu_mps``,
+        ``acc_enu_mps2`` (3,), ``yaw_rad``, ``yaw_rate_radps``; NaN = not set)."""
+        pos = _vec("pos_enu_m", getattr(setpoint, "pos_enu_m", [math.nan] * 3), 3, allow_nan=True)
+        vel = _vec("vel_enu_mps", getattr(setpoint, "vel_enu_mps", [math.nan] * 3), 3, allow_nan=True)
+        acc = _vec("acc_enu_mps2", getattr(setpoint, "acc_enu_mps2", [math.nan] * 3), 3, allow_nan=True)
+        yaw = _scalar("yaw_rad", getattr(setpoint, "yaw_rad", math.nan), allow_nan=True)
+        yaw_rate = _scalar("yaw_rate_radps", getattr(setpoint, "yaw_rate_radps", math.nan), allow_nan=True)
+        if not math.isnan(yaw):
+            self._yaw_target = yaw
+        elif self._att is not None:
+            self._yaw_target = self.state.yaw_rad
+        self._traj = _TrajectoryTarget(pos, vel, acc, yaw, yaw_rate)
+        self._att = None
+
+    def set_attitude_setpoint(self, quat_wxyz: Sequence[float], thrust_acc_mps2: float) -> None:
+        """Attitude mode (SET_ATTITUDE_TARGET): body -> world attitude (w, x, y, z) and collective thrust
+        as a mass-normalised acceleration along body z (m/s^2, hover = g)."""
+        q = _vec("quat_wxyz", quat_wxyz, 4, allow_nan=False)
+        n = float(np.linalg.norm(q))
+        if not 0.5 < n < 1.5:
+            raise PlantError(f"quat_wxyz: expected a unit quaternion, got norm {n:.3g}")
+        thrust = _scalar("thrust_acc_mps2", thrust_acc_mps2, allow_nan=False)
+        if thrust < 0.0:
+            raise PlantError(f"thrust_acc_mps2: expected >= 0, got {thrust}")
+        self._att = _AttitudeTarget(q / n, min(thrust, self.max_thrust_acc_mps2))
+
+    # --------------------------------------------------------------- stepping
+    def step(self, dt_s: float) -> PlantState:
+        """Advance by ``dt_s`` (controller at ``rate_hz``; a non-multiple remainder is a short step)."""
+        dt_s = _scalar("dt_s", dt_s, allow_nan=False)
+        if dt_s < 0.0:
+            raise PlantError(f"dt_s: expected >= 0, got {dt_s}")
+        n_full = int(math.floor(dt_s / self.dt_s + 1e-9))
+        rest = dt_s - n_full * self.dt_s
+        for _ in range(n_full):
+            self._step_once(self.dt_s)
+        if rest > 1e-9:
+            self._step_once(rest)
+        return self.state
+
+    def history(self) -> dict[str, np.ndarray]:
+        """Recorded ground truth (``record=True``): ``t`` (K,), ``pos_enu`` (K, 3), ``quat_wxyz`` (K, 4)."""
+        if not self._hist_t:
+            return {"t": np.zeros(0), "pos_enu": np.zeros((0, 3)), "quat_wxyz": np.zeros((0, 4))}
+        return {"t": np.array(self._hist_t), "pos_enu": np.array(self._hist_pos),
+                "quat_wxyz": np.array(self._hist_q)}
+
+    # -------------------------------------------------------------- internals
+    def _wind(self, t: float, x: np.ndarray) -> np.ndarray:
+        base = (np.asarray(self._wind_fn.update(t, x), dtype=float) if self._wind_fn is not None
+                else self._wind_const)
+        return base + self._gust
+
+    def _advance_gust(self, h: float) -> None:
+        if self._gust_std <= 0.0:
+            return
+        a = math.exp(-h / self._gust_tau)
+        self._gust = a * self._gust + self._gust_std * math.sqrt(1.0 - a * a) * self._rng.standard_normal(3)
+
+    def _flat_output(self) -> dict[str, Any]:
+        s, tr = self._s, self._traj
+        x_des = np.where(np.isnan(tr.pos), s["x"], tr.pos)
+        err = x_des - s["x"]
+        nxy = float(np.linalg.norm(err[:2]))
+        if nxy > self._max_err[0]:
+            err[:2] *= self._max_err[0] / nxy
+        err[2] = float(np.clip(err[2], -self._max_err[1], self._max_err[1]))
+        self._saturated = bool(nxy > self._max_err[0] or abs(x_des[2] - s["x"][2]) > self._max_err[1])
+        x_des = s["x"] + err
+        pos_set = ~np.isnan(tr.pos)
+        vel_set = ~np.isnan(tr.vel)
+        acc_set = ~np.isnan(tr.acc)
+        # velocity target: given value; 0 where position is set (or nothing is set -> brake);
+        # the current velocity (no feedback) on acceleration-only axes.
+        v_des = np.where(vel_set, tr.vel, np.where(~pos_set & acc_set, s["v"], 0.0))
+        a_des = np.where(acc_set, tr.acc, 0.0) + self._int_acc
+        yaw_rate = 0.0 if math.isnan(tr.yaw_rate) else tr.yaw_rate
+        return {"x": x_des, "x_dot": v_des, "x_ddot": a_des, "x_dddot": np.zeros(3), "x_ddddot": np.zeros(3),
+                "yaw": self._yaw_target, "yaw_dot": yaw_rate}
+
+    def _integrate(self, h: float, fo: dict[str, Any] | None) -> None:
+        """Integral action on the velocity-loop error ``kp/kd * e_pos + e_vel`` (trajectory mode)."""
+        if not self._armed or self._att is not None or self._s["x"][2] <= 1e-3:
+            return
+        if fo is None:
+            fo = self._flat_output()
+        if self._saturated:
+            return
+        tr = self._traj
+        fb = ~np.isnan(tr.pos) | ~np.isnan(tr.vel) | np.isnan(tr.acc)  # axes with velocity feedback
+        e = self._kp / self._kd * (fo["x"] - self._s["x"]) + (fo["x_dot"] - self._s["v"])
+        self._int_acc = np.where(fb, np.clip(self._int_acc + self._ki * e * h, -self._max_int, self._max_int),
+                                 0.0)
+
+    def _motor_command(self, flat: dict[str, Any] | None = None) -> np.ndarray:
+        if not self._armed:
+            return np.zeros(4)
+        veh = self._vehicle
+        lean = self._lean
+        if self._att is not None:
+            q = self._att.quat_wxyz
+            q_xyzw = np.array([q[1], q[2], q[3], q[0]])
+            thrust_n = self.mass_kg * self._att.thrust_acc_mps2
+            if lean is not None:
+                cmd = lean.ctatt(_pack(self._s), q_xyzw, thrust_n)
+            else:
+                veh.control_abstraction = "cmd_ctatt"
+                try:
+                    cmd = veh.get_cmd_motor_speeds(self._s, {"cmd_thrust": thrust_n, "cmd_q": q_xyzw})
+                finally:
+                    veh.control_abstraction = "cmd_motor_speeds"
+        else:
+            fo = self._flat_output() if flat is None else flat
+            if lean is not None:
+                cmd = lean.se3(_pack(self._s), fo["x"], fo["x_dot"], fo["x_ddot"], fo["yaw"], fo["yaw_dot"])
+            else:
+                cmd = self._controller.update(self._t, self._s, fo)["cmd_motor_speeds"]
+        return np.clip(np.asarray(cmd, dtype=float), self.params["rotor_speed_min"], self.params["rotor_speed_max"])
+
+    def _step_once(self, h: float) -> None:
+        from rotorpy.vehicles.multirotor import Multirotor
+
+        veh = self._vehicle
+        tr = self._traj
+        if self._att is None and math.isnan(tr.yaw) and not math.isnan(tr.yaw_rate):
+            self._yaw_target = math.remainder(self._yaw_target + tr.yaw_rate * h, 2.0 * math.pi)
+        self._s = dict(self._s, wind=self._wind(self._t, self._s["x"]))
+        fo = self._flat_output() if (self._armed and self._att is None) else None
+        cmd = self._motor_command(fo)
+        self._cmd = cmd
+        self._integrate(h, fo)
+        if self._lean is not None:
+            lean = self._lean
+
+            def f(s_: np.ndarray) -> np.ndarray:
+                return lean.s_dot(s_, cmd)
+        else:
+            def f(s_: np.ndarray) -> np.ndarray:
+                return veh._s_dot_fn(0.0, s_, cmd)
+        s = Multirotor._pack_state(self._s)
+        v0 = s[3:6].copy()
+        hs = h / self._n_sub
+        for _ in range(self._n_sub):
+            k1 = f(s)
+            k2 = f(s + 0.5 * hs * k1)
+            k3 = f(s + 0.5 * hs * k2)
+            k4 = f(s + hs * k3)
+            s = s + (hs / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            s[6:10] /= np.linalg.norm(s[6:10])
+            st = Multirotor._unpack_state(s)
+            if veh._on_ground(st):
+                st = veh._handle_vehicle_on_ground(st)
+                s = Multirotor._pack_state(st)
+        st = {k: np.array(v, dtype=float) for k, v in Multirotor._unpack_state(s).items()}
+        st["rotor_speeds"] = np.clip(st["rotor_speeds"], self.params["rotor_speed_min"],
+                                     self.params["rotor_speed_max"])
+        self._acc = (st["v"] - v0) / h  # mean acceleration over the step
+
+        self._s = st
+        self._t += h
+        self._advance_gust(h)
+        self._log_sample()
+
+    def _log_sample(self) -> None:
+        if self._record:
+            q = self._s["q"]
+            self._hist_t.append(self._t)
+            self._hist_pos.append(self._s["x"].copy())
+            self._hist_q.append(np.array([q[3], q[0], q[1], q[2]]))

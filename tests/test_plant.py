@@ -1,0 +1,240 @@
+"""sim.plant.RotorpyPlant: rotorpy Multirotor + SE3 tracking with PX4 trajectory-setpoint semantics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from flightstack.planners.base import TrajectorySetpoint
+from sim.plant import Plant, PlantError, RotorpyPlant, yaw_from_quat_wxyz
+
+
+def test_protocol_and_initial_state():
+    p = RotorpyPlant(seed=0)
+    assert isinstance(p, Plant)
+    s = p.reset([1.0, 2.0, 3.0], yaw_rad=0.5)
+    assert s.t_s == 0.0
+    np.testing.assert_allclose(s.pos_enu_m, [1, 2, 3])
+    np.testing.assert_allclose(s.quat_wxyz, [math.cos(0.25), 0, 0, math.sin(0.25)])
+    assert abs(s.yaw_rad - 0.5) < 1e-12
+    # rotors start at hover speed sqrt(m g / (4 k_eta))
+    k_eta, m = p.params["k_eta"], p.params["mass"]
+    np.testing.assert_allclose(s.rotor_speeds_radps, math.sqrt(m * 9.81 / (4 * k_eta)))
+
+
+def test_hover_holds_position_and_rates():
+    p = RotorpyPlant(seed=0)
+    p.reset([0.0, 0.0, 1.0], yaw_rad=0.3)
+    s = p.step(2.0)
+    assert s.t_s == pytest.approx(2.0)
+    np.testing.assert_allclose(s.pos_enu_m, [0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(s.vel_enu_mps, 0, atol=1e-6)
+    np.testing.assert_allclose(s.acc_enu_mps2, 0, atol=1e-4)
+    assert abs(s.yaw_rad - 0.3) < 1e-6
+
+
+def test_position_step_converges_with_yaw():
+    p = RotorpyPlant(seed=0)
+    p.reset([0.0, 0.0, 1.0])
+    p.set_setpoint(TrajectorySetpoint(pos_enu_m=(2.0, 1.0, 2.0), yaw_rad=1.0))
+    s = p.step(6.0)
+    np.testing.assert_allclose(s.pos_enu_m, [2, 1, 2], atol=0.06)
+    assert np.linalg.norm(s.vel_enu_mps) < 0.05
+    assert abs(s.yaw_rad - 1.0) < 0.02
+    # the quaternion is body FLU -> world ENU: body x points along the heading in the world
+    R = Rotation.from_quat(np.roll(s.quat_wxyz, -1)).as_matrix()
+    np.testing.assert_allclose(R[:, 0], [math.cos(1.0), math.sin(1.0), 0.0], atol=0.02)
+
+
+def test_moving_east_tilts_forward():
+    """Accelerating east with heading east pitches the nose down: body x gets a negative world z."""
+    p = RotorpyPlant(seed=0)
+    p.reset([0.0, 0.0, 2.0], yaw_rad=0.0)
+    p.set_setpoint(TrajectorySetpoint(pos_enu_m=(math.nan, math.nan, 2.0), vel_enu_mps=(2.0, 0.0, math.nan),
+                                      yaw_rad=0.0))
+    s = p.step(0.3)
+    R = Rotation.from_quat(np.roll(s.quat_wxyz, -1)).as_matrix()
+    assert R[2, 0] < -0.05  # nose down
+    assert s.vel_enu_mps[0] > 0.2 and s.acc_enu_mps2[0] > 1.0
+
+
+def test_velocity_tracking_with_altitude_hold():
+    p = RotorpyPlant(seed=0)
+    p.reset([0.0, 0.0, 2.0])
+    p.set_setpoint(TrajectorySetpoint(pos_enu_m=(math.nan, math.nan, 2.0), vel_enu_mps=(1.0, -0.5, math.nan)))
+    s = p.step(4.0)
+    np.testing.assert_allclose(s.vel_enu_mps[:2], [1.0, -0.5], atol=0.06)
+    assert abs(s.pos_enu_m[2] - 2.0) < 0.03
+    assert s.pos_enu_m[0] > 3.0 and s.pos_enu_m[1] < -1.5
+
+
+def test_yaw_rate_only():
+    p = RotorpyPlant(seed=0)
+    p.reset([0.0, 0.0, 1.0], yaw_rad=0.0)
+    p.set_setpoint(TrajectorySetpoint(pos_enu_m=(0.0, 0.0, 1.0), yaw_rate_radps=0.5))
+    s = p.step(2.0)
+    assert abs(s.yaw_rad - 1.0) < 0.1
+    assert abs(s.omega_flu_radps[2] - 0.5) < 0.05
+
+
+def test_attitude_mode_hover_thrust_and_tilt():
+    p = RotorpyPlant(seed=0)
+    p.reset([0.0, 0.0, 5.0])
+    p.set_attitude_setpoint([1.0, 0.0, 0.0, 0.0], 9.81)
+    s = p.step(1.0)
+    assert abs(s.vel_enu_mps[2]) < 0.05 and abs(s.pos_enu_m[2] - 5.0) < 0.05
+    # roll right (positive roll about body x, FLU) tilts thrust towards -y (south) in ENU
+    roll = 0.2
+    p.set_attitude_setpoint([math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0], 9.81 / math.cos(roll))
+    s = p.step(1.0)
+    assert s.vel_enu_mps[1] < -0.5
+    assert abs(s.vel_enu_mps[2]) < 0.2
+
+
+def test_ground_contact_and_disarm():
+    p = RotorpyPlant(seed=0)
+    p.reset([0.0, 0.0, 0.5])
+    p.set_armed(False)
+    zs = []
+    for _ in range(40):
+        zs.append(p.step(0.05).pos_enu_m[2])
+    assert min(zs) >= 0.0
+    s = p.state
+    assert s.on_ground and s.pos_enu_m[2] == 0.0 and abs(s.vel_enu_mps[2]) < 1e-9
+    # commanding a position below ground while armed never goes through the floor
+    p.set_armed(True)
+    p.set_setpoint(TrajectorySetpoint(pos_enu_m=(0.0, 0.0, -1.0)))
+    assert min(p.step(0.05).pos_enu_m[2] for _ in range(20)) >= 0.0
+    # take off again from the ground
+    p.set_setpoint(TrajectorySetpoint(pos_enu_m=(0.0, 0.0, 1.0)))
+    s = p.step(4.0)
+    assert abs(s.pos_enu_m[2] - 1.0) < 0.05
+
+
+@pytest.mark.parametrize(("max_step_s", "tol_m"), [(0.0025, 2e-3), (0.0005, 2e-5)])
+def test_matches_rotorpy_adaptive_integrator(max_step_s, tol_m):
+    """Our fixed-step RK4 agrees with rotorpy's own Multirotor.step (scipy RK45, tight tolerances) when
+    both get the same motor-command sequence (the one our closed loop produced in a manoeuvre that
+    saturates the motors); the error shrinks with the integration step (4th order)."""
+    from rotorpy.vehicles.multirotor import Multirotor
+
+    p = RotorpyPlant(seed=0, rate_hz=200, max_integration_step_s=max_step_s)
+    p.reset([0.0, 0.0, 1.0])
+    p.set_setpoint(TrajectorySetpoint(pos_enu_m=(1.0, -0.5, 1.5), yaw_rad=0.4))
+    ref = Multirotor(p.params, control_abstraction="cmd_motor_speeds", aero=True, enable_ground=True,
+                     integrator_kwargs={"method": "RK45", "rtol": 1e-10, "atol": 1e-12})
+    ref_state = {k: np.array(v, dtype=float) for k, v in p._s.items()}
+    for _ in range(100):
+        p.step(p.dt_s)
+        ref_state = ref.step(ref_state, {"cmd_motor_speeds": p._cmd.copy()}, p.dt_s)
+    assert np.linalg.norm(p._s["x"] - [0.0, 0.0, 1.0]) > 0.05  # it did move
+    np.testing.assert_allclose(p._s["x"], ref_state["x"], atol=tol_m)
+    np.testing.assert_allclose(p._s["v"], ref_state["v"], atol=5 * tol_m)
+    np.testing.assert_allclose(p._s["q"], ref_state["q"], atol=5 * tol_m)
+
+
+def test_deterministic_by_seed_with_gusts():
+    def run(seed):
+        p = RotorpyPlant(seed=seed, wind=(1.0, 0.0, 0.0), gust_std_mps=1.0, record=True)
+        p.reset([0.0, 0.0, 1.0])
+        p.set_setpoint(TrajectorySetpoint(pos_enu_m=(1.0, 1.0, 1.5), yaw_rad=0.0))
+        p.step(1.5)
+        return p.history()
+
+    a, b, c = run(3), run(3), run(4)
+    assert a["t"].shape == (301,) and a["pos_enu"].shape == (301, 3) and a["quat_wxyz"].shape == (301, 4)
+    np.testing.assert_array_equal(a["pos_enu"], b["pos_enu"])
+    np.testing.assert_array_equal(a["quat_wxyz"], b["quat_wxyz"])
+    assert np.abs(a["pos_enu"] - c["pos_enu"]).max() > 1e-4
+    np.testing.assert_allclose(np.linalg.norm(a["quat_wxyz"], axis=1), 1.0, atol=1e-9)
+
+
+def test_constant_wind_is_rejected_by_integral_action():
+    p = RotorpyPlant(seed=0, wind=(3.0, 0.0, 0.0))
+    p.reset([0.0, 0.0, 2.0])
+    x = [p.step(1.0).pos_enu_m[0] for _ in range(12)]
+    assert max(x) > 0.1  # pushed downwind (3 m/s wind, no feed-forward)
+    assert x[-1] < 0.5 * max(x)  # the integrator pulls it back (PX4-like slow I gain)
+    assert abs(p.state.pos_enu_m[2] - 2.0) < 0.02
+
+
+def test_yaw_helper_and_frames():
+    for yaw in (-3.0, -1.0, 0.0, 0.7, 3.1):
+        q = [math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+        assert abs(math.remainder(yaw_from_quat_wxyz(q) - yaw, 2 * math.pi)) < 1e-12
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda p: p.reset([0.0, math.nan, 1.0]),
+        lambda p: p.reset([0.0, 1.0]),
+        lambda p: p.step(-0.1),
+        lambda p: p.set_setpoint(TrajectorySetpoint(pos_enu_m=(math.inf, 0.0, 1.0))),
+        lambda p: p.set_attitude_setpoint([0.0, 0.0, 0.0, 0.0], 9.81),
+        lambda p: p.set_attitude_setpoint([1.0, 0.0, 0.0, 0.0], -1.0),
+    ],
+)
+def test_bad_input_raises_plant_error(call):
+    p = RotorpyPlant(seed=0)
+    with pytest.raises(PlantError):
+        call(p)
+
+
+def test_bad_constructor_args():
+    with pytest.raises(PlantError, match="rate_hz"):
+        RotorpyPlant(rate_hz=0)
+    with pytest.raises(PlantError, match="wind"):
+        RotorpyPlant(wind=(1.0, 2.0))
+
+
+def test_lean_model_equals_rotorpy_functions():
+    """The lean re-implementation gives rotorpy's own s_dot, SE3 and cmd_ctatt outputs at random states."""
+    from sim.plant import _LeanModel
+
+    p = RotorpyPlant(seed=0, dynamics="rotorpy")
+    veh, ctl = p._vehicle, p._controller
+    lean = _LeanModel(veh, ctl)
+    rng = np.random.default_rng(7)
+    for i in range(40):
+        q = rng.normal(size=4)
+        q *= (1.0 + 0.01 * rng.normal()) / np.linalg.norm(q)  # slightly non-unit, as inside RK4 stages
+        z = 0.0 if i % 5 == 0 else rng.uniform(0.5, 5.0)  # some states on the ground
+        s = np.concatenate([[rng.uniform(-5, 5), rng.uniform(-5, 5), z], rng.normal(scale=3.0, size=3), q,
+                            rng.normal(scale=2.0, size=3), rng.normal(scale=2.0, size=3),
+                            rng.uniform(200.0, 900.0, size=4)])
+        cmd = rng.uniform(0.0, 1500.0, size=4)
+        np.testing.assert_allclose(lean.s_dot(s, cmd), veh._s_dot_fn(0.0, s, cmd), rtol=1e-10, atol=1e-9)
+        st = {"x": s[0:3], "v": s[3:6], "q": s[6:10] / np.linalg.norm(s[6:10]), "w": s[10:13]}
+        sn = s.copy()
+        sn[6:10] = st["q"]
+        flat = {"x": rng.normal(size=3), "x_dot": rng.normal(size=3), "x_ddot": rng.normal(size=3),
+                "x_dddot": np.zeros(3), "x_ddddot": np.zeros(3), "yaw": rng.uniform(-3, 3),
+                "yaw_dot": rng.normal()}
+        ref = ctl.update(0.0, st, flat)["cmd_motor_speeds"]
+        got = lean.se3(sn, flat["x"], flat["x_dot"], flat["x_ddot"], flat["yaw"], flat["yaw_dot"])
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-7)
+        q_des = rng.normal(size=4)
+        q_des /= np.linalg.norm(q_des)
+        veh.control_abstraction = "cmd_ctatt"
+        try:
+            ref = veh.get_cmd_motor_speeds(st, {"cmd_thrust": 6.0, "cmd_q": q_des})
+        finally:
+            veh.control_abstraction = "cmd_motor_speeds"
+        np.testing.assert_allclose(lean.ctatt(sn, q_des, 6.0), ref, rtol=1e-9, atol=1e-7)
+
+
+def test_lean_and_rotorpy_paths_fly_the_same():
+    states = []
+    for dyn in ("lean", "rotorpy"):
+        p = RotorpyPlant(seed=0, dynamics=dyn, wind=(1.0, -0.5, 0.0))
+        p.reset([0.0, 0.0, 1.0])
+        p.set_setpoint(TrajectorySetpoint(pos_enu_m=(1.0, 1.0, 2.0), yaw_rad=0.7))
+        states.append(p.step(0.5))
+    np.testing.assert_allclose(states[0].pos_enu_m, states[1].pos_enu_m, atol=1e-9)
+    np.testing.assert_allclose(states[0].quat_wxyz, states[1].quat_wxyz, atol=1e-9)
+    with pytest.raises(PlantError, match="dynamics"):
+        RotorpyPlant(dynamics="fast")
