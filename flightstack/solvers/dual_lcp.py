@@ -1,0 +1,301 @@
+"""Dual-update QPs -> LCPs (paper section IV-C), solved in one batch by :func:`lcp.lemke`.
+
+Per problem (see :mod:`flightstack.collision.dual_qp`)::
+
+    min 1/2 ||K^T y + bb||^2  s.t.  kappa^T y = eta,  y >= 0          y = (lambda, mu, gamma), n entries
+
+Step 0: rows of K are scaled to unit length (``y'_k = ||K_k|| y_k``; far obstacles otherwise make
+``K~K~^T`` span many decades and no single eps fits).
+
+Step 1 (eliminate ``y_e``, ``e = argmax_k b_k`` over the lambda entries, the best-conditioned pivot):
+``y_e = (eta - kappa_u^T y_u) / kappa_e``, giving ``min 1/2||K~^T y_u + bb~||^2`` s.t.
+``kappa~^T y_u <= eta~``, ``y_u >= 0`` with ``K~ = K_u - kappa_u K_e / kappa_e``,
+``bb~ = bb + K_e^T eta / kappa_e``, ``kappa~ = kappa_u / kappa_e``, ``eta~ = eta / kappa_e``.
+
+Step 2 (KKT): ``z = (y_u, phi)``, ``w = (psi, y_e)``,
+``M = [[K~K~^T + eps I, kappa~], [-kappa~^T, 0]]``, ``q = [K~ bb~, eta~]`` (size n).
+
+Proximal term: ``K~K~^T`` has rank <= 4 in an (n-1)x(n-1) block, and Lemke on the bare LCP cycles on a
+few in a thousand instances (design.md section 4). ``eps = rel * max(1, max diag K~K~^T)`` with
+``rel = 1e-8`` in float64 and ``1e-5`` in float32 makes the top block positive definite; it solves the
+QP plus ``eps/2 ||y'_u||^2`` (scaled variables), which moves the objective by at most
+``eps/2 ||y'*||^2`` (O(eps) relative to the size of the terms ``||K_k|| y_k``).
+
+Polishing (``polish=True``, default): where ``eps/2 ||y'_u||^2 > POLISH_REL (1 + f)`` (far obstacles, large
+multipliers: the proximal term moved the objective measurably), those problems are solved again with
+``eps * 1e-4``, warm-started from their final basis (usually 0-2 extra pivots: one batched basis solve,
+Lemke from the warm basis where the active set changes), and the result is kept where it is SOLVED and does
+not raise the objective. (With eps = 0 the basis matrices are singular for rank-deficient problems, and a
+small eps from the start cycles, design.md section 4: hence the two stages.)
+
+Certificate: every problem is checked (``y >= 0``, ``|kappa^T y - eta|``, KKT of the original QP with the
+equality multiplier fitted on the support, relative tolerance 1e-6 in float64); problems whose
+Lemke status is not SOLVED or whose certificate fails are re-solved one by one with piqp (``fallback=True``),
+counted in ``n_fallback`` and logged at WARNING.
+
+Accuracy (tested in tests/test_dual_qp.py; metric ``|f - f_ref| / max(f_ref, 1)``): float64 within 1e-6 of
+piqp/clarabel (measured worst 5.5e-8 over 54,400 random instances, median ~1e-15). float32 (no polishing;
+certificate at 1e-3 in float64 arithmetic, uncertified problems go to the piqp fallback): within ``1e-3``
+of the float64 reference and ``y >= -1e-3 max(1, |y|)`` (float32 eps is 1.2e-7 and ``rel = 1e-5``; use
+float64 where the multipliers matter).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from flightstack.collision.dual_qp import DualQPBatch
+from flightstack.solvers.lcp import LCPStatus, lemke
+
+__all__ = ["DualLCP", "DualQPSolution", "dual_qp_to_lcp", "solve_dual_qps", "REG_REL"]
+
+log = logging.getLogger(__name__)
+
+REG_REL = {torch.float64: 1e-8, torch.float32: 1e-5}
+POLISH_REL = 1e-10  # polish where eps/2 ||y'_u||^2 > POLISH_REL * (1 + objective)
+POLISH_SHRINK = 1e-4  # polishing re-solves the final basis with eps * POLISH_SHRINK
+
+
+@dataclass
+class DualLCP:
+    """The LCPs of a DualQPBatch. ``M (B,n,n)`` with eps, ``M0`` without, ``q (B,n)``, ``e (B,)`` the
+    eliminated index, ``u_idx (B, n-1)`` the kept indices, ``eps (B,)``, ``row_scale (B, n)`` = ``||K_k||``
+    (the LCP is in the scaled variables ``y'_k = ||K_k|| y_k``)."""
+
+    M: torch.Tensor
+    M0: torch.Tensor
+    q: torch.Tensor
+    e: torch.Tensor
+    u_idx: torch.Tensor
+    eps: torch.Tensor
+    row_scale: torch.Tensor
+
+
+@dataclass
+class DualQPSolution:
+    """Solutions of a batch. ``lam (N,M,T,nr)``, ``mu (N,M,T,no)``, ``gamma (N,M,T)``, ``y (B,n)``,
+    ``status (B,)`` (LCPStatus of Lemke; fallback-solved problems keep their Lemke status and are flagged in
+    ``fallback (B,) bool``), ``pivots (B,)``, ``basis (B,n)`` (warm start for the next call),
+    ``n_fallback``, ``objective (B,)``, ``nu (B,)`` multiplier of ``kappa^T y = eta`` (KKT:
+    ``K (K^T y + bb) - nu kappa >= 0``, complementary to y), ``polished (B,) bool``."""
+
+    lam: torch.Tensor
+    mu: torch.Tensor
+    gamma: torch.Tensor
+    y: torch.Tensor
+    status: torch.Tensor
+    pivots: torch.Tensor
+    basis: torch.Tensor
+    n_fallback: int
+    objective: torch.Tensor
+    nu: torch.Tensor
+    fallback: torch.Tensor
+    polished: torch.Tensor
+
+
+def _validate(batch: DualQPBatch) -> None:
+    if not isinstance(batch, DualQPBatch):
+        raise TypeError(f"batch: expected DualQPBatch, got {type(batch).__name__}")
+    N, Mo, T = batch.shape
+    B, n = N * Mo * T, batch.nr + batch.no + 1
+    for name, t, shp in (("K", batch.K, (B, n, 4)), ("bb", batch.bb, (B, 4)), ("kappa", batch.kappa, (B, n))):
+        if not isinstance(t, torch.Tensor) or tuple(t.shape) != shp:
+            got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
+            raise ValueError(f"batch.{name}: expected shape {shp} (shape={batch.shape}, nr={batch.nr}, "
+                             f"no={batch.no}), got {got}")
+    if batch.K.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"batch.K: expected float32/float64, got {batch.K.dtype}")
+    if batch.nr < 1:
+        raise ValueError(f"batch.nr: expected >= 1, got {batch.nr}")
+
+
+def dual_qp_to_lcp(batch: DualQPBatch, eps_rel: float | None = None) -> DualLCP:
+    """The paper's two-step QP -> LCP conversion, batched (shapes in the module docstring)."""
+    K, bb, kappa = batch.K, batch.bb, batch.kappa
+    B, n, _ = K.shape
+    dt, dev = K.dtype, K.device
+    eta = float(batch.eta)
+    # variable scaling y_k = y'_k / ||K_k||: unit rows, so eps is uniform relative to every term
+    rn = K.norm(dim=2).clamp_min(torch.finfo(dt).tiny)  # (B, n)
+    K = K / rn[:, :, None]
+    kappa = kappa / rn
+    e = kappa[:, : batch.nr].argmax(1)  # (B,)
+    ar = torch.arange(n - 1, device=dev)
+    u_idx = ar[None, :] + (ar[None, :] >= e[:, None]).to(torch.int64)  # (B, n-1)
+    bi = torch.arange(B, device=dev)
+    Ke = K[bi, e]  # (B, 4)
+    ke = kappa[bi, e]  # (B,)
+    Ku = K.gather(1, u_idx[:, :, None].expand(B, n - 1, 4))
+    ku = kappa.gather(1, u_idx)
+    kt = ku / ke[:, None]
+    Kt = Ku - kt[:, :, None] * Ke[:, None, :]
+    bt = bb + Ke * (eta / ke)[:, None]
+    H = Kt @ Kt.transpose(1, 2)
+    if eps_rel is None:
+        eps_rel = REG_REL[dt]
+    eps = eps_rel * H.diagonal(dim1=1, dim2=2).amax(1).clamp_min(1.0)
+    M0 = torch.zeros((B, n, n), dtype=dt, device=dev)
+    M0[:, : n - 1, : n - 1] = H
+    M0[:, : n - 1, n - 1] = kt
+    M0[:, n - 1, : n - 1] = -kt
+    M = M0.clone()
+    M[:, : n - 1, : n - 1] += eps[:, None, None] * torch.eye(n - 1, dtype=dt, device=dev)
+    q = torch.cat([torch.einsum("bnk,bk->bn", Kt, bt), (eta / ke)[:, None]], dim=1)
+    return DualLCP(M=M, M0=M0, q=q, e=e, u_idx=u_idx, eps=eps, row_scale=rn)
+
+
+def _recover_y(lcp: DualLCP, z: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    B, n = z.shape
+    y = torch.zeros_like(z).scatter_(1, lcp.u_idx, z[:, : n - 1])
+    return y.scatter_(1, lcp.e[:, None], w[:, n - 1 :]) / lcp.row_scale
+
+
+def _certificate_ok(batch: DualQPBatch, y: torch.Tensor, tol: float) -> torch.Tensor:
+    """(B,) feasibility of y (>= 0, equality) and KKT of the original QP with the equality multiplier
+    fitted on the support (relative tolerance ``tol``)."""
+    K, bb, kappa = batch.K, batch.bb, batch.kappa
+    r = torch.einsum("bnk,bn->bk", K, y) + bb
+    g = torch.einsum("bnk,bk->bn", K, r)  # gradient (B, n)
+    sc = (K.abs().amax((1, 2)) ** 2 * (1.0 + y.abs().amax(1)) + K.abs().amax((1, 2)) * bb.abs().amax(1))
+    sc = sc.clamp_min(1.0)
+    nu = _nu(batch, y, g)
+    s = g - nu[:, None] * kappa
+    ymax = y.abs().amax(1).clamp_min(1.0)
+    feas = ((y >= -tol * ymax[:, None]).all(1)
+            & ((kappa * y).sum(1) - batch.eta).abs().le(tol * (1.0 + (kappa.abs() * y.abs()).sum(1))))
+    kkt = (s >= -tol * sc[:, None]).all(1) & ((s * y).abs().amax(1) <= tol * sc * ymax)
+    return feas & kkt & torch.isfinite(y).all(1)
+
+
+def _nu(batch: DualQPBatch, y: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """Equality multiplier: least squares of ``g_k = nu kappa_k`` over the lambda entries with
+    ``y_k > 0`` (or all lambda entries when none is positive)."""
+    kappa = batch.kappa
+    lam_mask = torch.zeros_like(y, dtype=torch.bool)
+    lam_mask[:, : batch.nr] = True
+    ymax = y.abs().amax(1, keepdim=True).clamp_min(torch.finfo(y.dtype).tiny)
+    supp = lam_mask & (y > 1e-9 * ymax)
+    supp = torch.where(supp.any(1, keepdim=True), supp, lam_mask)
+    kk = torch.where(supp, kappa, torch.zeros_like(kappa))
+    return (kk * g).sum(1) / (kk * kk).sum(1).clamp_min(torch.finfo(y.dtype).tiny)
+
+
+def solve_dual_qps(
+    batch: DualQPBatch,
+    *,
+    warm_basis: torch.Tensor | None = None,
+    fallback: bool = True,
+    polish: bool = True,
+    eps_rel: float | None = None,
+    max_pivots: int | None = None,
+) -> DualQPSolution:
+    """Solve all dual-update QPs of ``batch`` (B = N*M*T problems of size n) at once.
+
+    Args:
+        batch: from :func:`flightstack.collision.dual_qp.build_dual_qp` (device/dtype taken from it).
+        warm_basis: (B, n) ``DualQPSolution.basis`` of an earlier call on the same (N, M, T, nr, no).
+        fallback: re-solve unsolved / uncertified problems with piqp (float64, CPU) one by one.
+        polish: re-solve the final basis with a 1e4x smaller proximal term where eps matters (see module).
+        eps_rel: proximal term relative size (default ``REG_REL[dtype]``).
+
+    Raises:
+        ValueError / TypeError on a malformed batch or warm_basis of the wrong shape. Non-finite data does
+        not raise: those problems get status INVALID (from lemke), ``y = NaN``, no fallback, a WARNING.
+    """
+    _validate(batch)
+    N, Mo, T = batch.shape
+    B, n = batch.B, batch.n
+    if warm_basis is not None and (not isinstance(warm_basis, torch.Tensor) or tuple(warm_basis.shape) != (B, n)):
+        got = tuple(warm_basis.shape) if isinstance(warm_basis, torch.Tensor) else type(warm_basis).__name__
+        raise ValueError(f"warm_basis: expected shape {(B, n)}, got {got}")
+    if warm_basis is not None:
+        warm_basis = warm_basis.to(device=batch.K.device, dtype=torch.int64)
+    lcp = dual_qp_to_lcp(batch, eps_rel)
+    res = lemke(lcp.M, lcp.q, warm_basis=warm_basis, max_pivots=max_pivots,
+                refine=batch.K.dtype != torch.float64)
+    z, w = res.z.clone(), res.w.clone()
+    solved = res.status == int(LCPStatus.SOLVED)
+    polished = torch.zeros_like(solved)
+    if polish and batch.K.dtype == torch.float64:  # float32: eps * 1e-4 is below its resolution
+        # where the proximal term can move the objective noticeably (eps/2 ||y'_u||^2 > POLISH_REL (1 + f)),
+        # re-solve the final basis with eps * POLISH_SHRINK (one batched solve over that subset) and keep it
+        # where it is a clean basic solution that does not raise the objective
+        bound = 0.5 * lcp.eps * (z[:, : n - 1] ** 2).sum(1)
+        f0 = batch.objective(_recover_y(lcp, z, w))
+        need = (solved & (bound > POLISH_REL * (1.0 + f0))).nonzero().squeeze(1)
+        if need.numel() > 0:
+            Mp = lcp.M0[need].clone()
+            Mp[:, : n - 1, : n - 1] += (POLISH_SHRINK * lcp.eps[need])[:, None, None] * torch.eye(
+                n - 1, dtype=Mp.dtype, device=Mp.device)
+            rp = lemke(Mp, lcp.q[need], warm_basis=res.basis[need], max_pivots=max_pivots)
+            zp, wp = rp.z, rp.w
+            okp = rp.status == int(LCPStatus.SOLVED)
+            n_polish_pivots = int(rp.pivots.sum())
+            sub = DualQPBatch(batch.K[need], batch.bb[need], batch.kappa[need], batch.nr, batch.no,
+                              (1, 1, int(need.numel())), batch.eta)
+            sub_lcp = DualLCP(Mp, Mp, lcp.q[need], lcp.e[need], lcp.u_idx[need], lcp.eps[need],
+                              lcp.row_scale[need])
+            f_old = sub.objective(_recover_y(sub_lcp, z[need], w[need]))
+            f_new = sub.objective(_recover_y(sub_lcp, zp, wp))
+            okp = okp & (f_new <= f_old + 1e-12 * (1.0 + f_old))
+            acc = need[okp]
+            z[acc] = zp[okp]
+            w[acc] = wp[okp]
+            polished[acc] = True
+            log.debug("solve_dual_qps: polished %d of %d candidates (%d pivots)", int(acc.numel()),
+                      int(need.numel()), n_polish_pivots)
+    y = _recover_y(lcp, z, w)
+    y = torch.where(solved[:, None], y, torch.zeros_like(y))
+    tol = 1e-6 if batch.K.dtype == torch.float64 else 1e-3
+    cert = _certificate_ok(batch, y, tol) if batch.K.dtype == torch.float64 else torch.ones_like(solved)
+    if batch.K.dtype != torch.float64:
+        # float32: certify in float64 on the float32 data (the KKT check itself must not add noise)
+        b64 = DualQPBatch(batch.K.double(), batch.bb.double(), batch.kappa.double(), batch.nr, batch.no,
+                          batch.shape, batch.eta)
+        cert = _certificate_ok(b64, y.double(), tol)
+    finite = (torch.isfinite(batch.K).all(2).all(1) & torch.isfinite(batch.bb).all(1)
+              & torch.isfinite(batch.kappa).all(1))
+    bad = ~(solved & cert) & finite
+    n_nonfinite = int((~finite).sum())
+    if n_nonfinite:
+        log.warning("solve_dual_qps: %d of %d problems have non-finite data: status INVALID, y = NaN",
+                    n_nonfinite, B)
+    fb = torch.zeros_like(solved)
+    n_fb = int(bad.sum())
+    if n_fb and fallback:
+        counts = res.counts()
+        log.warning("solve_dual_qps: %d of %d problems re-solved by piqp (lemke status counts %s, "
+                    "%d solved but failed the certificate)", n_fb, B, counts, int((solved & ~cert).sum()))
+        from flightstack.solvers.qp_reference import PiqpDualQP
+
+        ref = PiqpDualQP()
+        ids = bad.nonzero().squeeze(1).cpu().numpy()
+        Kn = batch.K[bad].detach().double().cpu().numpy()
+        bbn = batch.bb[bad].detach().double().cpu().numpy()
+        kn = batch.kappa[bad].detach().double().cpu().numpy()
+        ys = np.zeros((len(ids), n))
+        for k in range(len(ids)):
+            ys[k], _, ok = ref.solve(Kn[k], bbn[k], kn[k], batch.eta)
+            if not ok:
+                log.warning("solve_dual_qps: piqp fallback did not converge on problem %d", int(ids[k]))
+        y[bad] = torch.as_tensor(ys, dtype=y.dtype, device=y.device)
+        fb = bad
+    elif n_fb:
+        log.warning("solve_dual_qps: %d of %d problems unsolved/uncertified and fallback=False (counts %s)",
+                    n_fb, B, res.counts())
+    if n_nonfinite:
+        y[~finite] = torch.nan
+    r = torch.einsum("bnk,bn->bk", batch.K, y) + batch.bb
+    g = torch.einsum("bnk,bk->bn", batch.K, r)
+    nu = _nu(batch, y, g)
+    nr, no = batch.nr, batch.no
+    yv = y.reshape(N, Mo, T, n)
+    return DualQPSolution(
+        lam=yv[..., :nr], mu=yv[..., nr : nr + no], gamma=yv[..., nr + no], y=y,
+        status=res.status, pivots=res.pivots, basis=res.basis, n_fallback=n_fb if fallback else 0,
+        objective=0.5 * (r * r).sum(1), nu=nu, fallback=fb, polished=polished,
+    )

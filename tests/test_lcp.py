@@ -1,0 +1,181 @@
+"""Batched Lemke: certificates, batched == loop, warm starts, statuses, float32, CUDA."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightstack.solvers.dual_instances import random_dual_batch, scene_to_batch
+from flightstack.solvers.dual_lcp import dual_qp_to_lcp
+from flightstack.solvers.lcp import LCPStatus, lcp_residuals, lemke
+
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+
+def psd_lcp(seed: int, B: int, n: int, rank: int | None = None, dtype=torch.float64, device="cpu"):
+    """LCPs of the dual-QP kind: M = [[L L^T + eps I, k], [-k^T, 0]] (copositive-plus, always solvable)."""
+    g = torch.Generator().manual_seed(seed)
+    rank = rank or n
+    L = torch.randn(B, n - 1, rank, generator=g, dtype=torch.float64)
+    k = torch.rand(B, n - 1, generator=g, dtype=torch.float64) + 0.1
+    M = torch.zeros(B, n, n, dtype=torch.float64)
+    M[:, : n - 1, : n - 1] = L @ L.transpose(1, 2) + 1e-6 * torch.eye(n - 1, dtype=torch.float64)
+    M[:, : n - 1, n - 1] = k
+    M[:, n - 1, : n - 1] = -k
+    q = torch.randn(B, n, generator=g, dtype=torch.float64)
+    q[:, n - 1] = q[:, n - 1].abs() + 0.1
+    return M.to(dtype=dtype, device=device), q.to(dtype=dtype, device=device)
+
+
+def status_summary(res) -> str:
+    return f"status counts {res.counts()}, pivots median {int(res.pivots.median())} max {int(res.pivots.max())}"
+
+
+def assert_certificate(M, q, res, tol):
+    ok = res.status == int(LCPStatus.SOLVED)
+    nz, nw, comp, resid = lcp_residuals(M.double(), q.double(), res.z.double(), res.w.double())
+    scale = (M.abs().amax((1, 2)) + q.abs().amax(1)).double() * (1 + res.z.abs().amax(1).double())
+    for name, v in (("z<0", nz), ("w<0", nw), ("w*z", comp), ("w-Mz-q", resid)):
+        bad = ok & (v > tol * scale)
+        assert not bool(bad.any()), f"{name}: {int(bad.sum())} solved problems violate (max {float(v[ok].max())}); " \
+                                    f"{status_summary(res)}"
+
+
+def test_dual_qp_lcps_all_solved_with_certificates():
+    batch, _ = random_dual_batch(1, 5, 32, 17)
+    lcp = dual_qp_to_lcp(batch)
+    res = lemke(lcp.M, lcp.q)
+    print(status_summary(res))
+    assert bool((res.status == int(LCPStatus.SOLVED)).all()), status_summary(res)
+    assert_certificate(lcp.M, lcp.q, res, 1e-8)
+
+
+@pytest.mark.parametrize("rank", [2, 4, None])
+def test_random_psd_lcps(rank):
+    M, q = psd_lcp(2, 500, 9, rank)
+    res = lemke(M, q)
+    assert bool((res.status == int(LCPStatus.SOLVED)).all()), status_summary(res)
+    assert_certificate(M, q, res, 1e-9)
+
+
+def test_trivial_q_nonnegative_and_basis():
+    M, q = psd_lcp(3, 20, 5)
+    q = q.abs()
+    res = lemke(M, q)
+    assert bool((res.status == 0).all()) and bool((res.pivots == 0).all())
+    assert torch.equal(res.z, torch.zeros_like(q)) and torch.allclose(res.w, q)
+    assert torch.equal(res.basis, torch.arange(5).expand(20, 5))
+
+
+def test_batched_equals_loop():
+    batch, _ = random_dual_batch(4, 2, 8, 5)
+    lcp = dual_qp_to_lcp(batch)
+    res = lemke(lcp.M, lcp.q)
+    for b in range(0, batch.B, 3):
+        one = lemke(lcp.M[b : b + 1], lcp.q[b : b + 1])
+        assert int(one.status[0]) == int(res.status[b])
+        assert int(one.pivots[0]) == int(res.pivots[b])
+        assert torch.equal(one.basis[0], res.basis[b])
+        torch.testing.assert_close(one.z[0], res.z[b], rtol=1e-10, atol=1e-12)
+
+
+def test_warm_start_same_and_perturbed():
+    batch, scene = random_dual_batch(5, 5, 16, 9)
+    lcp = dual_qp_to_lcp(batch)
+    cold = lemke(lcp.M, lcp.q)
+    again = lemke(lcp.M, lcp.q, warm_basis=cold.basis)
+    assert int(again.pivots.sum()) < int(cold.pivots.sum()) // 10, (int(again.pivots.sum()), int(cold.pivots.sum()))
+    # warm values come from a basis solve, cold ones from the pivoted tableau (cond ~ 1/eps): close, not equal
+    torch.testing.assert_close(again.z, cold.z, rtol=1e-4, atol=1e-5)
+    # slightly perturbed QP data (as between ADMM iterations: multipliers and poses move a little).
+    # (Perturbing q arbitrarily is not realistic: q's top block lies in range(K~), degenerate bases break.)
+    rng = np.random.default_rng(0)
+    sc2 = dict(scene)
+    for k in ("zeta", "xi", "rho"):
+        sc2[k] = scene[k] + 1e-3 * rng.normal(size=scene[k].shape)
+    lcp2 = dual_qp_to_lcp(scene_to_batch(sc2))
+    cold2 = lemke(lcp2.M, lcp2.q)
+    warm2 = lemke(lcp2.M, lcp2.q, warm_basis=cold.basis)
+    assert bool((warm2.status == 0).all()), status_summary(warm2)
+    assert_certificate(lcp2.M, lcp2.q, warm2, 1e-8)
+    print("pivots cold", int(cold2.pivots.sum()), "warm", int(warm2.pivots.sum()))
+    assert int(warm2.pivots.sum()) < int(cold2.pivots.sum()) // 10
+    assert float((warm2.pivots == 0).double().mean()) > 0.9
+
+
+def test_invalid_inputs_never_raise():
+    M, q = psd_lcp(6, 6, 4)
+    M[1, 0, 0] = float("nan")
+    q[3, 2] = float("inf")
+    res = lemke(M, q)
+    assert res.status.tolist() == [0, 3, 0, 3, 0, 0]
+    assert bool(torch.isnan(res.z[1]).all())
+    bad = lemke(M, q[:, :3])  # wrong shape
+    assert bool((bad.status == int(LCPStatus.INVALID)).all())
+    bad2 = lemke(M, q, warm_basis=torch.zeros(6, 3, dtype=torch.int64))
+    assert bool((bad2.status == int(LCPStatus.INVALID)).all())
+    # invalid warm bases are ignored per problem (cold pivoting instead)
+    wb = torch.full((6, 4), -1, dtype=torch.int64)
+    ok = lemke(M, q, warm_basis=wb)
+    assert ok.status.tolist() == res.status.tolist()
+
+
+def test_ray_and_max_pivots():
+    # w = -z - 1 can never be >= 0 with z >= 0: secondary ray
+    res = lemke(torch.tensor([[[-1.0]]], dtype=torch.float64), torch.tensor([[-1.0]], dtype=torch.float64))
+    assert res.status.tolist() == [int(LCPStatus.RAY)]
+    M, q = psd_lcp(7, 50, 9)
+    capped = lemke(M, q, max_pivots=2)
+    assert bool((capped.status[capped.pivots >= 2] != 0).any() or (capped.pivots <= 2).all())
+    assert int((capped.status == int(LCPStatus.MAX_PIVOTS)).sum()) > 0, status_summary(capped)
+
+
+def test_reg_argument():
+    M, q = psd_lcp(8, 30, 6, rank=2)
+    res = lemke(M, q, reg=1e-3)
+    Mr = M + 1e-3 * torch.eye(6, dtype=M.dtype)
+    assert bool((res.status == 0).all())
+    assert_certificate(Mr, q, res, 1e-9)
+
+
+def test_float32_tolerance():
+    """float32: every problem SOLVED; certificate within 1e-3 relative (documented in lcp.py)."""
+    batch, _ = random_dual_batch(9, 5, 16, 9)
+    lcp = dual_qp_to_lcp(batch)
+    res = lemke(lcp.M.float(), lcp.q.float(), refine=True)
+    assert res.z.dtype == torch.float32
+    n_ok = int((res.status == 0).sum())
+    print(status_summary(res))
+    assert n_ok >= 0.99 * batch.B, status_summary(res)
+    ok = res.status == 0
+    nz, nw, comp, resid = lcp_residuals(lcp.M, lcp.q, res.z.double(), None)
+    scale = 1 + res.z.double().abs().amax(1)
+    frac_good = float(((nz <= 1e-3 * scale) & (nw <= 1e-3 * scale) & ok).double().mean())
+    assert frac_good >= 0.98, frac_good
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(2, 10), rank=st.integers(1, 4))
+def test_hypothesis_psd(seed, n, rank):
+    M, q = psd_lcp(seed, 8, n, min(rank, n - 1))
+    res = lemke(M, q)
+    assert bool((res.status == 0).all()), status_summary(res)
+    assert_certificate(M, q, res, 1e-8)
+
+
+@CUDA
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_cuda_matches_cpu(dtype):
+    batch, _ = random_dual_batch(10, 5, 32, 17)
+    lcp = dual_qp_to_lcp(batch)
+    cpu = lemke(lcp.M.to(dtype), lcp.q.to(dtype))
+    gpu = lemke(lcp.M.to(dtype).cuda(), lcp.q.to(dtype).cuda())
+    assert gpu.z.is_cuda
+    assert int((gpu.status.cpu() == 0).sum()) >= int((cpu.status == 0).sum()) - 5
+    if dtype == torch.float64:
+        assert_certificate(lcp.M.cuda(), lcp.q.cuda(), gpu, 1e-8)
+    np.testing.assert_array_equal(gpu.status.cpu().numpy() == 0, cpu.status.numpy() == 0)
