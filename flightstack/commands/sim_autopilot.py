@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="switch to MODE (e.g. POSCTL, HOLD, LAND) at T s, as a pilot would")
     faults.add_argument("--deny-arm", action="store_true", help="preflight checks fail (arming denied)")
     faults.add_argument("--fault-seed", type=int, default=0)
+    from sim.truth import add_truth_arguments
+
+    add_truth_arguments(parser)  # --zenoh-connect/--zenoh-listen EP, --vehicle, --truth-rate
 
 
 def _vec3(name: str, values: list[str] | None) -> tuple[float, float, float] | None:
@@ -94,12 +97,22 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         sys.stderr.write(f"sim-autopilot: cannot open udp 127.0.0.1:{args.listen_port}: {exc}\n")
         return 1
+    from flightstack.bus.session import BusConfigError
+    from sim.truth import TruthConfigError, start_truth_from_args
+
+    try:
+        truth = start_truth_from_args(ap, args)  # None unless a Zenoh endpoint is given
+    except (BusConfigError, TruthConfigError) as exc:
+        sys.stderr.write(f"sim-autopilot: {exc}\n")
+        return 2
     sys.stdout.write(f"sim-autopilot: listening on 127.0.0.1:{args.listen_port}, "
                      f"sending to 127.0.0.1:{args.send_port}\n")
     sys.stdout.flush()
     try:
         ap.run(duration_s=args.duration)
     finally:
+        if truth is not None:
+            truth.close()
         if args.save:
             ap.save(args.save)
             sys.stdout.write(f"sim-autopilot: saved {args.save}\n")
