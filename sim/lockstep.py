@@ -1,0 +1,747 @@
+"""In-process closed loop: planner + plant in lockstep simulated time, with honest compute latency.
+
+Timing model (all in simulated time; the plant steps at its own rate, 200 Hz by default, ``dt = 1/rate``):
+
+- Planner ticks are at multiples of ``planner_period_s`` (0.1 s). At a tick where the planner is idle it is
+  handed the ground-truth vehicle state at that instant (``VehicleState``: position, velocity, ZYX roll/pitch/yaw
+  from the plant quaternion), the scenario reference and the obstacles inside the sensing box around the
+  vehicle (``flightstack.planners.obstacle_select``; the paper's 20 x 20 x 6 m box).
+- Its wall-clock compute time ``w`` (``time.perf_counter`` around ``plan()`` only) times ``compute_scale``
+  (to emulate a slower onboard computer; 0 = an infinitely fast one) is the latency ``L``. The plan takes
+  effect at the first plant step at or after ``t_tick + L``. Until then the previous plan stays in force.
+- A plan with ``L > planner_period_s`` is a deadline overrun: the planner is busy, ticks that fall before the
+  plan takes effect are skipped, and the next plan starts at the first tick at or after that time.
+- At every plant step the plant's setpoint is the plan in force interpolated at the current time,
+  ``plan.setpoint_at(t)`` (position, velocity, acceleration, yaw, yaw rate; after the plan's horizon it holds the
+  last planned position). Before the first plan takes effect the vehicle holds the start position.
+- A plan with status ``FAILED``, a malformed plan (shapes, non-finite numbers) or a planner exception never
+  reaches the vehicle: the previous plan stays in force; each is counted (``status_counts``,
+  ``rejected_plans``, ``planner_errors``) and logged, and the flight goes on.
+
+Collision truth: the flown poses, at plant rate, of the robot's true shape (its convex parts) are checked against
+all obstacles of the world with the exact scale test (``flightstack.collision.first_collision``: alpha* < 1
+means collision). The poses flown since the last tick are checked at every planner tick (before the planner runs)
+and at the end; on a collision the flight stops at that sample (unless ``stop_on_collision=False``) and records
+time, part, obstacle and alpha*: no plan is computed after a collision.
+
+Goal: reached when the 3-D distance to the goal is at most ``scenario.goal_tolerance_m`` (0.5 m by default); the
+navigation time is the first such time; the flight stops there (unless ``stop_at_goal=False``).
+Outcome: ``success`` (goal reached, no collision), ``collision``, or ``timeout`` (neither by ``max_time_s``,
+default ``scenario.time_limit_s``).
+
+Cost (the paper's navigation cost F, eq. navigation_cost): the sum over control steps ``t_k = k *
+planner_period_s`` up to the end of the flight of ``||s_k - s_ref_k||^2_{Q_s} + ||u_k - u_hover||^2_{Q_u}``, with
+``s_k = (p, v, roll, pitch, yaw)`` the true plant state, ``s_ref_k = reference.window(t_k)`` (zero roll and pitch,
+yaw error wrapped to (-pi, pi]), ``u_k`` the input the plan in force at ``t_k`` schedules for that instant
+(hover before the first plan) and diagonal weights taken from the planner (``Q_s``, ``Q_u``, ``u_hover``
+attributes of the planner or of its ``config``/``qp``), else ``cost_weights=`` given to :func:`fly`, else
+:data:`DEFAULT_COST_WEIGHTS`. The result records the weights and where they came from. The input cost is measured
+from hover, as the planners' QP does (``flightstack.solvers.state_qp``): with a raw thrust the constant g^2 term
+would swamp the rest.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from flightstack.geometry import Polytope
+from flightstack.planners.base import INPUT_DIM, STATE_DIM, YAW, Plan, PlanStatus, TrajectorySetpoint, VehicleState
+from flightstack.planners.obstacle_select import select_obstacles
+from sim.world import Scenario
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "DEFAULT_COST_WEIGHTS",
+    "CollisionEvent",
+    "FlightResult",
+    "LockstepError",
+    "PlanRecord",
+    "fly",
+    "quat_wxyz_to_rotation",
+    "rpy_from_quat_wxyz",
+]
+
+GRAVITY_MPS2 = 9.80665
+#: Used for the navigation cost when neither the planner nor the caller provide weights.
+DEFAULT_COST_WEIGHTS: dict[str, tuple[float, ...]] = {
+    "Q_s": (10.0, 10.0, 10.0, 1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
+    "Q_u": (1.0, 1.0, 0.1, 0.1),
+    "u_hover": (0.0, 0.0, 0.0, GRAVITY_MPS2),
+}
+#: Plan statuses that may reach the vehicle.
+_USABLE = {PlanStatus.CONVERGED, PlanStatus.MAX_ITERATIONS, PlanStatus.DEADLINE, PlanStatus.FALLBACK_SHIFTED,
+           PlanStatus.FALLBACK_BRAKE}
+
+
+class LockstepError(ValueError):
+    """Invalid arguments to :func:`fly` (the message names the argument, the value and what was expected)."""
+
+
+@dataclass(frozen=True)
+class CollisionEvent:
+    """First collision of the flown trajectory: plant sample index, time, part, obstacle and alpha* (< 1)."""
+
+    step: int
+    t_s: float
+    part: int
+    part_name: str
+    obstacle: int
+    obstacle_name: str
+    alpha: float
+    pos_enu_m: tuple[float, float, float]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"step": self.step, "t_s": self.t_s, "part": self.part, "part_name": self.part_name,
+                "obstacle": self.obstacle, "obstacle_name": self.obstacle_name, "alpha": self.alpha,
+                "pos_enu_m": list(self.pos_enu_m)}
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    """One planning call.
+
+    ``t_start_s``: the tick (and the state's time); ``solve_time_s``: measured wall clock of ``plan()``;
+    ``latency_s = solve_time_s * compute_scale``; ``t_apply_s``: the plant-step time it took effect (or would
+    have, for a rejected plan); ``status``: a ``PlanStatus`` name, ``"REJECTED"`` (malformed) or ``"ERROR"``
+    (exception); ``applied``: reached the vehicle; ``overrun``: ``latency_s > planner_period_s``.
+    """
+
+    index: int
+    t_start_s: float
+    solve_time_s: float
+    latency_s: float
+    t_apply_s: float
+    status: str
+    applied: bool
+    overrun: bool
+    iterations: int = 0
+    min_alpha: float = math.inf
+    n_obstacles: int = 0
+    ticks_skipped: int = 0
+    message: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"index": self.index, "t_start_s": self.t_start_s, "solve_time_s": self.solve_time_s,
+                "latency_s": self.latency_s, "t_apply_s": self.t_apply_s, "status": self.status,
+                "applied": self.applied, "overrun": self.overrun, "iterations": self.iterations,
+                "min_alpha": _json_float(self.min_alpha), "n_obstacles": self.n_obstacles,
+                "ticks_skipped": self.ticks_skipped, "message": self.message}
+
+
+def _json_float(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+@dataclass
+class FlightResult:
+    """Outcome, metrics and the ground-truth trajectory of one lockstep flight.
+
+    Trajectory arrays are per plant sample ``k`` (time ``t_s[k] = k / plant_rate_hz``): ``pos_enu_m (K, 3)``,
+    ``quat_wxyz (K, 4)`` (body FLU -> world ENU), ``vel_enu_mps (K, 3)``, ``setpoint_pos_enu_m (K, 3)`` (the
+    position setpoint applied during ``[t_k, t_k+1)``) and ``plan_index (K,)`` (index into ``plans`` of the plan
+    in force then, -1 before the first one).
+    """
+
+    scenario: str
+    seed: int
+    planner: str
+    outcome: str
+    reached_goal: bool
+    nav_time_s: float | None
+    collision: CollisionEvent | None
+    flight_time_s: float
+    cost: float
+    cost_state: float
+    cost_input: float
+    cost_weights: dict[str, list[float]]
+    cost_weights_source: str
+    compute_scale: float
+    planner_period_s: float
+    plant_rate_hz: float
+    plans: list[PlanRecord]
+    deadline_overruns: int
+    skipped_ticks: int
+    planner_errors: int
+    rejected_plans: int
+    final_pos_enu_m: np.ndarray
+    final_goal_distance_m: float
+    t_s: np.ndarray
+    pos_enu_m: np.ndarray
+    quat_wxyz: np.ndarray
+    vel_enu_mps: np.ndarray
+    setpoint_pos_enu_m: np.ndarray
+    plan_index: np.ndarray
+    obstacles: list[Polytope]
+    robot_parts: list[Polytope]
+    goal_enu_m: np.ndarray
+    goal_tolerance_m: float
+    start_enu_m: np.ndarray
+    bounds_enu_m: np.ndarray
+    reference_t_s: np.ndarray
+    reference_pos_enu_m: np.ndarray
+    wall_time_s: float = 0.0
+    collision_samples: int = 0
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "success"
+
+    @property
+    def collided(self) -> bool:
+        return self.collision is not None
+
+    @property
+    def timed_out(self) -> bool:
+        return self.outcome == "timeout"
+
+    @property
+    def solve_times_s(self) -> np.ndarray:
+        """Measured wall-clock compute time of every planning call (n_plans,)."""
+        return np.array([r.solve_time_s for r in self.plans])
+
+    @property
+    def status_counts(self) -> dict[str, int]:
+        return dict(Counter(r.status for r in self.plans))
+
+    def metrics(self) -> dict[str, Any]:
+        """Scalar metrics (JSON-ready)."""
+        st = self.solve_times_s
+        stats: dict[str, Any] = {"n": int(st.size)}
+        if st.size:
+            stats.update({"median_s": float(np.median(st)), "mean_s": float(np.mean(st)),
+                          "p90_s": float(np.percentile(st, 90)), "max_s": float(np.max(st)),
+                          "min_s": float(np.min(st))})
+        return {
+            "success": self.success,
+            "collision": self.collided,
+            "reached_goal": self.reached_goal,
+            "timeout": self.timed_out,
+            "nav_time_s": self.nav_time_s,
+            "flight_time_s": self.flight_time_s,
+            "cost": self.cost,
+            "cost_state": self.cost_state,
+            "cost_input": self.cost_input,
+            "final_goal_distance_m": self.final_goal_distance_m,
+            "n_plans": len(self.plans),
+            "status_counts": self.status_counts,
+            "deadline_overruns": self.deadline_overruns,
+            "skipped_ticks": self.skipped_ticks,
+            "planner_errors": self.planner_errors,
+            "rejected_plans": self.rejected_plans,
+            "collision_samples": self.collision_samples,
+            "solve_time": stats,
+            "wall_time_s": self.wall_time_s,
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """The content of ``flight.json``: outcome, metrics, configuration, per-plan records."""
+        return {
+            "schema": "flightstack.flight/1",
+            "scenario": self.scenario,
+            "seed": self.seed,
+            "planner": self.planner,
+            "outcome": self.outcome,
+            "metrics": self.metrics(),
+            "collision_event": None if self.collision is None else self.collision.to_dict(),
+            "config": {
+                "compute_scale": self.compute_scale,
+                "planner_period_s": self.planner_period_s,
+                "plant_rate_hz": self.plant_rate_hz,
+                "goal_tolerance_m": self.goal_tolerance_m,
+                "cost_weights": self.cost_weights,
+                "cost_weights_source": self.cost_weights_source,
+                **self.options,
+            },
+            "final_pos_enu_m": [float(v) for v in self.final_pos_enu_m],
+            "solve_times_s": [float(v) for v in self.solve_times_s],
+            "plans": [r.to_dict() for r in self.plans],
+        }
+
+    def summary_text(self) -> str:
+        """A few lines for humans."""
+        m = self.metrics()
+        lines = [f"{self.scenario} seed {self.seed} planner {self.planner}: {self.outcome.upper()}"]
+        if self.reached_goal:
+            lines.append(f"  reached the goal at t = {self.nav_time_s:.2f} s")
+        if self.collision is not None:
+            c = self.collision
+            lines.append(f"  collision at t = {c.t_s:.3f} s: part {c.part_name} vs obstacle {c.obstacle_name} "
+                         f"(alpha* = {c.alpha:.3f}) at {np.round(c.pos_enu_m, 2).tolist()}")
+        lines.append(f"  flown {self.flight_time_s:.2f} s, final distance to goal {self.final_goal_distance_m:.2f} m, "
+                     f"cost {self.cost:.1f} (state {self.cost_state:.1f}, input {self.cost_input:.1f})")
+        st = m["solve_time"]
+        if st["n"]:
+            lines.append(f"  {st['n']} plans, solve time median {1e3 * st['median_s']:.1f} ms, max "
+                         f"{1e3 * st['max_s']:.1f} ms (x{self.compute_scale:g}); overruns {self.deadline_overruns}, "
+                         f"skipped ticks {self.skipped_ticks}")
+        lines.append(f"  statuses {m['status_counts']}; errors {self.planner_errors}, rejected {self.rejected_plans}")
+        return "\n".join(lines)
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``flight.json``, ``trajectory.npz`` and ``world.json`` into ``directory`` (created)."""
+        from sim.flight_io import save_flight
+
+        return save_flight(self, directory)
+
+
+# ------------------------------------------------------------------------------------------ helpers
+def quat_wxyz_to_rotation(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) body -> world from quaternions (..., 4) (w, x, y, z); normalised."""
+    q = np.asarray(q, dtype=float)
+    xyzw = np.concatenate([q[..., 1:], q[..., :1]], axis=-1).reshape(-1, 4)
+    return Rotation.from_quat(xyzw).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+def rpy_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
+    """ZYX Euler angles (roll, pitch, yaw) (3,) of a body -> world quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in q)
+    yaw, pitch, roll = Rotation.from_quat([x, y, z, w]).as_euler("ZYX")
+    return np.array([roll, pitch, yaw])
+
+
+def _weights_from(obj: Any) -> dict[str, np.ndarray] | None:
+    for holder in (obj, getattr(obj, "qp", None), getattr(obj, "config", None), getattr(obj, "cfg", None)):
+        if holder is None:
+            continue
+        qs, qu = getattr(holder, "Q_s", None), getattr(holder, "Q_u", None)
+        if qs is not None and qu is not None:
+            uh = getattr(holder, "u_hover", None)
+            return {"Q_s": np.asarray(qs, float), "Q_u": np.asarray(qu, float),
+                    "u_hover": np.asarray(DEFAULT_COST_WEIGHTS["u_hover"] if uh is None else uh, float)}
+    return None
+
+
+def _as_diag(name: str, w: Any, n: int) -> np.ndarray:
+    a = np.asarray(w, dtype=float)
+    if a.shape == (n, n):
+        a = np.diag(a).copy()
+    if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(a < 0):
+        raise LockstepError(f"cost_weights[{name!r}]: expected {n} finite weights >= 0 (or an (n, n) diagonal "
+                            f"matrix), got {np.asarray(w).tolist()}")
+    return a
+
+
+def _resolve_weights(planner: Any, cost_weights: dict | None) -> tuple[dict[str, np.ndarray], str]:
+    if cost_weights is not None:
+        src, raw = "argument", dict(cost_weights)
+    else:
+        found = _weights_from(planner)
+        src, raw = ("planner", found) if found is not None else ("default", dict(DEFAULT_COST_WEIGHTS))
+    raw.setdefault("u_hover", DEFAULT_COST_WEIGHTS["u_hover"])
+    unknown = set(raw) - {"Q_s", "Q_u", "u_hover"}
+    if unknown or "Q_s" not in raw or "Q_u" not in raw:
+        raise LockstepError(f"cost_weights: expected keys 'Q_s', 'Q_u' (and optional 'u_hover'), got {sorted(raw)}")
+    w = {"Q_s": _as_diag("Q_s", raw["Q_s"], STATE_DIM), "Q_u": _as_diag("Q_u", raw["Q_u"], INPUT_DIM)}
+    uh = np.asarray(raw["u_hover"], float)
+    if uh.shape != (INPUT_DIM,) or not np.all(np.isfinite(uh)):
+        raise LockstepError(f"cost_weights['u_hover']: expected {INPUT_DIM} finite numbers, got {uh.tolist()}")
+    w["u_hover"] = uh
+    return w, src
+
+
+def _plan_problem(plan: Any) -> str | None:
+    """Why a plan cannot reach the vehicle (None if it can)."""
+    if not isinstance(plan, Plan):
+        return f"expected a Plan, got {type(plan).__name__}"
+    try:
+        status = PlanStatus(plan.status)
+    except ValueError:
+        return f"status: unknown value {plan.status!r}"
+    if status not in _USABLE:
+        return f"status {status.name}"
+    S, U = np.asarray(plan.states), np.asarray(plan.inputs)
+    if S.ndim != 2 or S.shape[1] != STATE_DIM or S.shape[0] < 2:
+        return f"states: expected shape (T+1 >= 2, {STATE_DIM}), got {S.shape}"
+    if U.shape != (S.shape[0] - 1, INPUT_DIM):
+        return f"inputs: expected shape ({S.shape[0] - 1}, {INPUT_DIM}), got {U.shape}"
+    if not (np.all(np.isfinite(S)) and np.all(np.isfinite(U))):
+        return "non-finite states or inputs"
+    if not (math.isfinite(plan.t0_s) and math.isfinite(plan.dt_s) and plan.dt_s > 0):
+        return f"t0_s/dt_s: expected finite t0 and dt > 0, got {plan.t0_s}, {plan.dt_s}"
+    return None
+
+
+def _scheduled_input(plan: Plan | None, t_s: float, u_hover: np.ndarray) -> np.ndarray:
+    if plan is None:
+        return u_hover
+    k = int(math.floor((t_s - plan.t0_s) / plan.dt_s + 1e-9))
+    if k >= plan.inputs.shape[0]:
+        return u_hover  # beyond the horizon the setpoint holds position
+    return np.asarray(plan.inputs[max(k, 0)], float)
+
+
+def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise LockstepError(f"{name}: expected a number, got {value!r}") from None
+    ok = math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
+    if not ok:
+        raise LockstepError(f"{name}: expected a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+    return v
+
+
+def _default_plant(scenario: Scenario) -> Any:
+    from sim.plant import RotorpyPlant
+
+    return RotorpyPlant(seed=scenario.seed, rate_hz=200.0)
+
+
+def _default_parts() -> list[Polytope]:
+    from flightstack.geometry.robot import quadrotor_body
+
+    return quadrotor_body()
+
+
+# ------------------------------------------------------------------------------------------ the loop
+def fly(
+    scenario: Scenario,
+    planner: Any,
+    *,
+    plant: Any = None,
+    compute_scale: float = 1.0,
+    planner_period_s: float = 0.1,
+    max_time_s: float | None = None,
+    record: Any = None,
+    robot_parts: Sequence[Polytope] | None = None,
+    stop_on_collision: bool = True,
+    stop_at_goal: bool = True,
+    sensing: bool = True,
+    cost_weights: dict | None = None,
+    warmup: bool = True,
+) -> FlightResult:
+    """Fly ``scenario`` with ``planner`` in lockstep simulated time (timing model: module docstring).
+
+    Args:
+        scenario: the world, start, goal and reference (:func:`sim.world.make_scenario`).
+        planner: implements ``flightstack.planners.base.Planner`` (``plan(state, reference, obstacles)``,
+            ``reset()``, ``name``).
+        plant: a ``sim.plant.Plant`` (default ``RotorpyPlant(seed=scenario.seed, rate_hz=200)``); its rate is
+            ``plant.rate_hz`` (or 1 / ``plant.dt_s``); ``reset`` is called with the start.
+        compute_scale: multiplies the measured compute time (>= 0; 0 = zero latency).
+        planner_period_s: planner tick period; a multiple of the plant step.
+        max_time_s: simulated-time limit (default ``scenario.time_limit_s``).
+        record: optional ``flightstack.record.recorder.FlightRecorder`` (duck-typed): obstacles, robot parts and
+            reference once, the vehicle pose at about 50 Hz, each plan and its metrics at the time it takes
+            effect, events (unused plans, collision, end of flight). Recorder failures are logged, never raised.
+        robot_parts: the true robot shape for the collision truth (default ``quadrotor_body()``).
+        stop_on_collision / stop_at_goal: end the flight at the first collision / when the goal is reached.
+        sensing: hand the planner only obstacles inside ``scenario.sensing_box_m`` (else all of them).
+        cost_weights: ``{"Q_s": (9,), "Q_u": (4,), "u_hover": (4,)}`` overriding the planner's weights.
+        warmup: call ``planner.plan`` once on the initial state before the flight (untimed, its plan discarded,
+            then ``planner.reset()``), as an onboard process is started before the mission: first-call costs
+            (allocation, lazy imports, JIT) are not flown.
+
+    Returns:
+        FlightResult (``.save(dir)`` writes flight.json, trajectory.npz and world.json).
+
+    Raises:
+        LockstepError: invalid arguments (bad numbers, period not a multiple of the plant step, no planner).
+    """
+    wall0 = time.perf_counter()
+    if not isinstance(scenario, Scenario):
+        raise LockstepError(f"scenario: expected a sim.world.Scenario, got {type(scenario).__name__}")
+    if not callable(getattr(planner, "plan", None)):
+        raise LockstepError(f"planner: expected an object with plan(state, reference, obstacles), got "
+                            f"{type(planner).__name__}")
+    compute_scale = _positive("compute_scale", compute_scale, allow_zero=True)
+    planner_period_s = _positive("planner_period_s", planner_period_s)
+    max_time_s = scenario.time_limit_s if max_time_s is None else _positive("max_time_s", max_time_s)
+    if plant is None:
+        plant = _default_plant(scenario)
+    rate_hz = float(getattr(plant, "rate_hz", 0.0) or 1.0 / float(plant.dt_s))
+    dt = 1.0 / rate_hz
+    spp_f = planner_period_s / dt
+    spp = int(round(spp_f))
+    if spp < 1 or abs(spp_f - spp) > 1e-6:
+        raise LockstepError(f"planner_period_s: {planner_period_s} s is not a whole multiple of the plant step "
+                            f"{dt} s ({rate_hz} Hz)")
+    parts = list(_default_parts() if robot_parts is None else robot_parts)
+    if not parts or not all(isinstance(q, Polytope) for q in parts):
+        raise LockstepError("robot_parts: expected a non-empty list of Polytope")
+    weights, weights_src = _resolve_weights(planner, cost_weights)
+    from flightstack.collision import first_collision
+
+    obstacles = list(scenario.obstacles)
+    goal = np.asarray(scenario.goal_enu_m, float)
+    start = np.asarray(scenario.start_enu_m, float)
+    yaw0 = float(scenario.reference.yaw_rad[0])
+    ref = scenario.reference
+    n_max = int(math.ceil(max_time_s / dt - 1e-9))
+    planner_name = str(getattr(planner, "name", type(planner).__name__))
+
+    st = plant.reset(start, yaw0)
+    warmup_wall_s = None
+    if warmup:
+        # like an onboard process that is started (and has run its first solve) before the mission begins
+        w0 = time.perf_counter()
+        try:
+            vs0 = VehicleState(t_s=0.0, pos_enu_m=np.asarray(st.pos_enu_m, float).copy(),
+                               vel_enu_mps=np.asarray(st.vel_enu_mps, float).copy(),
+                               rpy_rad=rpy_from_quat_wxyz(np.asarray(st.quat_wxyz, float)))
+            vis0 = ([obstacles[j] for j in select_obstacles(obstacles, vs0.pos_enu_m, scenario.sensing_box_m,
+                                                             max_count=None).indices] if sensing else obstacles)
+            planner.plan(vs0, ref, vis0)
+        except Exception as exc:
+            logger.warning("planner warm-up call failed: %s: %s", type(exc).__name__, exc)
+        warmup_wall_s = time.perf_counter() - w0
+    if callable(getattr(planner, "reset", None)):
+        planner.reset()
+
+    ts: list[float] = []
+    pos: list[np.ndarray] = []
+    quat: list[np.ndarray] = []
+    vel: list[np.ndarray] = []
+    sp_pos: list[np.ndarray] = []
+    plan_idx: list[int] = []
+    plans: list[PlanRecord] = []
+    plan_objs: list[Plan] = []
+    current: Plan | None = None
+    current_i = -1
+    pending: tuple[int, Plan, int] | None = None  # (apply step, plan, record index)
+    next_tick = 0
+    reached = False
+    nav_time: float | None = None
+    collision: CollisionEvent | None = None
+    collision_samples = 0
+    checked = 0  # samples [0, checked) are collision-checked
+    hold = TrajectorySetpoint.hold(start, yaw0)
+    end_step = n_max
+
+    def check_block(upto: int) -> CollisionEvent | None:
+        """Collision-check samples [checked, upto]; returns the first collision (or None)."""
+        nonlocal checked, collision_samples
+        lo, hi = checked, upto + 1
+        if hi <= lo:
+            return None
+        R = quat_wxyz_to_rotation(np.array(quat[lo:hi]))
+        P = np.array(pos[lo:hi])
+        hit = first_collision(parts, obstacles, R, P)
+        checked = hi
+        if hit is None:
+            return None
+        k = lo + hit.k
+        if not stop_on_collision:
+            # count colliding samples of this block (first_collision again on the rest, bounded by the block)
+            collision_samples += 1
+            rest = k + 1
+            while rest < hi:
+                h2 = first_collision(parts, obstacles, R[rest - lo:], P[rest - lo:])
+                if h2 is None:
+                    break
+                collision_samples += 1
+                rest = rest + h2.k + 1
+        return CollisionEvent(step=k, t_s=k / rate_hz, part=hit.part,
+                              part_name=parts[hit.part].name or f"part{hit.part}", obstacle=hit.obstacle,
+                              obstacle_name=obstacles[hit.obstacle].name or f"#{hit.obstacle}",
+                              alpha=float(hit.alpha), pos_enu_m=tuple(float(v) for v in pos[k]))
+
+    def call_record(method: str, *args: Any, **kwargs: Any) -> None:
+        fn = getattr(record, method, None) if record is not None else None
+        if fn is None:
+            return
+        try:
+            fn(*args, **kwargs)
+        except Exception:  # a recorder must never end a flight
+            logger.exception("record.%s failed", method)
+
+    record_every = max(1, int(round(rate_hz / 50.0)))  # vehicle pose to the recorder at about 50 Hz
+    n_overruns = 0
+    call_record("log_obstacles", obstacles)
+    call_record("log_robot_parts", parts)
+    call_record("log_reference", np.asarray(ref.pos_enu_m, float))
+
+    n = 0
+    while True:
+        t = n / rate_hz
+        # ground-truth sample n (state at t)
+        ts.append(t)
+        pos.append(np.asarray(st.pos_enu_m, float).copy())
+        q = np.asarray(st.quat_wxyz, float)
+        quat.append(q / np.linalg.norm(q))
+        vel.append(np.asarray(st.vel_enu_mps, float).copy())
+        if n % record_every == 0:
+            call_record("log_vehicle", t, pos[-1], quat[-1])
+
+        # a pending plan takes effect
+        if pending is not None and n >= pending[0]:
+            _, current, current_i = pending
+            pending = None
+        # collision truth up to now, before the planner may run on this sample
+        if n % spp == 0 and n > 0:
+            ev = check_block(n)
+            if ev is not None and collision is None:
+                collision = ev
+                if stop_on_collision:
+                    end_step = ev.step
+                    sp = current.setpoint_at(t) if current is not None else hold  # sample n's row, not flown
+                    sp_pos.append(np.array(sp.pos_enu_m, float))
+                    plan_idx.append(current_i)
+                    break
+        # planner tick
+        if n == next_tick and pending is None:
+            vs = VehicleState(t_s=t, pos_enu_m=pos[-1].copy(), vel_enu_mps=vel[-1].copy(),
+                              rpy_rad=rpy_from_quat_wxyz(quat[-1]))
+            if sensing:
+                sel = select_obstacles(obstacles, pos[-1], scenario.sensing_box_m, max_count=None)
+                visible = [obstacles[j] for j in sel.indices]
+            else:
+                visible = list(obstacles)
+            err_msg = ""
+            plan = None
+            w0 = time.perf_counter()
+            try:
+                plan = planner.plan(vs, ref, visible)
+            except Exception as exc:  # never crash the flight loop on a planner failure
+                err_msg = f"{type(exc).__name__}: {exc}"
+            wall = time.perf_counter() - w0
+            latency = wall * compute_scale
+            apply_step = n + int(math.ceil(latency / dt - 1e-9))
+            nxt = int(math.ceil(apply_step / spp)) * spp
+            if nxt <= n:
+                nxt = n + spp
+            n_skip = nxt // spp - n // spp - 1
+            next_tick = nxt
+            overrun = latency > planner_period_s
+            if err_msg:
+                status, problem = "ERROR", err_msg
+                logger.warning("planner error at t=%.2f s: %s", t, err_msg)
+            else:
+                problem = _plan_problem(plan)
+                valid_status = isinstance(plan, Plan) and plan.status in {int(s) for s in PlanStatus}
+                status = PlanStatus(plan.status).name if valid_status else "REJECTED"
+                if problem is not None and status != PlanStatus.FAILED.name:
+                    status = "REJECTED"
+                    logger.warning("plan rejected at t=%.2f s: %s", t, problem)
+            applied = problem is None
+            idx = len(plans)
+            plans.append(PlanRecord(
+                index=idx, t_start_s=t, solve_time_s=wall, latency_s=latency, t_apply_s=apply_step / rate_hz,
+                status=status, applied=applied, overrun=overrun,
+                iterations=int(getattr(plan, "iterations", 0) or 0) if plan is not None else 0,
+                min_alpha=float(getattr(plan, "min_alpha", math.inf)) if isinstance(plan, Plan) else math.inf,
+                n_obstacles=len(visible), ticks_skipped=n_skip,
+                message=problem or (plan.message if isinstance(plan, Plan) else ""),
+            ))
+            if applied:
+                plan_objs.append(plan)
+                call_record("log_plan", apply_step / rate_hz, plan)
+            n_overruns += int(overrun)
+            call_record("log_metrics", apply_step / rate_hz, plan if applied else None,
+                        deadline_misses=n_overruns, extra={"lockstep/latency_s": latency,
+                                                           "lockstep/solve_time_s": wall})
+            if not applied:
+                call_record("log_event", t, f"plan {idx} not used: {status}: {problem}", "WARN")
+            if applied:
+                if apply_step <= n:
+                    current, current_i = plan, idx
+                else:
+                    pending = (apply_step, plan, idx)
+        # setpoint in force during [t, t + dt)
+        sp = current.setpoint_at(t) if current is not None else hold
+        plant.set_setpoint(sp)
+        sp_pos.append(np.array(sp.pos_enu_m, float))
+        plan_idx.append(current_i)
+        # goal
+        if not reached and float(np.linalg.norm(pos[-1] - goal)) <= scenario.goal_tolerance_m:
+            reached, nav_time = True, t
+        stop = (reached and stop_at_goal) or n >= n_max
+        if stop:
+            ev = check_block(n)
+            if ev is not None and collision is None:
+                collision = ev
+                if stop_on_collision:
+                    end_step = ev.step
+                    break
+        if stop:
+            end_step = n
+            break
+        st = plant.step(dt)
+        n += 1
+
+    K = end_step + 1
+    if collision is not None and nav_time is not None and nav_time > collision.t_s and stop_on_collision:
+        reached, nav_time = False, None  # the flight ended at the collision
+    t_end = ts[K - 1]
+    kept = [r for r in plans if r.t_start_s <= t_end]
+    errors = sum(r.status == "ERROR" for r in kept)
+    rejected = sum(r.status == "REJECTED" for r in kept)
+    cost_s, cost_u = _navigation_cost(ts[:K], pos[:K], vel[:K], quat[:K], plan_idx[:K], plans, plan_objs, ref,
+                                      weights, spp, planner_period_s)
+    if collision is not None:
+        outcome = "collision"
+    elif reached:
+        outcome = "success"
+    else:
+        outcome = "timeout"
+    final = pos[K - 1]
+    if collision is not None:
+        call_record("log_event", collision.t_s, f"collision: {collision.part_name} vs {collision.obstacle_name} "
+                    f"(alpha* {collision.alpha:.3f})", "ERROR")
+    call_record("log_event", t_end, f"flight ended: {outcome}", "INFO")
+    result = FlightResult(
+        scenario=scenario.name, seed=scenario.seed, planner=planner_name, outcome=outcome, reached_goal=reached,
+        nav_time_s=nav_time, collision=collision, flight_time_s=t_end, cost=cost_s + cost_u, cost_state=cost_s,
+        cost_input=cost_u, cost_weights={k: [float(x) for x in v] for k, v in weights.items()},
+        cost_weights_source=weights_src, compute_scale=compute_scale, planner_period_s=planner_period_s,
+        plant_rate_hz=rate_hz, plans=kept, deadline_overruns=sum(r.overrun for r in kept),
+        skipped_ticks=sum(r.ticks_skipped for r in kept), planner_errors=errors, rejected_plans=rejected,
+        final_pos_enu_m=final.copy(),
+        final_goal_distance_m=float(np.linalg.norm(final - goal)), t_s=np.array(ts[:K]),
+        pos_enu_m=np.array(pos[:K]), quat_wxyz=np.array(quat[:K]), vel_enu_mps=np.array(vel[:K]),
+        setpoint_pos_enu_m=np.array(sp_pos[:K]), plan_index=np.array(plan_idx[:K], dtype=np.int64),
+        obstacles=obstacles, robot_parts=parts, goal_enu_m=goal.copy(), goal_tolerance_m=scenario.goal_tolerance_m,
+        start_enu_m=start.copy(), bounds_enu_m=np.asarray(scenario.bounds_enu_m, float).copy(),
+        reference_t_s=np.asarray(ref.t_s, float).copy(), reference_pos_enu_m=np.asarray(ref.pos_enu_m, float).copy(),
+        wall_time_s=time.perf_counter() - wall0, collision_samples=collision_samples,
+        options={"stop_on_collision": stop_on_collision, "stop_at_goal": stop_at_goal, "sensing": sensing,
+                 "sensing_box_m": list(scenario.sensing_box_m), "max_time_s": max_time_s, "warmup": warmup,
+                 "warmup_wall_s": warmup_wall_s},
+    )
+    logger.info("flight %s/%d with %s: %s in %.2f s simulated (%.1f s wall)", scenario.name, scenario.seed,
+                planner_name, outcome, result.flight_time_s, result.wall_time_s)
+    return result
+
+
+def _navigation_cost(
+    ts: list[float],
+    pos: list[np.ndarray],
+    vel: list[np.ndarray],
+    quat: list[np.ndarray],
+    plan_idx: list[int],
+    plans: list[PlanRecord],
+    plan_objs: list[Plan],
+    ref: Any,
+    weights: dict[str, np.ndarray],
+    spp: int,
+    period: float,
+) -> tuple[float, float]:
+    """Navigation cost over the control steps of the given samples (see the module docstring)."""
+    by_record = {}
+    j = 0
+    for r in plans:
+        if r.applied:
+            by_record[r.index] = plan_objs[j]
+            j += 1
+    cs = cu = 0.0
+    for n in range(0, len(ts), spp):
+        s = np.concatenate([pos[n], vel[n], rpy_from_quat_wxyz(quat[n])])
+        e = s - ref.window(ts[n], period, 1)[0]
+        e[YAW] = math.remainder(float(e[YAW]), math.tau)
+        cs += float(np.sum(weights["Q_s"] * e * e))
+        plan = by_record.get(int(plan_idx[n]))
+        du = _scheduled_input(plan, ts[n], weights["u_hover"]) - weights["u_hover"]
+        cu += float(np.sum(weights["Q_u"] * du * du))
+    return cs, cu
