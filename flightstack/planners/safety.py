@@ -1,0 +1,464 @@
+"""Safety check of a plan with the exact scale alpha* and the fallback trajectories.
+
+Check (every plan, before it reaches the vehicle):
+
+1. Pre-filter (vectorised over all (part i, obstacle j, step t)): two lower bounds on alpha*, from the
+   separating planes given by the obstacle's faces and by the part's faces (the support function of the part
+   along each obstacle normal, and of the obstacle along each part normal). A triple whose bound is at least
+   ``1 + margin + prefilter_slack`` is certainly safe and is not looked at again.
+2. The remaining triples get the exact alpha* (design.md section 3): ``min alpha s.t. A_i x <= alpha b_i,
+   C_j (R_t x + rho_ti) <= d_j``. All of them go into **one** block-diagonal LP solved by HiGHS (the LPs are
+   separable, so the minimiser of the sum is the minimiser of every block); that is exact (simplex) and avoids
+   one solver call per triple. Tested against :func:`flightstack.collision.min_scale`.
+
+A plan is safe when ``alpha* >= 1 + margin`` for every part, obstacle and predicted step ``t = 1..T`` (step 0 is
+the measured state; its alpha* is reported but no plan can change it).
+
+Fallbacks: the previous plan's inputs shifted by one step and rolled out from the current state, or a braking
+trajectory (decelerate to hover along the current heading with the model's tilt/thrust limits).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.optimize import linprog
+
+from flightstack.geometry import Polytope
+from flightstack.models import QuadrotorModel
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "PartsPack",
+    "ObstaclePack",
+    "SafetyReport",
+    "scale_lower_bound",
+    "exact_min_scale_triples",
+    "sat_min_scale_triples",
+    "edge_directions",
+    "check_trajectory",
+    "brake_inputs",
+    "brake_trajectory",
+    "shifted_inputs",
+    "rollout_np",
+]
+
+
+_EDGE_CACHE: dict[int, tuple[Polytope, np.ndarray]] = {}
+_EDGE_CACHE_MAX = 4096
+
+
+def edge_directions(poly: Polytope, tol: float = 1e-9) -> np.ndarray:
+    """Distinct edge directions (up to sign) of a polytope, unit rows ``(E, 3)`` (in its own frame).
+
+    Cached per Polytope object (they are immutable); the cache holds a reference so ids are not reused.
+    """
+    hit = _EDGE_CACHE.get(id(poly))
+    if hit is not None and hit[0] is poly:
+        return hit[1]
+    E = _edge_directions(poly, tol)
+    if len(_EDGE_CACHE) >= _EDGE_CACHE_MAX:
+        _EDGE_CACHE.clear()
+    _EDGE_CACHE[id(poly)] = (poly, E)
+    return E
+
+
+def _edge_directions(poly: Polytope, tol: float) -> np.ndarray:
+    V = np.asarray(poly.vertices())
+    act = np.abs(V @ np.asarray(poly.A).T - np.asarray(poly.b)[None, :]) <= tol * max(1.0, float(np.abs(V).max()))
+    shared = act.astype(np.int64) @ act.T.astype(np.int64)  # (nv, nv) faces shared by two vertices
+    iu, ju = np.nonzero(np.triu(shared >= 2, 1))
+    dirs: list[np.ndarray] = []
+    for a, b in zip(iu, ju, strict=True):
+        e = V[b] - V[a]
+        nrm = np.linalg.norm(e)
+        if nrm <= 1e-12:
+            continue
+        e = e / nrm
+        if not any(abs(float(e @ f)) > 1.0 - 1e-9 for f in dirs):
+            dirs.append(e)
+    return np.array(dirs) if dirs else np.zeros((1, 3))
+
+
+_LP_CHUNK = 48
+
+
+def _pad_rows(rows: list[np.ndarray]) -> np.ndarray:
+    k = max(r.shape[0] for r in rows)
+    out = np.empty((len(rows), k) + rows[0].shape[1:])
+    for i, r in enumerate(rows):
+        out[i, : r.shape[0]] = r
+        out[i, r.shape[0] :] = r[-1]
+    return out
+
+
+@dataclass(frozen=True)
+class PartsPack:
+    """Robot parts as padded arrays (body frame). ``A (N, nr, 3)``, ``b (N, nr)`` relative to the part centres
+    (``b > 0``), ``centers (N, 3)``, ``verts (N, nv, 3)`` vertices relative to the centres."""
+
+    A: np.ndarray
+    b: np.ndarray
+    centers: np.ndarray
+    verts: np.ndarray
+    edges: np.ndarray
+    names: tuple[str, ...]
+
+    @staticmethod
+    def from_parts(parts: Sequence[Polytope], n_faces: int | None = None) -> PartsPack:
+        if len(parts) == 0:
+            raise ValueError("parts: expected at least one robot part, got none")
+        parts = [p.as_robot_part() for p in parts]
+        nr = n_faces or max(p.n_faces for p in parts)
+        A = _pad_rows([np.asarray(p.A) for p in parts])
+        b = _pad_rows([np.asarray(p.b_rel) for p in parts])
+        if A.shape[1] < nr:
+            A = np.concatenate([A, np.repeat(A[:, -1:], nr - A.shape[1], 1)], 1)
+            b = np.concatenate([b, np.repeat(b[:, -1:], nr - b.shape[1], 1)], 1)
+        centers = np.stack([np.asarray(p.center) for p in parts])
+        verts = _pad_rows([np.asarray(p.vertices()) - np.asarray(p.center) for p in parts])
+        edges = _pad_rows([edge_directions(p) for p in parts])
+        return PartsPack(A, b, centers, verts, edges, tuple(p.name for p in parts))
+
+    @property
+    def n(self) -> int:
+        return int(self.A.shape[0])
+
+
+@dataclass(frozen=True)
+class ObstaclePack:
+    """Obstacles as padded arrays (world). ``C (M, no, 3)``, ``d (M, no)``, ``verts (M, nw, 3)``,
+    ``edges (M, E, 3)`` edge directions."""
+
+    C: np.ndarray
+    d: np.ndarray
+    verts: np.ndarray
+    edges: np.ndarray
+
+    @staticmethod
+    def from_obstacles(obstacles: Sequence[Polytope], n_faces: int | None = None) -> ObstaclePack:
+        if len(obstacles) == 0:
+            nf = n_faces or 6
+            return ObstaclePack(np.zeros((0, nf, 3)), np.zeros((0, nf)), np.zeros((0, 8, 3)), np.zeros((0, 3, 3)))
+        no = max(n_faces or 0, max(o.n_faces for o in obstacles))
+        C = _pad_rows([np.asarray(o.A) for o in obstacles])
+        d = _pad_rows([np.asarray(o.b) for o in obstacles])
+        if C.shape[1] < no:
+            C = np.concatenate([C, np.repeat(C[:, -1:], no - C.shape[1], 1)], 1)
+            d = np.concatenate([d, np.repeat(d[:, -1:], no - d.shape[1], 1)], 1)
+        verts = _pad_rows([np.asarray(o.vertices()) for o in obstacles])
+        edges = _pad_rows([edge_directions(o) for o in obstacles])
+        return ObstaclePack(C, d, verts, edges)
+
+    @property
+    def m(self) -> int:
+        return int(self.C.shape[0])
+
+
+def scale_lower_bound(parts: PartsPack, obs: ObstaclePack, R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Lower bound on alpha* for every (part, obstacle, step): ``(N, M, T)`` for ``R (T,3,3)``, ``p (T,3)``.
+
+    Obstacle face k separates the part scaled by alpha iff ``c_k^T rho - alpha h_k >= d_k`` with
+    ``h_k = max_v -c_k^T R v`` (v the part's vertices about its centre); part face a separates iff
+    ``min_w a^T R^T (w - rho) >= alpha b_a`` (w the obstacle's vertices). Either gives alpha* >= ratio.
+    Two matrix products over all (face, vertex) pairs, no Python loop.
+    """
+    T, N, M = R.shape[0], parts.n, obs.m
+    no, nv = obs.C.shape[1], parts.verts.shape[1]
+    rho = p[:, None, :] + np.einsum("tab,nb->tna", R, parts.centers)  # (T, N, 3)
+    # obstacle faces: c . (R v) for all vertices v (leading axis, so the min is an elementwise reduction)
+    Vw = np.einsum("tab,nvb->vtna", R, parts.verts).reshape(-1, 3)  # (nv*T*N, 3)
+    CV = (Vw @ obs.C.reshape(-1, 3).T).reshape(nv, T, N, M, no)
+    h = -CV.min(0)  # (T, N, M, no)
+    gap = (rho.reshape(-1, 3) @ obs.C.reshape(-1, 3).T).reshape(T, N, M, no) - obs.d[None, None]
+    lb_obs = (gap / np.maximum(h, 1e-12)).max(-1).transpose(1, 2, 0)  # (N, M, T)
+    # part faces: a_world . (w - rho) for all obstacle vertices w (leading axis)
+    Aw = np.einsum("tab,nkb->tnka", R, parts.A)  # (T, N, nr, 3)
+    Wt = obs.verts.transpose(1, 0, 2)  # (nw, M, 3)
+    AW = np.einsum("wma,tnka->wtnkm", Wt, Aw, optimize=True).min(0)  # (T, N, nr, M)
+    Ar = np.einsum("tnka,tna->tnk", Aw, rho)  # (T, N, nr)
+    proj = (AW - Ar[..., None]) / parts.b[None, :, :, None]
+    lb_part = proj.max(2).transpose(1, 2, 0)  # (N, M, T)
+    return np.maximum(np.maximum(lb_obs, lb_part), 0.0)
+
+
+def sat_min_scale_triples(
+    parts: PartsPack,
+    obs: ObstaclePack,
+    R: np.ndarray,
+    p: np.ndarray,
+    triples: np.ndarray,
+) -> np.ndarray:
+    """alpha* for triples ``(k, 3)`` of (part, obstacle, step) by the separating-axis theorem, vectorised.
+
+    Scaling the part about its centre does not change its face normals or edge directions, so at
+    ``alpha < alpha*`` some axis among {obstacle face normals, part face normals, cross products of a part
+    edge and an obstacle edge} separates; each axis n gives the largest separating scale
+    ``(min_w n^T w - n^T rho) / max_v n^T R v`` (and the same for -n). The maximum over the axes is alpha*
+    (exactly, up to rounding); every single axis is a valid lower bound. Returns ``(k,)``, clipped at 0.
+    """
+    triples = np.asarray(triples, dtype=np.int64).reshape(-1, 3)
+    k = triples.shape[0]
+    if k == 0:
+        return np.zeros(0)
+    i, j, t = triples[:, 0], triples[:, 1], triples[:, 2]
+    Rt = R[t]  # (k, 3, 3)
+    rho = p[t] + np.einsum("kab,kb->ka", Rt, parts.centers[i])  # (k, 3)
+    Vw = np.einsum("kab,kvb->kva", Rt, parts.verts[i])  # (k, nv, 3) part vertices about rho, world dirs
+    W = obs.verts[j]  # (k, nw, 3)
+    ep = np.einsum("kab,keb->kea", Rt, parts.edges[i])  # (k, Ep, 3)
+    eo = obs.edges[j]  # (k, Eo, 3)
+    cross = np.cross(ep[:, :, None, :], eo[:, None, :, :]).reshape(k, -1, 3)
+    nc = np.linalg.norm(cross, axis=-1, keepdims=True)
+    ok = nc[..., 0] > 1e-9
+    cross = np.where(ok[..., None], cross / np.maximum(nc, 1e-300), 0.0)
+    Aw = np.einsum("kab,kfb->kfa", Rt, parts.A[i])  # part face normals in the world
+    axes = np.concatenate([obs.C[j], Aw, cross], axis=1)  # (k, n_ax, 3)
+    valid = np.concatenate([np.ones((k, obs.C.shape[1] + parts.A.shape[1]), bool), ok], axis=1)
+    pw = np.einsum("kna,kwa->knw", axes, W)  # obstacle projections
+    pv = np.einsum("kna,kva->knv", axes, Vw)  # part projections (about rho)
+    pr = np.einsum("kna,ka->kn", axes, rho)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r_pos = (pw.min(-1) - pr) / pv.max(-1)  # part on the low side of n
+        r_neg = (pr - pw.max(-1)) / (-pv.min(-1))  # part on the high side
+    r = np.maximum(np.where(valid, r_pos, -np.inf), np.where(valid, r_neg, -np.inf))
+    r = np.where(np.isfinite(r), r, -np.inf)
+    return np.maximum(r.max(-1), 0.0)
+
+
+def exact_min_scale_triples(
+    parts: PartsPack,
+    obs: ObstaclePack,
+    R: np.ndarray,
+    p: np.ndarray,
+    triples: np.ndarray,
+) -> np.ndarray:
+    """Exact alpha* for the triples ``(k, 3)`` of (part i, obstacle j, step t), one block-diagonal HiGHS LP.
+
+    Variables per block ``(x (3) in part coordinates about its centre, alpha)``; rows ``A_i x - alpha b_i <= 0``
+    and ``C_j R_t x <= d_j - C_j rho_ti``. Returns ``alpha (k,)``; NaN where the LP failed (logged).
+    """
+    triples = np.asarray(triples, dtype=np.int64).reshape(-1, 3)
+    k = triples.shape[0]
+    if k == 0:
+        return np.zeros(0)
+    if k > _LP_CHUNK:  # HiGHS time grows faster than linearly with the block count
+        return np.concatenate(
+            [exact_min_scale_triples(parts, obs, R, p, triples[a : a + _LP_CHUNK]) for a in range(0, k, _LP_CHUNK)]
+        )
+    i, j, t = triples[:, 0], triples[:, 1], triples[:, 2]
+    nr, no = parts.A.shape[1], obs.C.shape[1]
+    rho = p[t] + np.einsum("kab,kb->ka", R[t], parts.centers[i])  # (k, 3)
+    top = np.concatenate([parts.A[i], -parts.b[i][:, :, None]], axis=2)  # (k, nr, 4)
+    CR = np.einsum("kfa,kab->kfb", obs.C[j], R[t])  # (k, no, 3)
+    bot = np.concatenate([CR, np.zeros((k, no, 1))], axis=2)
+    blocks = np.concatenate([top, bot], axis=1)  # (k, nr+no, 4)
+    rhs = np.concatenate([np.zeros((k, nr)), obs.d[j] - np.einsum("kfa,ka->kf", obs.C[j], rho)], axis=1)
+    nrow = nr + no
+    rows = (np.arange(k)[:, None, None] * nrow + np.arange(nrow)[None, :, None]).repeat(4, 2)
+    cols = (np.arange(k)[:, None, None] * 4 + np.arange(4)[None, None, :]).repeat(nrow, 1)
+    A_ub = sp.csc_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(k * nrow, 4 * k))
+    c = np.tile([0.0, 0.0, 0.0, 1.0], k)
+    bounds = np.tile(np.array([[-np.inf, np.inf]] * 3 + [[0.0, np.inf]]), (k, 1))
+    res = linprog(c, A_ub=A_ub, b_ub=rhs.ravel(), bounds=bounds, method="highs")
+    if res.status != 0:
+        logger.warning("exact_min_scale_triples: block LP status %d (%s) for %d triples", res.status, res.message, k)
+        if k == 1:
+            return np.full(1, np.nan)
+        # bisect so that one bad block does not hide the others
+        h = k // 2
+        lo = exact_min_scale_triples(parts, obs, R, p, triples[:h])
+        return np.concatenate([lo, exact_min_scale_triples(parts, obs, R, p, triples[h:])])
+    return np.asarray(res.x[3::4], dtype=float)
+
+
+@dataclass
+class SafetyReport:
+    """Result of :func:`check_trajectory`.
+
+    Attributes:
+        safe: every predicted step ``t >= 1`` has ``alpha* >= 1 + margin``.
+        min_alpha: smallest alpha* over parts, obstacles and steps ``1..T`` (inf without obstacles); exact when
+            below ``1 + margin + refine_below``, else a certified lower bound.
+        alpha_steps: (T+1,) smallest alpha* per step (lower bounds where pre-filtered).
+        n_exact: how many triples went to the exact LP.
+        worst: (part, obstacle, step) of ``min_alpha`` or None.
+        message: human-readable summary.
+    """
+
+    safe: bool
+    min_alpha: float
+    alpha_steps: np.ndarray
+    n_exact: int
+    worst: tuple[int, int, int] | None
+    message: str
+
+
+def check_trajectory(
+    parts: PartsPack,
+    obs: ObstaclePack,
+    model: QuadrotorModel,
+    states: np.ndarray,
+    margin: float = 0.0,
+    prefilter_slack: float = 0.05,
+    lp_band: float = 0.02,
+    exact_lp: bool = True,
+    refine_below: float = 1.0,
+) -> SafetyReport:
+    """alpha* along ``states (T+1, 9)`` for all parts and obstacles.
+
+    Face-plane lower bounds clear most triples (``lb >= 1 + margin + prefilter_slack``); the rest get the
+    separating-axis alpha* (exact, vectorised); those with ``alpha* < 1 + margin + lp_band`` (the ones that
+    decide the verdict) are re-solved by the exact LP (one block HiGHS call) when ``exact_lp``. The reported
+    ``min_alpha`` is exact when it is below ``1 + margin + refine_below``, else a certified lower bound.
+    """
+    states = np.asarray(states, dtype=float)
+    if states.ndim != 2 or states.shape[1] != 9:
+        raise ValueError(f"states: expected shape (T+1, 9), got {states.shape}")
+    n_t = states.shape[0]
+    if not np.all(np.isfinite(states)):
+        return SafetyReport(False, -math.inf, np.full(n_t, -math.inf), 0, None, "plan has non-finite states")
+    if obs.m == 0:
+        return SafetyReport(True, math.inf, np.full(n_t, math.inf), 0, None, "no obstacles")
+    st = torch.as_tensor(states, dtype=torch.float64)
+    R = model.rotation(st).numpy()
+    p = states[:, 0:3]
+    thr = 1.0 + margin
+    alpha = scale_lower_bound(parts, obs, R, p)  # (N, M, T+1)
+    trip = np.argwhere(alpha < thr + prefilter_slack)
+    n_lp = 0
+    if trip.shape[0]:
+        a_sat = sat_min_scale_triples(parts, obs, R, p, trip)
+        alpha[trip[:, 0], trip[:, 1], trip[:, 2]] = a_sat
+        near = a_sat < thr + lp_band
+        if exact_lp and bool(near.any()):
+            tl = trip[near]
+            ex = exact_min_scale_triples(parts, obs, R, p, tl)
+            ex = np.where(np.isnan(ex), -math.inf, ex)  # a failed LP counts as unsafe
+            alpha[tl[:, 0], tl[:, 1], tl[:, 2]] = ex
+            n_lp = int(tl.shape[0])
+    # make the reported minimum exact where it matters (below 1 + margin + refine_below): every triple whose lower
+    # bound is under the current minimum gets its separating-axis value (one pass suffices: the minimum only drops)
+    exact = np.zeros(alpha.shape, bool)
+    exact[trip[:, 0], trip[:, 1], trip[:, 2]] = True
+    m = float(alpha[:, :, 1:].min()) if n_t > 1 else float(alpha.min())
+    if m < thr + refine_below:
+        more = np.argwhere(~exact & (alpha < m))
+        if more.shape[0]:
+            alpha[more[:, 0], more[:, 1], more[:, 2]] = sat_min_scale_triples(parts, obs, R, p, more)
+    steps = alpha.min(axis=(0, 1))
+    if n_t == 1:
+        pred = alpha
+        off = 0
+    else:
+        pred = alpha[:, :, 1:]
+        off = 1
+    flat = int(np.argmin(pred))
+    wi, wj, wt = np.unravel_index(flat, pred.shape)
+    min_alpha = float(pred.reshape(-1)[flat])
+    safe = bool(min_alpha >= thr)
+    worst = (int(wi), int(wj), int(wt) + off)
+    msg = (
+        f"min alpha* {min_alpha:.4f} at part {worst[0]}, obstacle {worst[1]}, step {worst[2]}"
+        f" ({'safe' if safe else 'UNSAFE'}, threshold {thr:.3f}; {trip.shape[0]} near triples, {n_lp} exact LPs)"
+    )
+    return SafetyReport(safe, min_alpha, steps, n_lp, worst, msg)
+
+
+# ---------------------------------------------------------------------------------------------- rollouts
+def _fc_np(model: QuadrotorModel, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    r, p, y = x[6], x[7], x[8]
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    a = u[3]
+    k = model.drag_per_s
+    inv_tau = 1.0 / model.tau_att_s
+    return np.array(
+        [
+            x[3],
+            x[4],
+            x[5],
+            (cy * sp * cr + sy * sr) * a - k * x[3],
+            (sy * sp * cr - cy * sr) * a - k * x[4],
+            cp * cr * a - k * x[5] - model.gravity_mps2,
+            (u[0] - x[6]) * inv_tau,
+            (u[1] - x[7]) * inv_tau,
+            u[2],
+        ]
+    )
+
+
+def rollout_np(model: QuadrotorModel, s0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """``model.rollout`` for one trajectory in plain numpy/math (several times faster for T ~ 16 than batched
+    torch on a CPU); same RK4 scheme and parameters. ``s0 (9,)``, ``inputs (T, 4)`` -> ``(T+1, 9)``.
+    Tested equal to :meth:`QuadrotorModel.rollout` (tests/test_planner_safety.py)."""
+    U = np.asarray(inputs, dtype=float)
+    out = np.empty((U.shape[0] + 1, 9))
+    out[0] = np.asarray(s0, dtype=float)
+    h = model.dt_s / model.substeps
+    for t in range(U.shape[0]):
+        x = out[t]
+        u = U[t]
+        for _ in range(model.substeps):
+            k1 = _fc_np(model, x, u)
+            k2 = _fc_np(model, x + 0.5 * h * k1, u)
+            k3 = _fc_np(model, x + 0.5 * h * k2, u)
+            k4 = _fc_np(model, x + h * k3, u)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        out[t + 1] = x
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- fallbacks
+def brake_inputs(model: QuadrotorModel, s: np.ndarray, decel_mps2: float = 4.0, gain_per_s: float = 2.0) -> np.ndarray:
+    """Feedback input (4,) for state ``s (9,)`` that brakes the velocity to zero, holding the heading.
+
+    Desired acceleration ``a = -gain v`` (norm capped at ``decel_mps2``; tilt capped at 90 % of the model's limit),
+    thrust vector ``a + g e_z`` mapped to roll/pitch commands of ZYX Euler angles at the current yaw; clipped to
+    the model's input bounds.
+    """
+    s = np.asarray(s, dtype=float)
+    a = -gain_per_s * s[3:6]
+    nrm = float(np.linalg.norm(a))
+    if nrm > decel_mps2:
+        a *= decel_mps2 / nrm
+    g = model.gravity_mps2
+    fz = max(a[2] + g, 0.3 * g)
+    fx, fy = a[0], a[1]
+    fh = math.hypot(fx, fy)
+    max_h = fz * math.tan(0.9 * model.limits.max_tilt_rad)
+    if fh > max_h:
+        fx, fy = fx * max_h / fh, fy * max_h / fh
+    cy, sy = math.cos(s[8]), math.sin(s[8])
+    fxb = cy * fx + sy * fy  # thrust vector in the yaw frame
+    fyb = -sy * fx + cy * fy
+    fn = math.sqrt(fxb**2 + fyb**2 + fz**2)
+    u = np.array([math.asin(max(-1.0, min(1.0, -fyb / fn))), math.atan2(fxb, fz), 0.0, fn])
+    return np.clip(u, model.u_min, model.u_max)
+
+
+def brake_trajectory(model: QuadrotorModel, s0: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-loop braking rollout from ``s0 (9,)``: ``(states (T+1, 9), inputs (T, 4))``."""
+    xs = np.empty((horizon + 1, 9))
+    us = np.empty((horizon, 4))
+    xs[0] = np.asarray(s0, dtype=float)
+    for t in range(horizon):
+        us[t] = brake_inputs(model, xs[t])
+        xs[t + 1] = rollout_np(model, xs[t], us[t : t + 1])[1]
+    return xs, us
+
+
+def shifted_inputs(prev_inputs: np.ndarray, steps: int = 1, tail: np.ndarray | None = None) -> np.ndarray:
+    """Previous inputs ``(T, 4)`` shifted by ``steps``; the tail repeats ``tail`` (default the last input)."""
+    u = np.asarray(prev_inputs, dtype=float)
+    if steps <= 0:
+        return u.copy()
+    steps = min(steps, u.shape[0])
+    last = u[-1] if tail is None else np.asarray(tail, dtype=float)
+    return np.concatenate([u[steps:], np.repeat(last[None], steps, 0)], 0)

@@ -1,0 +1,802 @@
+"""The paper's planner: scale-based collision-avoidance MPC solved by ADMM (section IV).
+
+Problem (paper eq. MPC_opt_origin): tracking cost of :class:`~flightstack.solvers.state_qp.StateInputQP`
+(``||s_t - s_ref_t||^2_{Q_s} + ||u_t - u_hover||^2_{Q_u}``, hover-referenced input effort) subject to the
+quadrotor model, box bounds and, for every robot part i, obstacle j and predicted step t = 1..T, the scale-based
+constraints ``y_ijt = (lambda, mu, gamma) >= 0``, ``b_i^T lambda = 1``, ``T_ijt(s_t, mu, gamma) = 0``,
+``R_ijt(s_t, lambda, mu) = 0`` (design.md section 3; ``T`` uses ``1 + alpha_margin`` in place of 1, so a
+converged plan certifies ``alpha* >= 1 + alpha_margin``).
+
+One ADMM iteration (scaled multipliers ``zeta (N,M,T)``, ``xi (N,M,T,3)``):
+
+1. :meth:`ScaleADMMPlanner.dual_update`: all N*M*T dual QPs ``min 1/2||K^T y + bb||^2`` at the current states,
+   one batched Lemke call (:func:`~flightstack.solvers.dual_lcp.solve_dual_qps`), warm-started from the last basis.
+2. :meth:`ScaleADMMPlanner.state_update`: one SQP step of the state/input NLP: dynamics, ``R(s)`` and ``rho(s)``
+   linearised about the current iterate, so ``sigma/2 ||T + zeta||^2 + sigma/2 ||R + xi||^2`` is a quadratic
+   ``1/2 s_t^T H_t s_t + g_t^T s_t`` per step (``H_t = sigma sum_ij J^T J``, assembled batched in torch), and one
+   sparse piqp QP (set up once, updated in place).
+3. :meth:`ScaleADMMPlanner.multiplier_update`: ``zeta += T(s, mu, gamma)``, ``xi += R(s, lambda, mu)`` at the new
+   states and duals (Gauss-Seidel order as in Boyd et al., which the paper cites).
+
+Stopping (paper): ``sum ||zeta^{k+1} - zeta^k||^2 + ||xi^{k+1} - xi^k||^2 <= eps_pri`` and
+``sum ||lambda^{k+1} - lambda^k||^2 + ||mu^{k+1} - mu^k||^2 <= eps_dual``, an iteration cap and a compute budget
+(``PlanStatus.DEADLINE``). The returned plan is the inputs of the last iterate rolled out through the nonlinear
+model from the measured state, checked with the exact alpha* (:mod:`flightstack.planners.safety`); an unsafe plan
+or a solver failure is replaced by the previous plan shifted (if still safe) or a braking trajectory.
+
+Warm start across MPC steps: states, inputs, duals, multipliers and Lemke bases shifted by the elapsed steps and
+remapped by obstacle identity (:func:`~flightstack.planners.obstacle_select.obstacle_keys`).
+
+Options beyond the paper: ``active_alpha`` (default None = paper) restricts the ADMM to the triples whose exact
+alpha* at the iterate is below ``1 + alpha_margin + active_alpha`` (the others are strictly feasible, their
+multipliers 0): far fewer dual QPs and, measured, much faster convergence, because in the paper's splitting every
+(i, j, t) term pins its part's distance to the obstacle during the state update (the min-norm dual solution scales
+mu so that T = 0 with gamma = 0), which makes the ADMM slow on small robot parts (see tests/test_scale_admm.py for
+the measured gaps to the reference NLP).
+
+Performance note: every tensor here is small; on a 2-core CPU shared with other processes, torch and BLAS thread
+pools of 2 oversubscribe the cores and make small ops 10-100x slower (measured). Run the planner process with
+``torch.set_num_threads(1)`` and ``OMP_NUM_THREADS=OPENBLAS_NUM_THREADS=1`` (tools/bench_mpc.py does).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from flightstack.collision.dual_qp import DualQPBatch, build_dual_qp
+from flightstack.geometry import Polytope
+from flightstack.geometry.robot import quadrotor_body
+from flightstack.models import QuadrotorModel
+from flightstack.planners.base import STATE_DIM, YAW, Plan, PlanStatus, Reference, VehicleState
+from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
+from flightstack.planners.safety import (
+    ObstaclePack,
+    PartsPack,
+    SafetyReport,
+    brake_trajectory,
+    check_trajectory,
+    rollout_np,
+    sat_min_scale_triples,
+    scale_lower_bound,
+    shifted_inputs,
+)
+from flightstack.solvers.dual_lcp import solve_dual_qps
+from flightstack.solvers.state_qp import StateInputQP, tracking_cost
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["ScaleADMMConfig", "ScaleADMMPlanner", "ADMMState"]
+
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+@dataclass(frozen=True)
+class ScaleADMMConfig:
+    """Settings of :class:`ScaleADMMPlanner` (paper values where the paper gives them).
+
+    Weights are diagonals: ``Q_s`` over ``(p (3), v (3), roll, pitch, yaw)``, ``Q_u`` over
+    ``(roll_cmd, pitch_cmd, yaw_rate_cmd, thrust_acc)`` measured from hover.
+    """
+
+    horizon: int = 16  # T (paper)
+    dt_s: float = 0.1  # paper
+    sigma: float = 300.0  # ADMM penalty (paper)
+    Q_s: tuple[float, ...] = (4.0, 4.0, 4.0, 0.5, 0.5, 0.5, 0.1, 0.1, 0.5)
+    Q_u: tuple[float, ...] = (0.5, 0.5, 0.2, 0.05)
+    Q_terminal: tuple[float, ...] | None = None
+    R_du: tuple[float, ...] | None = None
+    max_iterations: int = 25
+    min_iterations: int = 1
+    eps_pri: float = 1e-4  # paper's primal criterion (sum over all i, j, t)
+    eps_dual: float = 1e-2  # paper's dual criterion (sum over all i, j, t); chosen empirically (the paper says so)
+    budget_s: float = 0.080  # compute deadline per plan() call
+    alpha_margin: float = 0.1  # ADMM targets alpha* >= 1 + alpha_margin
+    safety_margin: float = 0.0  # a plan is accepted when alpha* >= 1 + safety_margin (exact check)
+    safety_exact_lp: bool = True  # re-solve the deciding triples with the exact LP
+    safety_lp_band: float = 0.02
+    sensing_box_m: tuple[float, float, float] = PAPER_SENSING_BOX_M
+    max_obstacles: int = 32
+    obstacle_faces: int = 6  # pad obstacles to at least this many faces (stable batch shapes)
+    # the ADMM plans around obstacles grown by this much (faces pushed out, metres): a clearance in metres for the
+    # autopilot's tracking error (alpha margins are relative to each part's size). The safety check uses the
+    # true obstacles. 0 = the paper.
+    obstacle_inflation_m: float = 0.0
+    warm_start: bool = True
+    state_bounds: bool = True
+    dtype: str = "float64"
+    device: str = "cpu"
+    lemke_fallback: bool = True  # piqp re-solve of uncertified dual QPs inside solve_dual_qps
+    lemke_polish: bool = False  # polish = exact vertex of the unregularised LCP (can jump between equal duals)
+    # None: all N*M*T triples (paper). Else only the triples with alpha* < 1 + alpha_margin + active_alpha at the
+    # iterate enter the dual update and the state QP (an active set; hysteresis keeps a triple once it entered)
+    active_alpha: float | None = None
+    active_hysteresis: bool = True
+    qp_eps_abs: float = 1e-7
+    qp_eps_rel: float = 1e-8
+
+    def __post_init__(self) -> None:
+        def bad(name: str, expect: str) -> None:
+            raise ValueError(f"ScaleADMMConfig.{name}: {getattr(self, name)!r}, expected {expect}")
+
+        if not (isinstance(self.horizon, int) and self.horizon >= 1):
+            bad("horizon", "an int >= 1")
+        for name in ("dt_s", "sigma", "budget_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                bad(name, "a finite number > 0")
+        for name in ("eps_pri", "eps_dual", "alpha_margin", "safety_margin", "safety_lp_band", "obstacle_inflation_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                bad(name, "a finite number >= 0")
+        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+            bad("max_iterations", "an int >= 1")
+        if not (isinstance(self.min_iterations, int) and 0 <= self.min_iterations <= self.max_iterations):
+            bad("min_iterations", "an int in [0, max_iterations]")
+        if not (isinstance(self.max_obstacles, int) and self.max_obstacles >= 0):
+            bad("max_obstacles", "an int >= 0")
+        for name, n in (("Q_s", 9), ("Q_u", 4), ("Q_terminal", 9), ("R_du", 4)):
+            v = getattr(self, name)
+            if v is None and name in ("Q_terminal", "R_du"):
+                continue
+            if len(v) != n or not all(math.isfinite(float(x)) and float(x) >= 0 for x in v):
+                bad(name, f"{n} finite weights >= 0")
+        if len(self.sensing_box_m) != 3 or not all(float(x) > 0 for x in self.sensing_box_m):
+            bad("sensing_box_m", "3 positive sizes (m)")
+        if self.dtype not in _DTYPES:
+            bad("dtype", f"one of {sorted(_DTYPES)}")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ScaleADMMConfig:
+        """Build from a mapping; unknown keys raise ``ValueError`` naming them."""
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"ScaleADMMConfig: unknown option(s) {unknown}; known: {sorted(known)}")
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        return cls(**kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class ADMMState:
+    """The ADMM iterate (also the warm start kept between MPC steps).
+
+    ``states (T+1, 9)``, ``inputs (T, 4)`` torch; ``lam (N,M,T,nr)``, ``mu (N,M,T,no)``, ``gamma (N,M,T)`` the
+    dual-QP solutions (None before the first dual update); ``zeta (N,M,T)``, ``xi (N,M,T,3)`` scaled multipliers;
+    ``basis (N*M*T, n)`` Lemke bases (rows -1 = cold); ``keys`` obstacle identities along M.
+    """
+
+    states: torch.Tensor
+    inputs: torch.Tensor
+    zeta: torch.Tensor
+    xi: torch.Tensor
+    lam: torch.Tensor | None = None
+    mu: torch.Tensor | None = None
+    gamma: torch.Tensor | None = None
+    basis: torch.Tensor | None = None
+    keys: tuple[str, ...] = ()
+    no: int = 0
+    t0_s: float = 0.0
+    active: torch.Tensor | None = None  # flat indices of the triples in the ADMM (last dual update)
+    active_mask: torch.Tensor | None = None  # (N*M*T,) bool, the hysteresis of the active set
+
+
+@dataclass
+class _Geometry:
+    """Tensors of one plan() call: parts (A, b, c) and the selected obstacles (C, d)."""
+
+    A: torch.Tensor  # (N, nr, 3)
+    b: torch.Tensor  # (N, nr)
+    c: torch.Tensor  # (N, 3)
+    C: torch.Tensor  # (M, no, 3)
+    d: torch.Tensor  # (M, no)
+    obs_pack: ObstaclePack
+
+    @property
+    def N(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def M(self) -> int:
+        return int(self.C.shape[0])
+
+    @property
+    def nr(self) -> int:
+        return int(self.A.shape[1])
+
+    @property
+    def no(self) -> int:
+        return int(self.C.shape[1])
+
+
+@dataclass
+class _Stats:
+    dual_s: float = 0.0
+    state_s: float = 0.0
+    multiplier_s: float = 0.0
+    n_lcps: int = 0
+    n_lemke_fallback: int = 0
+    lemke_pivots: int = 0
+    n_warm_hits: int = 0
+    n_active_last: int = 0
+    history: list[tuple[float, float]] = field(default_factory=list)
+    qp_failures: list[str] = field(default_factory=list)
+
+
+def _shift_time(x: torch.Tensor | None, k: int, axis: int) -> torch.Tensor | None:
+    """Shift ``x`` by ``k`` steps along ``axis`` (drop the first k, repeat the last)."""
+    if x is None or k <= 0:
+        return x
+    n = x.shape[axis]
+    k = min(k, n)
+    idx = torch.clamp(torch.arange(n, device=x.device) + k, max=n - 1)
+    return x.index_select(axis, idx)
+
+
+class ScaleADMMPlanner:
+    """Scale-based collision-avoidance MPC by ADMM (see the module docstring).
+
+    Args:
+        config: :class:`ScaleADMMConfig`, a dict of its fields, or None for the defaults.
+        parts: robot parts in the body frame (default :func:`~flightstack.geometry.robot.quadrotor_body`).
+        model: prediction model (default ``QuadrotorModel(dt_s=config.dt_s)``).
+    """
+
+    name = "scale_admm"
+
+    def __init__(
+        self,
+        config: ScaleADMMConfig | dict[str, Any] | None = None,
+        parts: list[Polytope] | None = None,
+        model: QuadrotorModel | None = None,
+    ) -> None:
+        if isinstance(config, dict):
+            config = ScaleADMMConfig.from_dict(config)
+        self.config = config or ScaleADMMConfig()
+        cfg = self.config
+        self.model = model or QuadrotorModel(dt_s=cfg.dt_s)
+        if abs(self.model.dt_s - cfg.dt_s) > 1e-12:
+            raise ValueError(f"model.dt_s {self.model.dt_s} differs from ScaleADMMConfig.dt_s {cfg.dt_s}")
+        self.dt_s = cfg.dt_s
+        self.horizon = cfg.horizon
+        self.parts = list(parts) if parts is not None else quadrotor_body()
+        self.parts_pack = PartsPack.from_parts(self.parts)
+        self.dtype = _DTYPES[cfg.dtype]
+        self.device = torch.device(cfg.device)
+        tk = {"dtype": self.dtype, "device": self.device}
+        self._A = torch.as_tensor(self.parts_pack.A, **tk)
+        self._b = torch.as_tensor(self.parts_pack.b, **tk)
+        self._c = torch.as_tensor(self.parts_pack.centers, **tk)
+        self._r_part_min = float(min(p.chebyshev_center()[1] for p in self.parts))
+        s_min, s_max = self.model.state_bounds()
+        u_min, u_max = self.model.input_bounds()
+        self.qp = StateInputQP(
+            cfg.horizon,
+            Q_s=np.asarray(cfg.Q_s, float),
+            Q_u=np.asarray(cfg.Q_u, float),
+            Q_terminal=None if cfg.Q_terminal is None else np.asarray(cfg.Q_terminal, float),
+            s_min=s_min if cfg.state_bounds else None,
+            s_max=s_max if cfg.state_bounds else None,
+            u_min=u_min,
+            u_max=u_max,
+            u_hover=self.model.hover_input().numpy(),
+            R_du=None if cfg.R_du is None else np.asarray(cfg.R_du, float),
+            eps_abs=cfg.qp_eps_abs,
+            eps_rel=cfg.qp_eps_rel,
+        )
+        self._warm: ADMMState | None = None
+        self._last_plan: Plan | None = None
+        self.last_safety: SafetyReport | None = None
+        self.last_iterate: ADMMState | None = None
+        self._iter_times: deque[float] = deque(maxlen=32)
+
+    # ------------------------------------------------------------------ public API
+    def reset(self) -> None:
+        """Forget warm-start data and the previous plan (new flight)."""
+        self._warm = None
+        self._last_plan = None
+        self.last_safety = None
+        self.last_iterate = None
+
+    def plan(self, state: VehicleState, reference: Reference, obstacles: list[Polytope]) -> Plan:
+        """Plan from ``state`` along ``reference`` around ``obstacles`` (world polytopes); never raises on solver
+        trouble (it is reported in the Plan's status and message); raises ``ValueError`` on a malformed state."""
+        t_start = time.perf_counter()
+        cfg = self.config
+        s0_np = np.asarray(state.as_vector(), dtype=float)
+        if s0_np.shape != (STATE_DIM,) or not np.all(np.isfinite(s0_np)):
+            raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0_np!r}")
+        sel = select_obstacles(obstacles, s0_np[0:3], cfg.sensing_box_m, cfg.max_obstacles)
+        chosen = [obstacles[j] for j in sel.indices]
+        geom = self._geometry(chosen)
+        s_ref = self._reference(reference, state.t_s, s0_np)
+        tk = {"dtype": self.dtype, "device": self.device}
+        s0 = torch.as_tensor(s0_np, **tk)
+        it = self._initial_iterate(s0, state.t_s, geom, sel.keys)
+        stats = _Stats()
+        t_setup = time.perf_counter() - t_start
+
+        status = PlanStatus.MAX_ITERATIONS
+        k_done = 0
+        r_pri = r_dual = math.nan
+        failure = ""
+        t_loop0 = time.perf_counter()
+        if geom.M == 0:  # no obstacle in range: one QP is the exact solution of the tracking problem
+            ok, msg = self.state_update(it, geom, s0, s_ref, stats, with_collision=False)
+            k_done = 1
+            r_pri = r_dual = 0.0
+            status = PlanStatus.CONVERGED if ok else PlanStatus.FAILED
+            failure = "" if ok else msg
+        else:
+            for k in range(cfg.max_iterations):
+                t_it = time.perf_counter()
+                prev_lam, prev_mu = it.lam, it.mu
+                try:
+                    self.dual_update(it, geom, stats)
+                    ok, msg = self.state_update(it, geom, s0, s_ref, stats, with_collision=True)
+                    if ok:
+                        r_pri = self.multiplier_update(it, geom, stats)
+                except (ValueError, RuntimeError, FloatingPointError) as exc:  # bad numbers: report, never crash
+                    ok, msg = False, f"{type(exc).__name__} in ADMM iteration {k + 1}: {exc}"
+                    logger.exception("scale_admm: ADMM iteration %d failed", k + 1)
+                if not ok:
+                    failure = msg
+                    break
+                if prev_lam is not None and prev_mu is not None:
+                    r_dual = float(((it.lam - prev_lam) ** 2).sum() + ((it.mu - prev_mu) ** 2).sum())
+                else:
+                    r_dual = math.inf
+                k_done = k + 1
+                stats.history.append((r_pri, r_dual))
+                dt_it = time.perf_counter() - t_it
+                if self.qp.n_updates > 0:  # not the iteration that set piqp up (one-off cost)
+                    self._iter_times.append(dt_it)
+                if k_done >= cfg.min_iterations and r_pri <= cfg.eps_pri and r_dual <= cfg.eps_dual:
+                    status = PlanStatus.CONVERGED
+                    break
+                elapsed = time.perf_counter() - t_start
+                # time for one more iteration (this one, or the recent median if that is larger) plus the check
+                recent = float(np.median(self._iter_times)) if self._iter_times else dt_it
+                reserve = max(recent, dt_it) + self._safety_time_est()
+                if k_done < cfg.max_iterations and elapsed + reserve > cfg.budget_s:
+                    status = PlanStatus.DEADLINE
+                    break
+        t_loop = time.perf_counter() - t_loop0
+        self.last_iterate = it
+
+        # the plan: inputs of the last iterate through the nonlinear model, then the exact safety check
+        t_safe0 = time.perf_counter()
+        inputs = it.inputs.detach().cpu().numpy()
+        states = rollout_np(self.model, s0_np, inputs)
+        dyn_defect = float(np.max(np.abs(states - it.states.detach().cpu().numpy())))
+        plan_status = status
+        message = ""
+        report: SafetyReport | None = None
+        if failure:
+            message = f"solver failure: {failure}"
+        else:
+            report = self._check(states, geom)
+            if not report.safe:
+                message = f"ADMM plan unsafe after {k_done} iterations ({status.name}): {report.message}"
+        t_safety = time.perf_counter() - t_safe0
+        if message:  # fallback: previous plan shifted, else brake
+            t_fb0 = time.perf_counter()
+            states, inputs, plan_status, report, fb_msg = self._fallback(s0_np, state.t_s, geom)
+            message = f"{message}; {fb_msg}"
+            t_safety += time.perf_counter() - t_fb0
+            logger.warning("scale_admm: %s", message)
+            self._warm = None if failure else it  # keep the iterate (multipliers) unless the solver broke
+        else:
+            message = f"{status.name.lower()} after {k_done} iterations; {report.message}"
+            self._warm = it if cfg.warm_start else None
+        if self._warm is not None:
+            self._warm.t0_s = state.t_s
+        self.last_safety = report
+        self._safety_time = t_safety
+        total = time.perf_counter() - t_start
+        other = max(0.0, total - stats.dual_s - stats.state_s - stats.multiplier_s - t_safety)
+        plan = Plan(
+            t0_s=state.t_s,
+            dt_s=self.dt_s,
+            states=states,
+            inputs=inputs,
+            status=plan_status,
+            iterations=k_done,
+            residuals={
+                "primal": float(r_pri),
+                "dual": float(r_dual),
+                "dynamics_defect": dyn_defect,
+            },
+            timings_s={
+                "dual": stats.dual_s,
+                "state": stats.state_s,
+                "multiplier": stats.multiplier_s,
+                "safety": t_safety,
+                "setup": t_setup,
+                "loop": t_loop,
+                "other": other,
+                "total": total,
+            },
+            n_lcps=stats.n_lcps,
+            min_alpha=float(report.min_alpha) if report is not None else -math.inf,
+            message=message,
+        )
+        plan.info = {  # type: ignore[attr-defined]
+            "n_obstacles": geom.M,
+            "n_in_box": sel.n_in_box,
+            "obstacle_keys": sel.keys,
+            "lemke_pivots": stats.lemke_pivots,
+            "lemke_warm_hits": stats.n_warm_hits,
+            "lemke_piqp_fallback": stats.n_lemke_fallback,
+            "safety_exact_lps": 0 if report is None else report.n_exact,
+            "n_active_triples": stats.n_active_last,
+            "residual_history": stats.history,
+            "tracking_cost": self._tracking_cost(states, inputs, s_ref),
+        }
+        self._last_plan = plan  # what the vehicle flies; the next fallback shifts it
+        return plan
+
+    # ------------------------------------------------------------------ ADMM steps
+    def active_triples(self, it: ADMMState, geom: _Geometry) -> torch.Tensor:
+        """Flat indices (B',) into the (N, M, T) grid of the triples that enter the ADMM.
+
+        Paper default (``active_alpha=None``): all N*M*T. Otherwise the triples whose exact alpha* (face bounds,
+        then the separating-axis value of :mod:`~flightstack.planners.safety`) at the current states is below
+        ``1 + alpha_margin + active_alpha``, plus (``active_hysteresis``) every triple that was active before in this
+        plan() call or in the shifted previous one (a growing active set keeps the multipliers accumulating; without
+        it the set chatters). The other triples are strictly feasible with their multipliers at 0.
+        """
+        N, M, T = geom.N, geom.M, self.horizon
+        cfg = self.config
+        if cfg.active_alpha is not None:
+            st = it.states.detach().cpu().numpy()
+            R = self.model.rotation(it.states[1:]).detach().cpu().numpy()
+            p = st[1:, 0:3]
+            # alpha* of the true obstacles; inflating by delta lowers a part's alpha* by about delta / its inradius
+            thr = 1.0 + cfg.alpha_margin + cfg.active_alpha + cfg.obstacle_inflation_m / self._r_part_min
+            alpha = scale_lower_bound(self.parts_pack, geom.obs_pack, R, p)
+            cand = np.argwhere(alpha < thr)
+            if cand.shape[0]:
+                alpha[cand[:, 0], cand[:, 1], cand[:, 2]] = sat_min_scale_triples(
+                    self.parts_pack, geom.obs_pack, R, p, cand
+                )
+            near = torch.as_tensor((alpha < thr).reshape(-1), device=self.device)
+            if cfg.active_hysteresis and it.active_mask is not None and it.active_mask.shape == near.shape:
+                near = near | it.active_mask
+            it.active_mask = near
+            return near.nonzero().squeeze(1)
+        return torch.arange(N * M * T, device=self.device)
+
+    def _flat(self, it: ADMMState, geom: _Geometry, idx: torch.Tensor, s: torch.Tensor):
+        """Per-triple data for flat indices ``idx``: (i, j, t), A, b, C, d, R_t, rho_ti."""
+        M, T = geom.M, self.horizon
+        i = torch.div(idx, M * T, rounding_mode="floor")
+        j = torch.div(idx, T, rounding_mode="floor") % M
+        t = idx % T
+        R = self.model.rotation(s)  # (T, 3, 3)
+        rho = self.model.part_centers(s, geom.c)  # (T, N, 3)
+        return i, j, t, R, rho
+
+    def dual_update(self, it: ADMMState, geom: _Geometry, stats: _Stats) -> None:
+        """Step 1: the dual QPs of all active (i, j, t) at the current states, one batched Lemke call."""
+        t0 = time.perf_counter()
+        N, M, T, nr, no = geom.N, geom.M, self.horizon, geom.nr, geom.no
+        n = nr + no + 1
+        s = it.states[1:]
+        idx = self.active_triples(it, geom)
+        it.active = idx
+        B = int(idx.numel())
+        Bf = N * M * T
+        tk = {"dtype": self.dtype, "device": self.device}
+        if it.basis is None or tuple(it.basis.shape) != (Bf, n):
+            it.basis = torch.full((Bf, n), -1, dtype=torch.int64, device=self.device)
+        lam = torch.zeros((Bf, nr), **tk)
+        mu = torch.zeros((Bf, no), **tk)
+        gamma = torch.zeros((Bf,), **tk)
+        zeta_f = it.zeta.reshape(-1)
+        xi_f = it.xi.reshape(-1, 3)
+        inactive = torch.ones(Bf, dtype=torch.bool, device=self.device)
+        inactive[idx] = False
+        zeta_f[inactive] = 0.0  # inactive constraints: multipliers reset (their fixed point)
+        xi_f[inactive] = 0.0
+        if B > 0:
+            if Bf == B:  # every triple: the contract builder
+                R = self.model.rotation(s)
+                rho = self.model.part_centers(s, geom.c)
+                batch = build_dual_qp(geom.A, geom.b, geom.C, geom.d, R, rho, it.zeta + self.config.alpha_margin, it.xi)
+            else:
+                batch = self._subset_batch(it, geom, idx, s)
+            sol = solve_dual_qps(
+                batch, warm_basis=it.basis[idx], fallback=self.config.lemke_fallback, polish=self.config.lemke_polish
+            )
+            y = sol.y
+            lam[idx] = y[:, :nr]
+            mu[idx] = y[:, nr : nr + no]
+            gamma[idx] = y[:, nr + no]
+            it.basis[idx] = sol.basis
+            stats.n_lemke_fallback += int(sol.n_fallback)
+            stats.lemke_pivots += int(sol.pivots.sum())
+            stats.n_warm_hits += int(((sol.pivots == 0) & (sol.status == 0)).sum())
+        it.lam = lam.reshape(N, M, T, nr)
+        it.mu = mu.reshape(N, M, T, no)
+        it.gamma = gamma.reshape(N, M, T)
+        it.no = no
+        stats.n_lcps += B
+        stats.n_active_last = B
+        stats.dual_s += time.perf_counter() - t0
+
+    def _subset_batch(self, it: ADMMState, geom: _Geometry, idx: torch.Tensor, s: torch.Tensor) -> DualQPBatch:
+        """The dual QPs (same data as :func:`build_dual_qp`) of the triples ``idx`` only, as a (B', 1, 1) batch."""
+        i, j, t, R, rho = self._flat(it, geom, idx, s)
+        nr, no = geom.nr, geom.no
+        n = nr + no + 1
+        B = int(idx.numel())
+        tk = {"dtype": self.dtype, "device": self.device}
+        Cj = geom.C[j]  # (B, no, 3)
+        rho_k = rho[t, i]  # (B, 3)
+        K = torch.zeros((B, n, 4), **tk)
+        K[:, :nr, 1:] = geom.A[i]
+        K[:, nr : nr + no, 0] = geom.d[j] - torch.einsum("bof,bf->bo", Cj, rho_k)
+        K[:, nr : nr + no, 1:] = torch.einsum("bof,bfg->bog", Cj, R[t])
+        K[:, nr + no, 0] = 1.0
+        zeta_f = it.zeta.reshape(-1)[idx]
+        xi_f = it.xi.reshape(-1, 3)[idx]
+        bb = torch.cat([(1.0 + self.config.alpha_margin + zeta_f)[:, None], xi_f], dim=1)
+        kappa = torch.zeros((B, n), **tk)
+        kappa[:, :nr] = geom.b[i]
+        return DualQPBatch(K=K, bb=bb, kappa=kappa, nr=nr, no=no, shape=(B, 1, 1))
+
+    def _residuals_flat(self, it: ADMMState, geom: _Geometry, idx: torch.Tensor, s: torch.Tensor):
+        """``T + margin`` (B',) and ``R`` (B', 3) of the active triples at states ``s (T, 9)``, plus the gathered
+        data used by the Jacobian."""
+        i, j, t, R, rho = self._flat(it, geom, idx, s)
+        nr, no = geom.nr, geom.no
+        lam = it.lam.reshape(-1, nr)[idx]
+        mu = it.mu.reshape(-1, no)[idx]
+        gamma = it.gamma.reshape(-1)[idx]
+        Cj = geom.C[j]
+        a = torch.einsum("bof,bo->bf", Cj, mu)  # C_j^T mu (world)
+        rho_k = rho[t, i]
+        T_res = 1.0 + self.config.alpha_margin + (geom.d[j] * mu).sum(-1) - (a * rho_k).sum(-1) + gamma
+        R_res = torch.einsum("brf,br->bf", geom.A[i], lam) + torch.einsum("bfg,bf->bg", R[t], a)
+        return T_res, R_res, (i, t, a)
+
+    def penalty_terms(self, it: ADMMState, geom: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
+        """The augmented-Lagrangian terms linearised about the current states: ``H (T, 9, 9)``, ``g (T, 9)``.
+
+        Per active (i, j, t), with ``a = C_j^T mu`` (world), the residual ``r = (T + zeta, R + xi)`` (4,) has the
+        Jacobian ``J`` (4, 9): ``dT/dp = -a``, ``dT/dtheta_k = -a^T (dR/dtheta_k) c_i``,
+        ``dR/dtheta_k = (dR/dtheta_k)^T a``; then ``sigma/2 ||r0 + J (s - s_bar)||^2`` gives
+        ``H = sigma J^T J`` and ``g = sigma J^T (r0 - J s_bar)``, summed over (i, j) per step (batched
+        ``index_add`` over the steps, no Python loop).
+        """
+        sig = self.config.sigma
+        T = self.horizon
+        s = it.states[1:]  # (T, 9)
+        idx = it.active
+        H = torch.zeros((T, STATE_DIM, STATE_DIM), dtype=s.dtype, device=s.device)
+        g = torch.zeros((T, STATE_DIM), dtype=s.dtype, device=s.device)
+        if idx is None or idx.numel() == 0:
+            return H, g
+        T_res, R_res, (i, t, a) = self._residuals_flat(it, geom, idx, s)
+        rT = T_res + it.zeta.reshape(-1)[idx]
+        rR = R_res + it.xi.reshape(-1, 3)[idx]
+        dR = self.model.rotation_jacobian(s)[..., 6:9]  # (T, 3, 3, 3): d R[a, b] / d theta_k
+        dRt = dR[t]  # (B, 3, 3, 3)
+        drho = torch.einsum("bafk,bf->bak", dRt, geom.c[i])  # d rho / d theta_k (B, 3, 3)
+        B = int(idx.numel())
+        J = torch.zeros((B, 4, STATE_DIM), dtype=s.dtype, device=s.device)
+        J[:, 0, 0:3] = -a
+        J[:, 0, 6:9] = -torch.einsum("ba,bak->bk", a, drho)
+        J[:, 1:4, 6:9] = torch.einsum("bagk,ba->bgk", dRt, a)
+        r0 = torch.cat([rT[:, None], rR], dim=1)  # (B, 4)
+        Js = torch.einsum("bai,bi->ba", J, s[t])
+        H.index_add_(0, t, sig * torch.einsum("bai,baj->bij", J, J))
+        g.index_add_(0, t, sig * torch.einsum("bai,ba->bi", J, r0 - Js))
+        return H, g
+
+    def state_update(
+        self,
+        it: ADMMState,
+        geom: _Geometry,
+        s0: torch.Tensor,
+        s_ref: np.ndarray,
+        stats: _Stats,
+        with_collision: bool = True,
+    ) -> tuple[bool, str]:
+        """Step 2: one SQP step (linearised dynamics and collision terms) as one piqp QP. Returns (ok, message)."""
+        t0 = time.perf_counter()
+        s_bar, u_bar = it.states[:-1], it.inputs
+        A, B, c = self.model.linearize(s_bar, u_bar)
+        H = g = None
+        if with_collision and it.lam is not None:
+            H, g = self.penalty_terms(it, geom)
+            H, g = H.detach().cpu().numpy(), g.detach().cpu().numpy()
+        u_prev = None
+        if self.config.R_du is not None and self._last_plan is not None:
+            u_prev = self._last_plan.inputs[0]
+        res = self.qp.solve(
+            s0.detach().cpu().numpy(), A.detach().cpu().numpy(), B.detach().cpu().numpy(),
+            c.detach().cpu().numpy(), s_ref, H, g, u_prev,
+        )
+        ok = res.status == "solved" and bool(np.all(np.isfinite(res.states))) and bool(np.all(np.isfinite(res.inputs)))
+        if ok:
+            tk = {"dtype": self.dtype, "device": self.device}
+            it.states = torch.as_tensor(res.states, **tk)
+            it.inputs = torch.as_tensor(res.inputs, **tk)
+            msg = ""
+        else:
+            msg = f"state QP status {res.status} after {res.iterations} piqp iterations"
+            stats.qp_failures.append(msg)
+        stats.state_s += time.perf_counter() - t0
+        return ok, msg
+
+    def multiplier_update(self, it: ADMMState, geom: _Geometry, stats: _Stats) -> float:
+        """Step 3: ``zeta += T``, ``xi += R`` at the new states; returns the primal residual (paper's sum)."""
+        t0 = time.perf_counter()
+        idx = it.active
+        if idx is None or idx.numel() == 0:
+            stats.multiplier_s += time.perf_counter() - t0
+            return 0.0
+        T_res, R_res, _ = self._residuals_flat(it, geom, idx, it.states[1:])
+        zf = it.zeta.reshape(-1)
+        xf = it.xi.reshape(-1, 3)
+        zf[idx] += T_res
+        xf[idx] += R_res
+        r = float((T_res * T_res).sum() + (R_res * R_res).sum())
+        stats.multiplier_s += time.perf_counter() - t0
+        return r
+
+    # ------------------------------------------------------------------ helpers
+    def _check(self, states: np.ndarray, geom: _Geometry) -> SafetyReport:
+        """The exact safety check; an error inside it counts as unsafe (reported, never raised)."""
+        cfg = self.config
+        try:
+            return check_trajectory(
+                self.parts_pack, geom.obs_pack, self.model, states, cfg.safety_margin,
+                lp_band=cfg.safety_lp_band, exact_lp=cfg.safety_exact_lp,
+            )
+        except (ValueError, RuntimeError, FloatingPointError) as exc:
+            logger.exception("scale_admm: safety check failed")
+            n = states.shape[0]
+            return SafetyReport(False, -math.inf, np.full(n, -math.inf), 0, None, f"safety check failed: {exc}")
+
+    def _tracking_cost(self, states: np.ndarray, inputs: np.ndarray, s_ref: np.ndarray) -> float:
+        q = self.qp
+        return tracking_cost(states, inputs, s_ref, q.Q_s, q.Q_u, q.Q_terminal, q.u_hover)
+
+    def _safety_time_est(self) -> float:
+        return getattr(self, "_safety_time", 0.005)
+
+    def _geometry(self, chosen: list[Polytope]) -> _Geometry:
+        tk = {"dtype": self.dtype, "device": self.device}
+        pack = ObstaclePack.from_obstacles(chosen, self.config.obstacle_faces)
+        d = torch.as_tensor(pack.d + self.config.obstacle_inflation_m, **tk)  # unit normals: offset in metres
+        return _Geometry(self._A, self._b, self._c, torch.as_tensor(pack.C, **tk), d, pack)
+
+    def _reference(self, reference: Reference, t0_s: float, s0: np.ndarray) -> np.ndarray:
+        s_ref = reference.window(t0_s, self.dt_s, self.horizon + 1)
+        # unwrap the reference yaw to the branch nearest the current yaw
+        s_ref[:, YAW] += math.tau * round((s0[YAW] - s_ref[0, YAW]) / math.tau)
+        return s_ref
+
+    def _cold_iterate(self, s0: torch.Tensor, geom: _Geometry, keys: tuple[str, ...]) -> ADMMState:
+        """Hover inputs rolled out from the measured state, zero multipliers."""
+        T = self.horizon
+        tk = {"dtype": self.dtype, "device": self.device}
+        u_np = np.tile(self.model.hover_input().numpy(), (T, 1))
+        s = torch.as_tensor(rollout_np(self.model, s0.detach().cpu().numpy(), u_np), **tk)
+        u = torch.as_tensor(u_np, **tk)
+        return ADMMState(
+            states=s,
+            inputs=u,
+            zeta=torch.zeros((geom.N, geom.M, T), **tk),
+            xi=torch.zeros((geom.N, geom.M, T, 3), **tk),
+            keys=tuple(keys),
+            no=geom.no,
+        )
+
+    def _initial_iterate(self, s0: torch.Tensor, t_s: float, geom: _Geometry, keys: tuple[str, ...]) -> ADMMState:
+        """Warm start: shift the previous iterate by the elapsed steps and remap its obstacles by key."""
+        w = self._warm
+        T = self.horizon
+        k = -1 if w is None else int(round((t_s - w.t0_s) / self.dt_s))
+        if w is None or not self.config.warm_start or k < 0 or k >= T or w.states.shape[0] != T + 1:
+            return self._cold_iterate(s0, geom, keys)
+        tk = {"dtype": self.dtype, "device": self.device}
+        # the shifted tail holds the last input; re-rolled from the measured state so that the guess is
+        # dynamically consistent (the QP linearises about it)
+        inputs = _shift_time(w.inputs, k, 0).clone()
+        states = torch.as_tensor(rollout_np(self.model, s0.detach().cpu().numpy(), inputs.detach().cpu().numpy()), **tk)
+        zeros = {"zeta": torch.zeros((geom.N, geom.M, T), **tk), "xi": torch.zeros((geom.N, geom.M, T, 3), **tk)}
+        it = ADMMState(states=states, inputs=inputs, zeta=zeros["zeta"], xi=zeros["xi"], keys=tuple(keys), no=geom.no)
+        old = {key: m for m, key in enumerate(w.keys)}
+        new_idx = [m for m, key in enumerate(keys) if key in old]
+        if not new_idx:
+            return it
+        src = torch.tensor([old[keys[m]] for m in new_idx], device=self.device)
+        dst = torch.tensor(new_idx, device=self.device)
+        zeta = _shift_time(w.zeta, k, 2)
+        xi = _shift_time(w.xi, k, 2)
+        it.zeta[:, dst] = zeta[:, src]
+        it.xi[:, dst] = xi[:, src]
+        if w.lam is not None and w.no == geom.no and w.basis is not None:
+            N, M, nr, no = geom.N, geom.M, geom.nr, geom.no
+            n = nr + no + 1
+            lam = torch.zeros((N, M, T, nr), **tk)
+            mu = torch.zeros((N, M, T, no), **tk)
+            gamma = torch.zeros((N, M, T), **tk)
+            lam[:, dst] = _shift_time(w.lam, k, 2)[:, src]
+            mu[:, dst] = _shift_time(w.mu, k, 2)[:, src]
+            gamma[:, dst] = _shift_time(w.gamma, k, 2)[:, src]
+            basis = torch.full((N, M, T, n), -1, dtype=torch.int64, device=self.device)
+            wb = _shift_time(w.basis.reshape(N, -1, T, n), k, 2)
+            basis[:, dst] = wb[:, src]
+            it.lam, it.mu, it.gamma = lam, mu, gamma
+            it.basis = basis.reshape(N * M * T, n)  # rows of new obstacles stay -1 (cold Lemke)
+        if w.active_mask is not None:
+            N, M = geom.N, geom.M
+            am = torch.zeros((N, M, T), dtype=torch.bool, device=self.device)
+            am[:, dst] = _shift_time(w.active_mask.reshape(N, -1, T), k, 2)[:, src]
+            it.active_mask = am.reshape(-1)
+        return it
+
+    def _fallback(
+        self, s0: np.ndarray, t_s: float, geom: _Geometry
+    ) -> tuple[np.ndarray, np.ndarray, PlanStatus, SafetyReport, str]:
+        """Previous plan shifted (if it is still safe from the current state), else a braking trajectory.
+
+        When neither is safe, the one whose first unsafe step comes later (then: the larger min alpha*) is sent,
+        and the message says NOT SAFE: it leaves the most time for the next plans.
+        """
+        T = self.horizon
+        thr = 1.0 + self.config.safety_margin
+        prev = self._last_plan
+        shifted = None
+        if prev is not None and prev.horizon == T:
+            k = int(round((t_s - prev.t0_s) / self.dt_s))
+            if 0 <= k < T:
+                u = shifted_inputs(prev.inputs, k, tail=self.model.hover_input().numpy())
+                st = rollout_np(self.model, s0, u)
+                rep = self._check(st, geom)
+                if rep.safe:
+                    msg = f"fallback: previous plan shifted by {k} ({rep.message})"
+                    return st, u, PlanStatus.FALLBACK_SHIFTED, rep, msg
+                shifted = (st, u, rep, k)
+                shifted_msg = f"shifted previous plan unsafe ({rep.message})"
+            else:
+                shifted_msg = f"previous plan too old ({k} steps)"
+        else:
+            shifted_msg = "no previous plan"
+        st, u = brake_trajectory(self.model, s0, T)
+        rep = self._check(st, geom)
+        if not rep.safe and shifted is not None:
+
+            def score(r: SafetyReport) -> tuple[int, float]:
+                bad = np.flatnonzero(r.alpha_steps[1:] < thr)
+                return (int(bad[0]) if bad.size else T, float(r.min_alpha))
+
+            if score(shifted[2]) > score(rep):
+                st_s, u_s, rep_s, k = shifted
+                msg = (
+                    f"{shifted_msg}; braking trajectory NOT SAFE either ({rep.message}); fallback: previous plan "
+                    f"shifted by {k}, NOT SAFE, its first unsafe step is later"
+                )
+                return st_s, u_s, PlanStatus.FALLBACK_SHIFTED, rep_s, msg
+        verdict = "safe" if rep.safe else "NOT SAFE either"
+        msg = f"{shifted_msg}; fallback: braking trajectory ({verdict}: {rep.message})"
+        return st, u, PlanStatus.FALLBACK_BRAKE, rep, msg
+
+    def with_config(self, **changes: Any) -> ScaleADMMPlanner:
+        """A new planner with some settings changed (same parts and model)."""
+        return ScaleADMMPlanner(replace(self.config, **changes), self.parts, self.model)
