@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from flightstack.solvers.dual_instances import random_dual_batch, scene_to_batch
 from flightstack.solvers.dual_lcp import dual_qp_to_lcp
-from flightstack.solvers.lcp import LCPStatus, lcp_residuals, lemke
+from flightstack.solvers.lcp import LCPStatus, _basis_matrix, _full_G, lcp_residuals, lemke
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
@@ -179,3 +179,24 @@ def test_cuda_matches_cpu(dtype):
     if dtype == torch.float64:
         assert_certificate(lcp.M.cuda(), lcp.q.cuda(), gpu, 1e-8)
     np.testing.assert_array_equal(gpu.status.cpu().numpy() == 0, cpu.status.numpy() == 0)
+
+
+def test_basis_matrix_matches_explicit_columns():
+    """The gather/one-hot basis matrix equals the columns of the explicit [I, -M, -1]."""
+    M, q = psd_lcp(11, 40, 7)
+    g = torch.Generator().manual_seed(1)
+    is_z = torch.rand(40, 7, generator=g) < 0.5
+    basis = torch.where(is_z, torch.arange(7) + 7, torch.arange(7))
+    ref = _full_G(M).gather(2, basis[:, None, :].expand(40, 7, 7))
+    assert torch.equal(_basis_matrix(M, basis), ref)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_ray_detected_in_both_dtypes(dtype):
+    """A secondary ray (no blocking row) is found in float32 too (the ratio test's 'no row' marker must not
+    overflow the dtype), while the other problems of the batch still solve."""
+    M = torch.tensor([[[-1.0]], [[2.0]]], dtype=dtype)
+    q = torch.tensor([[-1.0], [-1.0]], dtype=dtype)
+    res = lemke(M, q)
+    assert res.status.tolist() == [int(LCPStatus.RAY), int(LCPStatus.SOLVED)]
+    torch.testing.assert_close(res.z[1], torch.tensor([0.5], dtype=dtype))

@@ -3,6 +3,9 @@
 Methods, side by side in one run:
   lemke_cpu_cold / lemke_cpu_warm   batched Lemke (flightstack.solvers.dual_lcp.solve_dual_qps), float64, CPU;
                                     warm = bases of the previous call, data slightly perturbed (ADMM-like)
+  ref_cpu (--ref COMMIT)            the same two with the solver files of an older commit (``git show``), for a
+                                    before/after measured in the same run (default: the first commit of the
+                                    batched Lemke, 185377e)
   lemke_cuda_cold / _warm           the same on CUDA when present
   piqp_loop                         one piqp dense solve per problem (solver reused via update()), float64
   rda_socp_pool                     RDA/OBCA-style per-(part, obstacle, step) dual SOCP, cvxpy parametrised once
@@ -37,15 +40,62 @@ from flightstack.solvers.dual_instances import random_scene, scene_to_batch  # n
 from flightstack.solvers.dual_lcp import solve_dual_qps  # noqa: E402
 from flightstack.solvers.qp_reference import PiqpDualQP  # noqa: E402
 
+OPS_PER_PIVOT = 50  # torch kernel launches per pivot iteration of lcp._pivot_batch (ratio test, pivot, bookkeeping)
 NOTE = (
-    "On a loaded machine torch's 2-thread OpenMP regions degrade badly (spin/wait against other processes); "
-    "the 1-thread rows are the robust numbers there. What limits the measured time: the pivot loop issues "
-    "~30 small torch ops per pivot (tens of us each on this CPU: Python, dispatch, OpenMP) for ~20 pivots, and "
-    "the tableau traffic (bytes column: every pivot reads and writes the (B, 13, 28) float64 tableau of the "
-    "still-active problems) is of the same order as the measured time. Warm starts replace the pivots by one "
-    "batched basis solve (torch.linalg.solve_ex, a few ms); with polish=True a second warm-started stage "
-    "(another basis solve + a few pivots) roughly doubles the warm cost."
+    "On a loaded machine torch's 2-thread OpenMP/MKL regions degrade badly (every parallel region waits for "
+    "a descheduled thread; in a separate measurement at load ~5 the LCP build alone took 131 ms on 2 threads "
+    "vs 4.5 ms on 1); the "
+    "1-thread rows are the robust numbers there, and torch.set_num_threads(1) is the recommendation for the "
+    "planner process on a shared CPU (measure both on a dedicated one: the batch is small). "
+    "What limits the measured time (cold): (1) dispatch: "
+    "every pivot iteration issues ~{ops} torch ops (min-ratio test, first-candidate pick, pivot row/column, "
+    "rank-1 update, bookkeeping) plus ~{lex} us per lexicographic tie-break call (~12 per cold solve, most "
+    "ties come from padded duplicate obstacle faces), and a small op costs "
+    "{op_us:.0f} us on this machine at this load (measured in this run), so ~{iters} iterations cost "
+    "~{disp:.1f} ms before any arithmetic; (2) tableau traffic: every iteration reads and writes the (n, B, 2n+1) "
+    "float64 tableau of the not-yet-compacted problems (bytes column: {bw:.1f} ms at 10 GB/s; the rank-1 "
+    "update reaches ~40 GB/s here, ~{upd:.0f} us per full-batch pivot at B = 2720, i.e. ~{bw4:.1f} ms); the "
+    "arithmetic itself (MFLOP column) is negligible. Together with the ~12 tie-break calls, the compaction "
+    "copies and the LCP build + certificate (~5 ms) this accounts for the measured cold time; going much "
+    "lower needs fused kernels (torch.compile or a C++/CUDA kernel), not fewer bytes. "
+    "Warm starts replace the pivots by one batched basis solve (torch.linalg.solve_ex: LU of B "
+    "13x13 matrices, ~1 us each in LAPACK) plus the dual-QP -> LCP build and the certificate (~5 ms together "
+    "at B = 2720 here); polish=True adds a second warm-started stage and roughly doubles the warm cost."
 )
+
+
+def load_reference(commit: str):
+    """``solve_dual_qps`` of the solver files at ``commit`` (lcp.py, dual_lcp.py via ``git show``), importable
+    side by side with the current ones (package ``_fsref`` in a temp dir), or None when git cannot show them."""
+    import importlib
+    import subprocess
+    import tempfile
+
+    root = Path(__file__).resolve().parents[1]
+    tmp = Path(tempfile.mkdtemp(prefix="fsref_")) / "_fsref"
+    tmp.mkdir()
+    (tmp / "__init__.py").write_text("")
+    for name in ("lcp", "dual_lcp"):
+        out = subprocess.run(["git", "show", f"{commit}:flightstack/solvers/{name}.py"], cwd=root,
+                             capture_output=True, text=True, timeout=10)
+        if out.returncode != 0:
+            print(f"--ref {commit}: cannot read {name}.py ({out.stderr.strip()}); no reference timings")
+            return None
+        (tmp / f"{name}.py").write_text(out.stdout.replace("from flightstack.solvers.lcp import",
+                                                           "from _fsref.lcp import"))
+    sys.path.insert(0, str(tmp.parent))
+    return importlib.import_module("_fsref.dual_lcp").solve_dual_qps
+
+
+def small_op_us(B: int, n: int, repeats: int = 400) -> float:
+    """Median time of one small torch op on an (n, B) float64 tensor (dispatch + loop), in us."""
+    x = torch.rand(n, B, dtype=torch.float64)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        x.clamp_min(0.5)
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts) * 1e6)
 
 
 def stats(ts: list[float]) -> dict:
@@ -64,7 +114,7 @@ def perturbed(scene: dict, rng: np.random.Generator, size: float = 1e-3) -> dict
 
 
 def time_lemke(scene: dict, device: str, repeats: int, warmup: int, rng: np.random.Generator,
-               polish: bool = True) -> dict:
+               polish: bool = True, solve_dual_qps=solve_dual_qps) -> dict:
     batch = scene_to_batch(scene, torch.float64, device)
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     for _ in range(warmup):
@@ -171,12 +221,16 @@ def time_rda(batch, scene: dict, sample: np.ndarray, threads: int) -> dict:
             "extrapolated": len(sample) < batch.B}
 
 
-def floor(B: int, n: int, pivots_total: int) -> dict:
+def floor(B: int, n: int, pivots_total: int, pivots_max: int, op_us: float) -> dict:
+    """Arithmetic / memory floor of the pivots actually done (each active problem: one rank-1 update of its
+    n x (2n+1) tableau + rhs) and the dispatch floor (iterations x ops per iteration x one small op)."""
     W = 2 * n + 2
     flops = 2 * n * W * pivots_total + 6 * n * pivots_total
     bytes_ = 8 * (2 * n * W + 4 * n) * pivots_total
     return {"pivots_total": pivots_total, "flops": flops, "bytes": bytes_,
-            "floor_ms_at_20gflops": flops / 20e9 * 1e3, "floor_ms_at_10GBps": bytes_ / 10e9 * 1e3}
+            "floor_ms_at_20gflops": flops / 20e9 * 1e3, "floor_ms_at_10GBps": bytes_ / 10e9 * 1e3,
+            "iterations": pivots_max, "ops_per_iteration": OPS_PER_PIVOT, "small_op_us": op_us,
+            "floor_ms_dispatch": pivots_max * OPS_PER_PIVOT * op_us / 1e3}
 
 
 def main(argv=None) -> int:
@@ -189,6 +243,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-polish", action="store_true",
                     help="solve_dual_qps(polish=False): one Lemke stage only (what the ADMM planner uses)")
     ap.add_argument("--grid", default=None, help="comma-separated NxMxT points, e.g. 5x32x16,5x64x16")
+    ap.add_argument("--ref", default="185377e",
+                    help="git commit whose solver files are timed side by side ('' to skip)")
     args = ap.parse_args(argv)
     import os
 
@@ -204,23 +260,34 @@ def main(argv=None) -> int:
     repeats = args.repeats or repeats
     rng = np.random.default_rng(args.seed)
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    ref_solve = load_reference(args.ref) if args.ref else None
     rows = []
     for N, M, T in grid:
         scene = random_scene(rng, N, M, T + 1, degenerate=0.5, zeta_scale=1.0)
         batch = scene_to_batch(scene)
         B = batch.B
         sample = rng.choice(B, size=min(B, n_piqp), replace=False)
-        row = {"N": N, "M": M, "T": T, "steps": T + 1, "B": B, "n": batch.n}
+        row = {"N": N, "M": M, "T": T, "steps": T + 1, "B": B, "n": batch.n,
+               "loadavg_start": list(os.getloadavg())}
+        pol = not args.no_polish
         for dev in devices:
-            row[f"lemke_{dev}"] = time_lemke(scene, dev, repeats, warmup, rng, not args.no_polish)
+            row[f"lemke_{dev}"] = time_lemke(scene, dev, repeats, warmup, rng, pol)
+        if ref_solve is not None:
+            row["ref_cpu"] = time_lemke(scene, "cpu", repeats, warmup, rng, pol, ref_solve)
         if n_threads > 1:  # the same on one thread: robust when other processes compete for the cores
             torch.set_num_threads(1)
-            row["lemke_cpu_1thread"] = time_lemke(scene, "cpu", repeats, warmup, rng, not args.no_polish)
+            row["lemke_cpu_1thread"] = time_lemke(scene, "cpu", repeats, warmup, rng, pol)
+            if ref_solve is not None:
+                row["ref_cpu_1thread"] = time_lemke(scene, "cpu", repeats, warmup, rng, pol, ref_solve)
+            row["small_op_us_1thread"] = small_op_us(B, batch.n)
             torch.set_num_threads(n_threads)
+        row["small_op_us"] = small_op_us(B, batch.n)
         row["piqp_loop"] = time_piqp(batch, sample, max(3, repeats // 5))
         row["rda_socp_pool"] = time_rda(batch, scene, rng.choice(B, size=min(B, n_rda), replace=False), 2)
         lc, lw = row["lemke_cpu"]["cold"], row["lemke_cpu"]["warm"]
-        row["floor_cold"] = floor(B, batch.n, lc["pivots_total"])
+        row["floor_cold"] = floor(B, batch.n, lc["pivots_total"], lc["pivots_max"],
+                                  row.get("small_op_us_1thread", row["small_op_us"]))
+        row["loadavg_end"] = list(os.getloadavg())
         row["ratios"] = {
             "piqp_over_lemke_cold": row["piqp_loop"]["median_ms"] / lc["median_ms"],
             "piqp_over_lemke_warm": row["piqp_loop"]["median_ms"] / lw["median_ms"],
@@ -247,33 +314,58 @@ def main(argv=None) -> int:
         "# One full dual update (float64)", "",
         f"Machine: {meta['cpu_model']}, {meta['cpu_count']} cores, torch threads {meta['torch_threads']}, "
         f"device {meta['device']}, commit {meta['git_commit']} (dirty={meta['git_dirty']}), load avg "
-        f"{meta['loadavg']}. Shared machine (others ran tests concurrently). Times: median [IQR] ms over "
-        f"{repeats} repeats; piqp / RDA extrapolated linearly from a sample. polish={not args.no_polish} "
-        f"(polish adds a second, warm-started Lemke stage at eps*1e-4).", "",
-        "| N | M | T | B | Lemke cold | Lemke warm | piqp loop | RDA SOCP (2 thr) | piqp/cold | piqp/warm "
-        "| RDA/cold | pivots (med/max) | warm 0-pivot share | fallbacks | floor (flops / bytes) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        f"{meta['loadavg']}. Shared machine (others ran tests concurrently; load average per row below). "
+        f"Times: median [IQR] ms over {repeats} repeats; piqp / RDA extrapolated linearly from a sample. "
+        f"polish={not args.no_polish} (polish adds a second, warm-started Lemke stage at eps*1e-4; the ADMM "
+        f"planner uses polish=False). 'ref' = the solver files of commit {args.ref or '-'} timed in the same "
+        "run on the same data (before/after).", "",
+        "| N | M | T | B | threads | Lemke cold | Lemke warm | ref cold | ref warm | speed-up cold/warm "
+        "| piqp loop | RDA SOCP (2 thr) | piqp/cold | piqp/warm | RDA/cold | RDA/warm | pivots (med/max) "
+        "| warm 0-pivot share | fallbacks | load avg (start, end) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def cell(d: dict) -> str:
+        return f"{d['median_ms']:.1f} [{d['iqr_ms']:.1f}]"
+
     for r in rows:
-        lc, lw, pq, rd, fl = (r["lemke_cpu"]["cold"], r["lemke_cpu"]["warm"], r["piqp_loop"], r["rda_socp_pool"],
-                              r["floor_cold"])
-        md.append(
-            f"| {r['N']} | {r['M']} | {r['T']} | {r['B']} | {lc['median_ms']:.1f} [{lc['iqr_ms']:.1f}] "
-            f"| {lw['median_ms']:.1f} [{lw['iqr_ms']:.1f}] | {pq['median_ms']:.1f} | {rd['median_ms']:.0f} "
-            f"| {r['ratios']['piqp_over_lemke_cold']:.1f}x | {r['ratios']['piqp_over_lemke_warm']:.1f}x "
-            f"| {r['ratios']['rda_over_lemke_cold']:.0f}x | {lc['pivots_median']:.0f}/{lc['pivots_max']} "
-            f"| {lw['share_zero_pivots']:.3f} | {lc['n_fallback']}/{lw['n_fallback']} "
-            f"| {fl['flops'] / 1e6:.1f} MFLOP / {fl['bytes'] / 1e6:.1f} MB ({fl['floor_ms_at_10GBps']:.2f} ms "
-            f"at 10 GB/s) |")
-        if "lemke_cpu_1thread" in r:
-            c1, w1 = r["lemke_cpu_1thread"]["cold"], r["lemke_cpu_1thread"]["warm"]
-            md.append(f"|  |  |  | 1 thread | {c1['median_ms']:.1f} [{c1['iqr_ms']:.1f}] | {w1['median_ms']:.1f} "
-                      f"[{w1['iqr_ms']:.1f}] | | | {pq['median_ms'] / c1['median_ms']:.1f}x "
-                      f"| {pq['median_ms'] / w1['median_ms']:.1f}x | | | | | |")
+        pq, rd = r["piqp_loop"], r["rda_socp_pool"]
+        for key, thr in (("", meta["torch_threads"]), ("_1thread", 1)):
+            if f"lemke_cpu{key}" not in r:
+                continue
+            lc, lw = r[f"lemke_cpu{key}"]["cold"], r[f"lemke_cpu{key}"]["warm"]
+            ref = r.get(f"ref_cpu{key}")
+            rc, rw = (cell(ref["cold"]), cell(ref["warm"])) if ref else ("-", "-")
+            sp = "-"
+            if ref:
+                sp = (f"{ref['cold']['median_ms'] / lc['median_ms']:.1f}x / "
+                      f"{ref['warm']['median_ms'] / lw['median_ms']:.1f}x")
+            first = key == ""
+            md.append(
+                f"| {r['N']} | {r['M']} | {r['T']} | {r['B']} | {thr} | {cell(lc)} | {cell(lw)} | {rc} | {rw} | {sp} "
+                f"| {pq['median_ms']:.1f} | {rd['median_ms']:.0f} | {pq['median_ms'] / lc['median_ms']:.1f}x "
+                f"| {pq['median_ms'] / lw['median_ms']:.1f}x | {rd['median_ms'] / lc['median_ms']:.0f}x "
+                f"| {rd['median_ms'] / lw['median_ms']:.0f}x "
+                f"| {lc['pivots_median']:.0f}/{lc['pivots_max']} | {lw['share_zero_pivots']:.3f} "
+                f"| {lc['n_fallback']}/{lw['n_fallback']} "
+                + (f"| {r['loadavg_start'][0]:.1f}, {r['loadavg_end'][0]:.1f} |" if first else "| |"))
         if "lemke_cuda" in r:
             gc, gw = r["lemke_cuda"]["cold"], r["lemke_cuda"]["warm"]
-            md.append(f"|  |  |  | CUDA | {gc['median_ms']:.1f} | {gw['median_ms']:.1f} | | | | | | | | | |")
-    md += ["", NOTE]
+            md.append(f"|  |  |  | CUDA | | {gc['median_ms']:.1f} | {gw['median_ms']:.1f} | | | | | | | | | | | | | |")
+    md += ["", "Floors of the cold solve (pivots actually done):", "",
+           "| N | M | T | pivots total | MFLOP | MB moved | ms at 10 GB/s | iterations x ops x small op "
+           "| dispatch floor ms |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        fl = r["floor_cold"]
+        md.append(f"| {r['N']} | {r['M']} | {r['T']} | {fl['pivots_total']} | {fl['flops'] / 1e6:.1f} "
+                  f"| {fl['bytes'] / 1e6:.1f} | {fl['floor_ms_at_10GBps']:.2f} | {fl['iterations']} x "
+                  f"{fl['ops_per_iteration']} x {fl['small_op_us']:.0f} us | {fl['floor_ms_dispatch']:.1f} |")
+    head = next((r for r in rows if (r["N"], r["M"], r["T"]) == (5, 32, 16)), rows[0])
+    fl = head["floor_cold"]
+    note = NOTE.format(ops=OPS_PER_PIVOT, lex=300, op_us=fl["small_op_us"], iters=fl["iterations"],
+                       disp=fl["floor_ms_dispatch"], bw=fl["floor_ms_at_10GBps"], upd=350,
+                       bw4=fl["floor_ms_at_10GBps"] / 4)
+    md += ["", note]
     (out / "bench_dual_update.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0

@@ -38,6 +38,11 @@ piqp/clarabel (measured worst 5.5e-8 over 54,400 random instances, median ~1e-15
 certificate at 1e-3 in float64 arithmetic, uncertified problems go to the piqp fallback): within ``1e-3``
 of the float64 reference and ``y >= -1e-3 max(1, |y|)`` (float32 eps is 1.2e-7 and ``rel = 1e-5``; use
 float64 where the multipliers matter).
+
+Cost (one full dual update, B = 2720, n = 13, measured in tools/results/bench_dual_update.md): the Lemke
+pivots dominate cold solves; warm solves are one batched basis solve plus the LCP build and the
+certificate (whose residual/gradient are reused for ``objective`` and ``nu``). Call it with
+``torch.set_num_threads(1)`` on a shared CPU (2 threads were 3-10x slower under load).
 """
 
 from __future__ import annotations
@@ -62,12 +67,12 @@ POLISH_SHRINK = 1e-4  # polishing re-solves the final basis with eps * POLISH_SH
 
 @dataclass
 class DualLCP:
-    """The LCPs of a DualQPBatch. ``M (B,n,n)`` with eps, ``M0`` without, ``q (B,n)``, ``e (B,)`` the
-    eliminated index, ``u_idx (B, n-1)`` the kept indices, ``eps (B,)``, ``row_scale (B, n)`` = ``||K_k||``
-    (the LCP is in the scaled variables ``y'_k = ||K_k|| y_k``)."""
+    """The LCPs of a DualQPBatch. ``M (B,n,n)`` with eps, ``M0`` without (None unless requested), ``q (B,n)``,
+    ``e (B,)`` the eliminated index, ``u_idx (B, n-1)`` the kept indices, ``eps (B,)``,
+    ``row_scale (B, n)`` = ``||K_k||`` (the LCP is in the scaled variables ``y'_k = ||K_k|| y_k``)."""
 
     M: torch.Tensor
-    M0: torch.Tensor
+    M0: torch.Tensor | None
     q: torch.Tensor
     e: torch.Tensor
     u_idx: torch.Tensor
@@ -113,8 +118,11 @@ def _validate(batch: DualQPBatch) -> None:
         raise ValueError(f"batch.nr: expected >= 1, got {batch.nr}")
 
 
-def dual_qp_to_lcp(batch: DualQPBatch, eps_rel: float | None = None) -> DualLCP:
-    """The paper's two-step QP -> LCP conversion, batched (shapes in the module docstring)."""
+def dual_qp_to_lcp(batch: DualQPBatch, eps_rel: float | None = None, *, with_M0: bool = True) -> DualLCP:
+    """The paper's two-step QP -> LCP conversion, batched (shapes in the module docstring).
+
+    ``with_M0=False`` skips the copy of the unregularised matrix (``DualLCP.M0 = None``; only polishing
+    needs it)."""
     K, bb, kappa = batch.K, batch.bb, batch.kappa
     B, n, _ = K.shape
     dt, dev = K.dtype, K.device
@@ -134,16 +142,21 @@ def dual_qp_to_lcp(batch: DualQPBatch, eps_rel: float | None = None) -> DualLCP:
     kt = ku / ke[:, None]
     Kt = Ku - kt[:, :, None] * Ke[:, None, :]
     bt = bb + Ke * (eta / ke)[:, None]
-    H = Kt @ Kt.transpose(1, 2)
+    # H = Kt Kt^T written straight into the (n, n) LCP matrix: a zero last row of Kt makes the bmm produce
+    # the zero last row/column (saves a strided (B, n-1, n-1) copy)
+    Kt_aug = torch.zeros((B, n, 4), dtype=dt, device=dev)
+    Kt_aug[:, : n - 1] = Kt
+    M0 = torch.bmm(Kt_aug, Kt_aug.transpose(1, 2))
     if eps_rel is None:
         eps_rel = REG_REL[dt]
-    eps = eps_rel * H.diagonal(dim1=1, dim2=2).amax(1).clamp_min(1.0)
-    M0 = torch.zeros((B, n, n), dtype=dt, device=dev)
-    M0[:, : n - 1, : n - 1] = H
+    eps = eps_rel * M0.diagonal(dim1=1, dim2=2)[:, : n - 1].amax(1).clamp_min(1.0)
     M0[:, : n - 1, n - 1] = kt
-    M0[:, n - 1, : n - 1] = -kt
-    M = M0.clone()
-    M[:, : n - 1, : n - 1] += eps[:, None, None] * torch.eye(n - 1, dtype=dt, device=dev)
+    torch.neg(kt, out=M0[:, n - 1, : n - 1])
+    if with_M0:
+        M = M0.clone()
+    else:
+        M, M0 = M0, None
+    M.diagonal(dim1=1, dim2=2)[:, : n - 1] += eps[:, None]
     q = torch.cat([torch.einsum("bnk,bk->bn", Kt, bt), (eta / ke)[:, None]], dim=1)
     return DualLCP(M=M, M0=M0, q=q, e=e, u_idx=u_idx, eps=eps, row_scale=rn)
 
@@ -154,21 +167,24 @@ def _recover_y(lcp: DualLCP, z: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return y.scatter_(1, lcp.e[:, None], w[:, n - 1 :]) / lcp.row_scale
 
 
-def _certificate_ok(batch: DualQPBatch, y: torch.Tensor, tol: float) -> torch.Tensor:
+def _certificate_ok(batch: DualQPBatch, y: torch.Tensor, tol: float, return_parts: bool = False):
     """(B,) feasibility of y (>= 0, equality) and KKT of the original QP with the equality multiplier
-    fitted on the support (relative tolerance ``tol``)."""
+    fitted on the support (relative tolerance ``tol``); with ``return_parts`` also ``(r, g, nu)``
+    (residual ``K^T y + bb``, gradient ``K r``, equality multiplier)."""
     K, bb, kappa = batch.K, batch.bb, batch.kappa
     r = torch.einsum("bnk,bn->bk", K, y) + bb
     g = torch.einsum("bnk,bk->bn", K, r)  # gradient (B, n)
-    sc = (K.abs().amax((1, 2)) ** 2 * (1.0 + y.abs().amax(1)) + K.abs().amax((1, 2)) * bb.abs().amax(1))
-    sc = sc.clamp_min(1.0)
+    kmax = K.abs().amax((1, 2))
+    yabs = y.abs().amax(1)
+    sc = (kmax ** 2 * (1.0 + yabs) + kmax * bb.abs().amax(1)).clamp_min(1.0)
     nu = _nu(batch, y, g)
     s = g - nu[:, None] * kappa
-    ymax = y.abs().amax(1).clamp_min(1.0)
+    ymax = yabs.clamp_min(1.0)
     feas = ((y >= -tol * ymax[:, None]).all(1)
             & ((kappa * y).sum(1) - batch.eta).abs().le(tol * (1.0 + (kappa.abs() * y.abs()).sum(1))))
     kkt = (s >= -tol * sc[:, None]).all(1) & ((s * y).abs().amax(1) <= tol * sc * ymax)
-    return feas & kkt & torch.isfinite(y).all(1)
+    ok = feas & kkt & torch.isfinite(y).all(1)
+    return (ok, (r, g, nu)) if return_parts else ok
 
 
 def _nu(batch: DualQPBatch, y: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -214,11 +230,12 @@ def solve_dual_qps(
         raise ValueError(f"warm_basis: expected shape {(B, n)}, got {got}")
     if warm_basis is not None:
         warm_basis = warm_basis.to(device=batch.K.device, dtype=torch.int64)
-    lcp = dual_qp_to_lcp(batch, eps_rel)
+    lcp = dual_qp_to_lcp(batch, eps_rel, with_M0=polish and batch.K.dtype == torch.float64)
     res = lemke(lcp.M, lcp.q, warm_basis=warm_basis, max_pivots=max_pivots,
                 refine=batch.K.dtype != torch.float64)
-    z, w = res.z.clone(), res.w.clone()
+    z, w = (res.z.clone(), res.w.clone()) if polish else (res.z, res.w)
     solved = res.status == int(LCPStatus.SOLVED)
+    all_solved = bool(solved.all())
     polished = torch.zeros_like(solved)
     if polish and batch.K.dtype == torch.float64:  # float32: eps * 1e-4 is below its resolution
         # where the proximal term can move the objective noticeably (eps/2 ||y'_u||^2 > POLISH_REL (1 + f)),
@@ -249,16 +266,19 @@ def solve_dual_qps(
             log.debug("solve_dual_qps: polished %d of %d candidates (%d pivots)", int(acc.numel()),
                       int(need.numel()), n_polish_pivots)
     y = _recover_y(lcp, z, w)
-    y = torch.where(solved[:, None], y, torch.zeros_like(y))
+    if not all_solved:
+        y = torch.where(solved[:, None], y, torch.zeros_like(y))
     tol = 1e-6 if batch.K.dtype == torch.float64 else 1e-3
-    cert = _certificate_ok(batch, y, tol) if batch.K.dtype == torch.float64 else torch.ones_like(solved)
-    if batch.K.dtype != torch.float64:
+    parts = None  # (r, g, nu) of y, reused below when y does not change
+    if batch.K.dtype == torch.float64:
+        cert, parts = _certificate_ok(batch, y, tol, return_parts=True)
+    else:
         # float32: certify in float64 on the float32 data (the KKT check itself must not add noise)
         b64 = DualQPBatch(batch.K.double(), batch.bb.double(), batch.kappa.double(), batch.nr, batch.no,
                           batch.shape, batch.eta)
         cert = _certificate_ok(b64, y.double(), tol)
-    finite = (torch.isfinite(batch.K).all(2).all(1) & torch.isfinite(batch.bb).all(1)
-              & torch.isfinite(batch.kappa).all(1))
+    finite = (torch.isfinite(batch.K.abs().amax((1, 2))) & torch.isfinite(batch.bb.abs().amax(1))
+              & torch.isfinite(batch.kappa.abs().amax(1)))
     bad = ~(solved & cert) & finite
     n_nonfinite = int((~finite).sum())
     if n_nonfinite:
@@ -284,14 +304,19 @@ def solve_dual_qps(
                 log.warning("solve_dual_qps: piqp fallback did not converge on problem %d", int(ids[k]))
         y[bad] = torch.as_tensor(ys, dtype=y.dtype, device=y.device)
         fb = bad
+        parts = None
     elif n_fb:
         log.warning("solve_dual_qps: %d of %d problems unsolved/uncertified and fallback=False (counts %s)",
                     n_fb, B, res.counts())
     if n_nonfinite:
         y[~finite] = torch.nan
-    r = torch.einsum("bnk,bn->bk", batch.K, y) + batch.bb
-    g = torch.einsum("bnk,bk->bn", batch.K, r)
-    nu = _nu(batch, y, g)
+        parts = None
+    if parts is None:
+        r = torch.einsum("bnk,bn->bk", batch.K, y) + batch.bb
+        g = torch.einsum("bnk,bk->bn", batch.K, r)
+        nu = _nu(batch, y, g)
+    else:
+        r, g, nu = parts
     nr, no = batch.nr, batch.no
     yv = y.reshape(N, Mo, T, n)
     return DualQPSolution(

@@ -2,10 +2,20 @@
 
 LCP(M, q): find ``z >= 0`` with ``w = M z + q >= 0`` and ``w^T z = 0``.
 
-All problems of a batch pivot in lockstep on one contiguous tableau ``(B, n, 2n+2)`` with columns
-``[w (n) | z (n) | z0 | rhs]``, each with its own alive mask; finished problems are frozen (their
-rank-1 update is multiplied by 0) and the tableau is compacted only when fewer than half of its
-problems are still pivoting. Covering vector ``d = 1``.
+All problems of a batch pivot in lockstep on one contiguous tableau with columns ``[w (n) | z (n) | z0]``
+plus a separate rhs, each problem with its own alive mask; finished problems are frozen (their rank-1
+update is multiplied by 0) and the tableau is compacted when fewer than 60% of its problems are still
+pivoting. Covering vector ``d = 1``.
+
+Speed (CPU; the loop is bound by per-op dispatch and by tableau traffic, not by flops): the tableau is
+stored ``(n, B, 2n+1)`` so the pivot rows of all problems are one ``index_select`` of contiguous rows, the
+entering columns one flat ``index_select``, the rank-1 update one ``addcmul_`` and compaction a copy of
+contiguous rows; the ratio test and the candidate pick use float arithmetic masks and float min
+reductions (``torch.where`` / ``masked_fill`` / integer ``argmax`` are 5-20x slower on CPU); the
+lexicographic tie-break only runs on the sub-batch that has a tie. The pivot sequence (and hence every
+result) is identical to the first, batch-first implementation (commit 185377e). On a shared CPU run
+torch with one thread (``torch.set_num_threads(1)``): two OpenMP threads made the same solve 3-10x
+slower under load (tools/results/bench_dual_update.md).
 
 Ties in the ratio test: the artificial variable ``z0`` leaves whenever it is among the minimisers
 (Drake's UnrevisedLemkeSolver rule: the solve ends there), otherwise the lexicographic rule on the rows
@@ -107,10 +117,23 @@ def _valid_basis(basis: torch.Tensor, n: int) -> torch.Tensor:
     return ok & (cnt == 1).all(1)
 
 
-def basis_solve(M: torch.Tensor, q: torch.Tensor, basis: torch.Tensor, tol: float | None = None):
+def _basis_matrix(M: torch.Tensor, bas: torch.Tensor) -> torch.Tensor:
+    """Columns ``bas`` (B, n) of ``[I, -M]`` (B, n, n) without forming ``[I, -M, -1]``: a gather of M's columns
+    and a one-hot add (arithmetic masks; ``torch.where`` is slower on CPU)."""
+    n = M.shape[1]
+    isz = bas >= n
+    GB = M.gather(2, (bas - n).clamp_min(0)[:, None, :].expand_as(M))
+    GB.mul_(isz.to(M.dtype).neg_()[:, None, :])
+    ar = torch.arange(n, device=M.device)
+    return GB.add_(ar[None, :, None] == bas[:, None, :])
+
+
+def basis_solve(M: torch.Tensor, q: torch.Tensor, basis: torch.Tensor, tol: float | None = None,
+                scale: torch.Tensor | None = None):
     """Solve the basis system of complementary bases at once.
 
-    Args: M (B, n, n), q (B, n), basis (B, n) int64 (entries ``-1`` or invalid rows -> not ok).
+    Args: M (B, n, n), q (B, n), basis (B, n) int64 (entries ``-1`` or invalid rows -> not ok);
+    scale (B,) ``max(|M|, |q|)`` per problem when known (computed otherwise).
     Returns: ``(z (B, n), w (B, n), ok (B,))`` where ok means the basis system was solved cleanly and
     the basic values are ``>= -tol * scale`` (a certified LCP solution, up to rounding).
     """
@@ -119,13 +142,14 @@ def basis_solve(M: torch.Tensor, q: torch.Tensor, basis: torch.Tensor, tol: floa
         tol = _tols(M.dtype)[2]
     valid = _valid_basis(basis, n)
     bas = torch.where(valid[:, None], basis, torch.arange(n, device=M.device).expand(B, n))
-    G = _full_G(M)
-    GB = G.gather(2, bas[:, None, :].expand(B, n, n))
+    GB = _basis_matrix(M, bas)
     x, info = torch.linalg.solve_ex(GB, q)
-    scale = torch.maximum(M.abs().amax((1, 2)), q.abs().amax(1)).clamp_min(torch.finfo(M.dtype).tiny)
-    vals = torch.zeros((B, 2 * n + 1), dtype=M.dtype, device=M.device).scatter_(1, bas, x)
-    z, w = vals[:, n : 2 * n], vals[:, :n]
-    res = (torch.einsum("bij,bj->bi", M, z) + q - w).abs().amax(1)
+    if scale is None:
+        scale = torch.maximum(M.abs().amax((1, 2)), q.abs().amax(1))
+    scale = scale.clamp_min(torch.finfo(M.dtype).tiny)
+    vals = torch.zeros((B, 2 * n), dtype=M.dtype, device=M.device).scatter_(1, bas, x)
+    z, w = vals[:, n:], vals[:, :n]
+    res = torch.baddbmm(q.unsqueeze(2), M, z.unsqueeze(2)).squeeze(2).sub_(w).abs_().amax(1)
     ok = (
         valid
         & (info == 0)
@@ -134,20 +158,6 @@ def basis_solve(M: torch.Tensor, q: torch.Tensor, basis: torch.Tensor, tol: floa
         & (res <= tol * scale * (1.0 + z.abs().amax(1)))
     )
     return z, w, ok
-
-
-def _lexico_pick(T: torch.Tensor, col: torch.Tensor, cand: torch.Tensor, n: int, tie: float,
-                 inf: torch.Tensor) -> torch.Tensor:
-    """Lexicographic min over candidate rows of ``B^-1[i, :] / col_i`` (sub-batch). Returns row (k,)."""
-    L = (T[:, :, :n] / col[:, :, None]).masked_fill_(~cand[:, :, None], inf)  # (k, n, n)
-    for c in range(n):
-        v = L[:, :, c]
-        keep = v <= v.amin(1, keepdim=True) + tie
-        L.masked_fill_(~keep[:, :, None], inf)
-        cand = cand & keep
-        if c % 2 == 1 and bool((cand.sum(1) <= 1).all()):
-            break
-    return cand.to(torch.int8).argmax(1)
 
 
 def lemke(
@@ -211,31 +221,43 @@ def lemke(
         max_pivots = max(50, 10 * n)
     piv_tol, tie_tol, acc_tol = _tols(dt)
 
-    finite = torch.isfinite(M).all(2).all(1) & torch.isfinite(q).all(1)
-    scale = torch.maximum(M.abs().amax((1, 2)), q.abs().amax(1))
+    # one pass over M: non-finite entries propagate into the per-problem max (NaN / inf)
+    sM = M.abs().amax((1, 2))
+    sq = q.abs().amax(1)
+    finite = torch.isfinite(sM) & torch.isfinite(sq)
+    scale = torch.maximum(sM, sq)
     scale = torch.where(finite & (scale > 0), scale, torch.ones_like(scale))
-    Mn = torch.where(finite[:, None, None], M / scale[:, None, None], torch.zeros_like(M))
-    qn = torch.where(finite[:, None], q / scale[:, None], torch.ones_like(q))
+    Mn = M / scale[:, None, None]  # rows of non-finite problems are never used
+    qn = q / scale[:, None]
     ar_n = torch.arange(n, device=dev)
 
     # trivial: q >= 0 -> z = 0
-    triv = finite & (qn >= 0).all(1)
+    triv = finite & (q >= 0).all(1)
     todo = finite & ~triv
-    z_out[triv] = 0.0
-    w_out[triv] = q[triv]
-    status[triv] = int(LCPStatus.SOLVED)
-    basis_out[triv] = ar_n
+    if bool(triv.any()):
+        z_out[triv] = 0.0
+        w_out[triv] = q[triv]
+        status[triv] = int(LCPStatus.SOLVED)
+        basis_out[triv] = ar_n
 
     n_warm_pivoted = 0
     if warm_basis is not None and bool(todo.any()):
         idx = todo.nonzero().squeeze(1)
-        wb = warm_basis[idx].to(torch.int64)
-        zw, ww, okw = basis_solve(Mn[idx], qn[idx], wb, acc_tol)
-        acc = idx[okw]
-        z_out[acc] = zw[okw]
-        w_out[acc] = ww[okw] * scale[acc, None]
+        full = idx.numel() == B
+        wb = warm_basis.to(torch.int64) if full else warm_basis[idx].to(torch.int64)
+        Ms, qs = (Mn, qn) if full else (Mn[idx], qn[idx])
+        zw, ww, okw = basis_solve(Ms, qs, wb, acc_tol, scale=torch.ones(idx.shape, dtype=dt, device=dev))
+        if bool(okw.all()):
+            acc = idx
+            z_out[acc] = zw
+            w_out[acc] = ww * scale[acc, None]
+            basis_out[acc] = wb
+        else:
+            acc = idx[okw]
+            z_out[acc] = zw[okw]
+            w_out[acc] = ww[okw] * scale[acc, None]
+            basis_out[acc] = wb[okw]
         status[acc] = int(LCPStatus.SOLVED)
-        basis_out[acc] = wb[okw]
         todo[acc] = False
         # the rest: Lemke started from the warm basis (tableau B^-1 [I, -M, q], covering vector B 1)
         rej, wbr = idx[~okw], wb[~okw]
@@ -269,8 +291,9 @@ def lemke(
 
     idx = todo.nonzero().squeeze(1)
     if idx.numel() > 0:
-        _pivot_batch(Mn[idx], qn[idx], idx, n, max_pivots, piv_tol, tie_tol, z_out, w_out, status,
-                     pivots, basis_out, scale)
+        full = idx.numel() == B
+        _pivot_batch(Mn if full else Mn[idx], qn if full else qn[idx], idx, n, max_pivots, piv_tol, tie_tol,
+                     z_out, w_out, status, pivots, basis_out, scale)
         # re-solve solved problems from their final basis (accuracy), where that is clean
         sol = idx[status[idx] == int(LCPStatus.SOLVED)]
         if refine and sol.numel() > 0:
@@ -281,97 +304,153 @@ def lemke(
     return LemkeResult(z_out, w_out, status, pivots, basis_out)
 
 
+_IBIG = 1024.0  # row-index offset for "first candidate" by a float min (exact in float32/64 for n < 1024)
+
+
+def _lexico_pick(L: torch.Tensor, cand: torch.Tensor, tie: float) -> torch.Tensor:
+    """Lexicographic min over the candidate rows of ``B^-1[i, :] / col_i`` (sub-batch): column by column,
+    keep the candidates within ``tie`` of the column's minimum over the remaining ones.
+
+    Args: L (k, n, n) rows ``B^-1[i, :] / col_i``, cand (k, n) bool. Returns the row (k,)."""
+    n = L.shape[1]
+    for c in range(n):
+        v = L[:, :, c].masked_fill(~cand, torch.inf)
+        cand = cand & (v <= v.amin(1, keepdim=True) + tie)
+        if c % 2 == 1 and bool((cand.sum(1) <= 1).all()):
+            break
+    return cand.to(torch.int8).argmax(1)
+
+
 def _pivot_batch(Mn, qn, idx, n, max_pivots, piv_tol, tie_tol, z_out, w_out, status, pivots, basis_out, scale,
                  T0=None, basis0=None):
     """Lemke on the sub-batch ``idx`` (all with some rhs < 0), cold from ``[I, -M, -1, q]`` or from a given
-    tableau ``T0 (Ba, n, 2n+2)`` with basis ``basis0``; writes results in place."""
+    tableau ``T0 (Ba, n, 2n+2)`` with basis ``basis0 (Ba, n)``; writes results in place.
+
+    Layout (measured fastest on CPU): the tableau ``[w | z | z0]`` is ``T (n, Ba, 2n+1)`` (row-major over
+    tableau rows, then problems), so the pivot rows of all problems are one ``index_select`` of contiguous
+    rows and the rank-1 update is one ``addcmul_``; the rhs is a separate contiguous ``(n, Ba)`` (the ratio
+    test then runs on contiguous memory); compaction selects contiguous rows."""
     Ba = int(idx.numel())
-    W = 2 * n + 2
+    W = 2 * n + 1
     if T0 is None:
         dev, dt = Mn.device, Mn.dtype
-        T = torch.empty((Ba, n, W), dtype=dt, device=dev)
-        T[:, :, :n] = torch.eye(n, dtype=dt, device=dev)
-        T[:, :, n : 2 * n] = -Mn
+        T = torch.empty((n, Ba, W), dtype=dt, device=dev)
+        T[:, :, :n] = torch.eye(n, dtype=dt, device=dev)[:, None, :]
+        torch.neg(Mn.transpose(0, 1), out=T[:, :, n : 2 * n])
         T[:, :, 2 * n] = -1.0
-        T[:, :, 2 * n + 1] = qn
-        basis = torch.arange(n, device=dev).repeat(Ba, 1)
+        rhs = qn.t().contiguous()
+        basis = torch.arange(n, device=dev)[:, None].repeat(1, Ba)
     else:
-        T, basis = T0, basis0.clone()
-        dev, dt = T.device, T.dtype
-        qn = T[:, :, W - 1]
+        dev, dt = T0.device, T0.dtype
+        T = T0[:, :, :W].transpose(0, 1).contiguous()
+        rhs = T0[:, :, W].t().contiguous()
+        basis = basis0.t().contiguous()
     z0id = 2 * n
-    inf = torch.tensor(torch.inf, dtype=dt, device=dev)
     SOLVED, RAY = int(LCPStatus.SOLVED), int(LCPStatus.RAY)
+    ar_n = torch.arange(n, device=dev)[:, None]  # (n, 1)
+    ar_nf = ar_n.to(dt)
+    big = 0.25 * torch.finfo(dt).max  # ratio of a non-positive entering-column entry (>> any real ratio)
+
+    def bases(m: int) -> tuple[torch.Tensor, torch.Tensor]:
+        arb = torch.arange(m, device=dev)
+        return arb, ar_n * (m * W) + arb * W  # problem ids, flat offsets of T[i, b, 0]
+
+    def z0weight(z0r: torch.Tensor) -> torch.Tensor:
+        return (ar_n == z0r[None]).to(dt).mul_(2.0 * _IBIG).add_(_IBIG)  # (n, m)
+
+    arb, colbase = bases(Ba)
 
     # first pivot: z0 enters at the last most-negative q_i (lexico-positive start); z0 then stays in
     # that row until it leaves (which ends the solve)
-    qmin = qn.amin(1, keepdim=True)
-    candq = qn <= qmin + tie_tol * (1.0 + qmin.abs())
-    z0r = (n - 1) - candq.flip(1).to(torch.int8).argmax(1)
+    qmin = rhs.amin(0)
+    candq = rhs <= qmin + tie_tol * (1.0 + qmin.abs())
+    z0r = (candq.to(dt) * _IBIG + ar_nf).amax(0).sub_(_IBIG).clamp_min_(0).to(torch.int64)  # last candidate
+    z0w = z0weight(z0r)
     r = z0r
     enter = torch.full((Ba,), z0id, dtype=torch.int64, device=dev)
     alive = torch.ones((Ba,), dtype=torch.bool, device=dev)
     npiv = torch.zeros((Ba,), dtype=torch.int64, device=dev)
     stat = torch.full((Ba,), int(LCPStatus.MAX_PIVOTS), dtype=torch.int64, device=dev)
-    gidx = idx.clone()  # global ids of the rows of T
-    ar = torch.arange(Ba, device=dev)
+    gidx = idx.clone()  # global ids of the problems of T
     done = torch.zeros_like(alive)
+    n_alive = Ba
 
-    def flush(sel: torch.Tensor) -> None:
-        g = gidx[sel]
-        bas = basis[sel]
-        rhs = T[sel, :, W - 1]
-        vals = torch.zeros((g.numel(), 2 * n + 1), dtype=dt, device=dev).scatter_(1, bas, rhs)
+    def flush(sel: torch.Tensor | None) -> None:
+        """Write the problems ``sel`` (indices into the current batch; None = all) to the outputs."""
+        if sel is None:
+            g, bas, st, npv, rh = gidx, basis.t(), stat, npiv, rhs.t()
+        else:
+            g, bas, st, npv = gidx[sel], basis.index_select(1, sel).t(), stat[sel], npiv[sel]
+            rh = rhs.index_select(1, sel).t()
+        vals = torch.zeros((g.numel(), 2 * n + 1), dtype=dt, device=dev).scatter_(1, bas, rh)
         z_out[g] = vals[:, n : 2 * n]
         w_out[g] = vals[:, :n] * scale[g, None]
-        st = stat[sel]
         status[g] = st
-        pivots[g] = npiv[sel]
-        basis_out[g] = torch.where((st == SOLVED)[:, None], bas, torch.full_like(bas, -1))
+        pivots[g] = npv
+        basis_out[g] = torch.where((st == SOLVED)[:, None], bas, -1)
 
     for it in range(max_pivots):
-        col = T[ar, :, enter]  # (Ba, n) entering column
+        m = T.shape[1]
+        col = T.view(-1).index_select(0, (colbase + enter).view(-1)).view(n, m)  # entering column (n, m)
         if it > 0:
-            pos = col > piv_tol
-            ratio = torch.where(pos, T[:, :, W - 1].clamp_min(0.0).div_(col), inf)
-            rmin = ratio.amin(1, keepdim=True)
-            cand = ratio <= rmin.mul(1.0 + tie_tol).add_(tie_tol)  # inf rows never pass (rmin finite)
-            ray = torch.isinf(rmin.squeeze(1)).logical_and_(alive)
+            # min-ratio test with arithmetic masks (torch.where / masked_fill / integer reductions are
+            # 5-20x slower than float arithmetic on CPU): rows with col <= piv_tol get ratio >= BIG
+            ratio = rhs.clamp_min(0.0).div_(col.clamp_min(0.5 * piv_tol)).add_(col <= piv_tol, alpha=big)
+            rmin = ratio.amin(0)
+            candf = (ratio <= rmin.mul(1.0 + tie_tol).add_(tie_tol)).to(dt)  # (n, m) 0/1
+            ray = (rmin >= 0.5 * big).logical_and_(alive)
             if bool(ray.any()):
                 stat.masked_fill_(ray, RAY)
                 alive = alive & ~ray
-                cand &= alive[:, None]
-            hasz0 = cand.gather(1, z0r[:, None]).squeeze(1)
-            r = torch.where(hasz0, z0r, cand.to(torch.int8).argmax(1))
-            ties = alive & ~hasz0 & (cand.sum(1) > 1)
+                candf.mul_(alive)
+                n_alive = -1  # some problem of this batch is frozen
+            # first candidate row, or z0's row when it is a candidate: one float min over
+            # key = i - cand * (IBIG + 2 IBIG [i == z0 row])
+            kmin = (ar_nf - candf * z0w).amin(0)
+            hasz0 = kmin < -2.0 * _IBIG
+            r = torch.where(hasz0, z0r, kmin.add_(_IBIG).clamp_(0, n - 1).to(torch.int64))
+            ties = candf.sum(0) > 1.5
+            if n_alive < m:
+                ties &= alive
+            ties &= ~hasz0
             if bool(ties.any()):
                 sub = ties.nonzero().squeeze(1)
-                r[sub] = _lexico_pick(T[sub], col[sub], cand[sub], n, tie_tol, inf)
+                Bi = (T[:, sub, :n] / col[:, sub, None]).transpose(0, 1)  # (k, n, n) rows B^-1[i, :] / col_i
+                r[sub] = _lexico_pick(Bi, candf[:, sub].t() > 0.5, tie_tol)
             done = alive & hasz0
         # pivot on (r, enter): T -= coef (x) prow with coef = col, coef[r] = col[r] - 1
-        pr = col[ar, r]
-        prow = T[ar, r].div_(torch.where(alive, pr, torch.ones_like(pr))[:, None])  # (Ba, W)
-        col[ar, r] = pr - 1.0
-        col.mul_(alive[:, None])
-        T.addcmul_(col[:, :, None], prow[:, None, :], value=-1.0)
-        leaving = basis[ar, r]
-        basis[ar, r] = torch.where(alive, enter, leaving)
+        rr = r[None]
+        pr = col.gather(0, rr).squeeze(0)
+        pr_safe = torch.where(alive, pr, 1.0)
+        prow = T.view(n * m, W).index_select(0, r * m + arb).div_(pr_safe[:, None])  # (m, W)
+        rrow = rhs.gather(0, rr).squeeze(0).div_(pr_safe)
+        col.scatter_(0, rr, (pr - 1.0)[None])
+        if n_alive < m:
+            col.mul_(alive)
+        T.addcmul_(col[:, :, None], prow[None], value=-1.0)
+        rhs.addcmul_(col, rrow[None], value=-1.0)
+        leaving = basis.gather(0, rr).squeeze(0)
+        basis.scatter_(0, rr, (enter if n_alive == m else torch.where(alive, enter, leaving))[None])
         npiv += alive
         if it > 0:
             stat.masked_fill_(done, SOLVED)
             alive = alive & ~done
-        enter = torch.where(leaving < n, leaving + n, leaving - n)
+        enter = leaving.add_(n).remainder_(2 * n)  # complement of the leaving variable (z0 leaving: done)
         n_alive = int(alive.sum())
         if n_alive == 0:
             break
-        if n_alive * 2 < T.shape[0] and T.shape[0] > 32:
-            flush(~alive)
+        if n_alive * 5 < m * 3 and m > 128:  # compact below 60% alive (contiguous row copies)
+            flush((~alive).nonzero().squeeze(1))
             keep = alive.nonzero().squeeze(1)
-            T = T[keep]
-            basis, enter, npiv, stat, gidx, z0r = (x[keep] for x in (basis, enter, npiv, stat, gidx, z0r))
+            T = T.index_select(1, keep)
+            rhs = rhs.index_select(1, keep)
+            basis = basis.index_select(1, keep)
+            enter, npiv, stat, gidx, z0r = (x[keep] for x in (enter, npiv, stat, gidx, z0r))
             alive = torch.ones((keep.numel(),), dtype=torch.bool, device=dev)
-            ar = torch.arange(keep.numel(), device=dev)
-    flush(torch.ones_like(alive))
+            arb, colbase = bases(int(keep.numel()))
+            z0w = z0weight(z0r)
+            n_alive = int(keep.numel())
+    flush(None)
     nbad = int((stat != SOLVED).sum())
     if nbad:
         log.info("lemke: %d of %d pivoted problems not solved (RAY/MAX_PIVOTS)", nbad, Ba)
