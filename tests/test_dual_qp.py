@@ -173,7 +173,7 @@ def test_warm_start_same_solution_fewer_pivots():
 def test_fallback_is_counted_and_logged(caplog):
     """Force every problem through the piqp path (pivot cap 1): counted, logged, still correct."""
     batch, _ = random_dual_batch(13, 1, 4, 3)
-    with caplog.at_level("WARNING"):
+    with caplog.at_level("DEBUG", logger="flightstack.solvers.dual_lcp"):
         sol = solve_dual_qps(batch, max_pivots=1)
     n_unsolved = int((sol.status != 0).sum())
     assert n_unsolved > 0 and sol.n_fallback >= n_unsolved
@@ -189,7 +189,7 @@ def test_nonfinite_problems_invalid_not_raised(caplog):
     K = batch.K.clone()
     K[2, 7, 0] = float("nan")
     bad = DualQPBatch(K, batch.bb, batch.kappa, batch.nr, batch.no, batch.shape)
-    with caplog.at_level("WARNING"):
+    with caplog.at_level("DEBUG", logger="flightstack.solvers.dual_lcp"):
         sol = solve_dual_qps(bad)
     assert int(sol.status[2]) == int(LCPStatus.INVALID) and bool(torch.isnan(sol.y[2]).all())
     assert "non-finite" in caplog.text
@@ -210,3 +210,19 @@ def test_cuda_matches_cpu():
     torch.testing.assert_close(gpu.objective.cpu(), cpu.objective, rtol=1e-6, atol=1e-8)
     warm = solve_dual_qps(gb, warm_basis=gpu.basis)
     assert int(warm.pivots.sum()) <= int(gpu.pivots.sum()) // 10
+
+
+def test_fallback_warnings_are_rate_limited(caplog):
+    """A 10 Hz loop hitting the fallback every call logs one WARNING per period, the rest at DEBUG."""
+    from flightstack.solvers import dual_lcp
+
+    dual_lcp._last_warn.clear()
+    dual_lcp._suppressed.clear()
+    batch, _ = random_dual_batch(13, 1, 2, 2)
+    with caplog.at_level("DEBUG", logger="flightstack.solvers.dual_lcp"):
+        for _ in range(4):
+            sol = solve_dual_qps(batch, max_pivots=1)
+            assert sol.n_fallback > 0
+    warnings = [r for r in caplog.records if r.levelname == "WARNING" and "re-solved by piqp" in r.message]
+    debugs = [r for r in caplog.records if r.levelname == "DEBUG" and "re-solved by piqp" in r.getMessage()]
+    assert len(warnings) == 1 and len(debugs) == 3

@@ -48,6 +48,8 @@ certificate (whose residual/gradient are reused for ``objective`` and ``nu``). C
 from __future__ import annotations
 
 import logging
+import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +61,24 @@ from flightstack.solvers.lcp import LCPStatus, lemke
 __all__ = ["DualLCP", "DualQPSolution", "dual_qp_to_lcp", "solve_dual_qps", "REG_REL"]
 
 log = logging.getLogger(__name__)
+
+_WARN_PERIOD_S = 5.0
+_last_warn: dict[str, float] = {}
+_suppressed: dict[str, int] = {}
+
+
+def _warn(key: str, msg: str, *args: object) -> None:
+    """WARNING at most once per ``_WARN_PERIOD_S`` per kind (a 10 Hz loop must not flood the log); the rest go to
+    DEBUG and the number suppressed is appended to the next warning. Every event is still counted by the caller
+    (``DualQPSolution.n_fallback``)."""
+    now = time.monotonic()
+    if now - _last_warn.get(key, -math.inf) >= _WARN_PERIOD_S:
+        n = _suppressed.pop(key, 0)
+        _last_warn[key] = now
+        log.warning(msg + (f" (+{n} similar in the last {_WARN_PERIOD_S:.0f} s)" if n else ""), *args)
+    else:
+        _suppressed[key] = _suppressed.get(key, 0) + 1
+        log.debug(msg, *args)
 
 REG_REL = {torch.float64: 1e-8, torch.float32: 1e-5}
 POLISH_REL = 1e-10  # polish where eps/2 ||y'_u||^2 > POLISH_REL * (1 + objective)
@@ -282,13 +302,13 @@ def solve_dual_qps(
     bad = ~(solved & cert) & finite
     n_nonfinite = int((~finite).sum())
     if n_nonfinite:
-        log.warning("solve_dual_qps: %d of %d problems have non-finite data: status INVALID, y = NaN",
+        _warn("nonfinite", "solve_dual_qps: %d of %d problems have non-finite data: status INVALID, y = NaN",
                     n_nonfinite, B)
     fb = torch.zeros_like(solved)
     n_fb = int(bad.sum())
     if n_fb and fallback:
         counts = res.counts()
-        log.warning("solve_dual_qps: %d of %d problems re-solved by piqp (lemke status counts %s, "
+        _warn("fallback", "solve_dual_qps: %d of %d problems re-solved by piqp (lemke status counts %s, "
                     "%d solved but failed the certificate)", n_fb, B, counts, int((solved & ~cert).sum()))
         from flightstack.solvers.qp_reference import PiqpDualQP
 
@@ -301,12 +321,12 @@ def solve_dual_qps(
         for k in range(len(ids)):
             ys[k], _, ok = ref.solve(Kn[k], bbn[k], kn[k], batch.eta)
             if not ok:
-                log.warning("solve_dual_qps: piqp fallback did not converge on problem %d", int(ids[k]))
+                _warn("piqp", "solve_dual_qps: piqp fallback did not converge on problem %d", int(ids[k]))
         y[bad] = torch.as_tensor(ys, dtype=y.dtype, device=y.device)
         fb = bad
         parts = None
     elif n_fb:
-        log.warning("solve_dual_qps: %d of %d problems unsolved/uncertified and fallback=False (counts %s)",
+        _warn("nofallback", "solve_dual_qps: %d of %d problems unsolved/uncertified and fallback=False (counts %s)",
                     n_fb, B, res.counts())
     if n_nonfinite:
         y[~finite] = torch.nan
