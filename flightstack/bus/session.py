@@ -1,6 +1,6 @@
 """Zenoh sessions from explicit configuration: loopback endpoints, no scouting.
 
-Every session in flightstack comes from :func:`zenoh_config` (never ``zenoh.Config()`` defaults, which
+Every session in flightstack comes from :func:`zenoh_config` (never the zenoh default configuration, which
 listen on all interfaces and scout by multicast). Endpoints must name an IP literal; non-loopback
 addresses are refused unless ``allow_non_loopback=True``. Multicast and gossip scouting are always off,
 so peers only meet through the ``listen`` / ``connect`` endpoints given. ``connect`` endpoints are
@@ -98,17 +98,21 @@ def zenoh_config(
         raise BusConfigError(
             f"retry_period_init_ms/retry_period_max_ms: got {retry_period_init_ms}/{retry_period_max_ms}, "
             "expected 0 < init <= max")
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("listen/endpoints", json.dumps(listen))
-    cfg.insert_json5("connect/endpoints", json.dumps(connect))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
-    cfg.insert_json5("connect/retry", json.dumps({
-        "period_init_ms": int(retry_period_init_ms),
-        "period_max_ms": int(retry_period_max_ms),
-        "period_increase_factor": 2,
-    }))
+    # The whole configuration in one document: explicit endpoints, no scouting of any kind.
+    document = {
+        "mode": mode,
+        "listen": {"endpoints": listen},
+        "connect": {
+            "endpoints": connect,
+            "retry": {
+                "period_init_ms": int(retry_period_init_ms),
+                "period_max_ms": int(retry_period_max_ms),
+                "period_increase_factor": 2,
+            },
+        },
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    cfg = zenoh.Config.from_json5(json.dumps(document))
     return cfg
 
 
