@@ -1,0 +1,283 @@
+"""Onboard configuration: one TOML file, validated field by field.
+
+Every section and key is a frozen dataclass field below; ``deploy/jetson/flightstack.toml`` documents each
+default (a test checks that file parses to exactly ``OnboardConfig()``). Validation errors raise
+:class:`ConfigError` naming the key (``link.url``), the value and what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - JetPack 6 ships Python 3.10
+    import tomli as tomllib
+
+
+
+class ConfigError(ValueError):
+    """Invalid onboard configuration; the message names the key, the value and what was expected."""
+
+
+def _f(default: Any, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+       choices: tuple[Any, ...] | None = None, doc: str = "") -> Any:
+    """A dataclass field with validation metadata (range, choices)."""
+    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "doc": doc}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    name: str = _f("uav0", doc="vehicle name: Zenoh keys flightstack/<name>/...")
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    url: str = _f("udpin://127.0.0.1:14540", doc="udpin://IP:PORT, udpout://IP:PORT or serial:///dev/X:BAUD")
+    allow_non_loopback: bool = _f(False, doc="UDP hosts other than 127.0.0.0/8 (a vehicle network)")
+    autopilot: str = _f("px4", choices=("px4", "ardupilot"))
+    target_system: int = _f(1, lo=1, hi=255)
+    target_component: int = _f(1, lo=0, hi=255)
+    source_system: int = _f(1, lo=1, hi=255)
+    source_component: int = _f(191, lo=1, hi=255, doc="191 = MAV_COMP_ID_ONBOARD_COMPUTER")
+    heartbeat_hz: float = _f(1.0, lo=0.0, lo_open=True, hi=50.0)
+    connect_timeout_s: float = _f(10.0, lo=0.0, lo_open=True, doc="WAIT_LINK reports after this long (keeps waiting)")
+    link_timeout_s: float = _f(1.5, lo=0.0, lo_open=True, doc="no heartbeat for this long = link lost")
+    telemetry_timeout_s: float = _f(0.5, lo=0.0, lo_open=True, doc="no position for this long = telemetry lost")
+    command_retry_s: float = _f(1.0, lo=0.0, lo_open=True, doc="resend an unacknowledged arm/mode command")
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    file: str = _f("mission.json", doc="mission JSON (reference, goal, static obstacles); relative to the config")
+    start: str = _f("pilot", choices=("pilot", "auto"),
+                    doc="pilot: wait for the pilot to arm and select OFFBOARD; auto: arm and take off")
+    takeoff_alt_m: float = _f(1.0, lo=0.2, hi=100.0, doc="takeoff altitude above the start position")
+    takeoff_climb_mps: float = _f(0.8, lo=0.0, lo_open=True, hi=5.0)
+    goal_tolerance_m: float = _f(0.5, lo=0.0, lo_open=True)
+    at_goal: str = _f("land", choices=("land", "hold"))
+    land_hold_s: float = _f(1.0, lo=0.0, doc="hold at the goal this long before landing")
+    arm_timeout_s: float = _f(10.0, lo=0.0, lo_open=True)
+    takeoff_timeout_s: float = _f(20.0, lo=0.0, lo_open=True)
+    land_timeout_s: float = _f(30.0, lo=0.0, lo_open=True)
+    time_limit_s: float = _f(0.0, lo=0.0, doc="0 = the mission file's limit")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    name: str = _f("scale_admm", doc="registry name: scale_admm (alias proposed), obca, rda")
+    options: dict = _f({}, doc="keyword arguments for flightstack.planners.registry.make_planner")
+    min_plan_alpha: float = _f(1.0, lo=0.0, doc="a plan whose min alpha* is below this is unsafe (not sent)")
+    max_fallback_plans: int = _f(10, lo=1, doc="consecutive fallback/unsafe plans before FAILSAFE")
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    loop_hz: float = _f(10.0, lo=0.0, lo_open=True, hi=100.0, doc="MPC loop rate (deadline = 1/loop_hz)")
+    setpoint_hz: float = _f(20.0, lo=20.0, hi=250.0, doc="setpoint streamer rate")
+    preoffboard_s: float = _f(1.0, lo=0.0, hi=10.0, doc="stream setpoints this long before OFFBOARD")
+
+
+@dataclass(frozen=True)
+class ObstaclesConfig:
+    source: str = _f("mission", choices=("mission", "zenoh"))
+    connect: list = _f(["tcp/127.0.0.1:7447"], doc="Zenoh endpoints to connect to")
+    listen: list = _f([], doc="Zenoh endpoints to listen on")
+    timeout_s: float = _f(1.0, lo=0.0, lo_open=True, doc="obstacle data older than this = stale")
+    publish: bool = _f(False, doc="publish flightstack/<name>/state, plan, status on this Zenoh session")
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    action: str = _f("hold", choices=("hold", "land"), doc="what FAILSAFE does in the air")
+    recover: bool = _f(True, doc="return to TRACK once a transient fault clears")
+    recover_after_s: float = _f(1.0, lo=0.0)
+    hold_timeout_s: float = _f(30.0, lo=0.0, lo_open=True, doc="land after holding this long")
+    on_link_return: str = _f("resume", choices=("resume", "hold"))
+    on_restart_in_air: str = _f("hold", choices=("resume", "hold"),
+                                doc="process started while the vehicle flies: never re-arm or take off")
+    on_sigterm: str = _f("land", choices=("land", "handback"))
+    sigterm_hold_s: float = _f(1.0, lo=0.0)
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    rrd_path: str = _f("", doc="write a Rerun .rrd here ('' = off); relative to the config")
+    summary_path: str = _f("", doc="write a JSON summary on exit ('' = off)")
+
+
+@dataclass(frozen=True)
+class SystemdConfig:
+    notify: bool = _f(True, doc="sd_notify READY/WATCHDOG/STATUS when NOTIFY_SOCKET is set")
+
+
+@dataclass(frozen=True)
+class OnboardConfig:
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+    obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    systemd: SystemdConfig = field(default_factory=SystemdConfig)
+    base_dir: str = field(default=".", compare=False, repr=False)  # the config file's folder
+
+    def resolve_path(self, p: str) -> Path:
+        """A path from the config, relative to the config file's folder."""
+        path = Path(p).expanduser()
+        return path if path.is_absolute() else Path(self.base_dir) / path
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d.pop("base_dir", None)
+        return d
+
+
+SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(OnboardConfig)
+                             if f.name != "base_dir"}  # type: ignore[misc]
+
+
+def _type_name(t: Any) -> str:
+    return {str: "a string", int: "an integer", float: "a number", bool: "true/false", list: "an array",
+            dict: "a table"}.get(t, str(t))
+
+
+def _check_value(key: str, value: Any, tp: Any, meta: dict[str, Any]) -> Any:
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected {_type_name(float)}, got {type(value).__name__} {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected {_type_name(int)}, got {type(value).__name__} {value!r}")
+    elif tp in (str, bool, list, dict):
+        if not isinstance(value, tp) or (tp is not bool and isinstance(value, bool)):
+            raise ConfigError(f"{key}: expected {_type_name(tp)}, got {type(value).__name__} {value!r}")
+        if tp is list and not all(isinstance(v, str) for v in value):
+            raise ConfigError(f"{key}: expected an array of strings, got {value!r}")
+    lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{key}: {value!r} is not one of {', '.join(repr(c) for c in choices)}")
+    if lo is not None and (value < lo or (meta.get("lo_open") and value <= lo)):
+        op = ">" if meta.get("lo_open") else ">="
+        raise ConfigError(f"{key}: {value!r} out of range (expected {op} {lo})")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{key}: {value!r} out of range (expected <= {hi})")
+    return value
+
+
+def _build_section(name: str, cls: type, table: Any) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{name}]: expected a table, got {type(table).__name__} {table!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in table.items():
+        if key not in fields:
+            raise ConfigError(f"unknown key '{name}.{key}' (known keys in [{name}]: {', '.join(fields)})")
+        kwargs[key] = _check_value(f"{name}.{key}", value, hints[key], dict(fields[key].metadata))
+    return cls(**kwargs)
+
+
+def _validate_cross(cfg: OnboardConfig) -> None:
+    from flightstack.link.connection import LinkUrlError, parse_url
+
+    try:
+        parse_url(cfg.link.url, allow_non_loopback=cfg.link.allow_non_loopback)
+    except LinkUrlError as exc:
+        raise ConfigError(f"link.url: {exc}") from None
+    if cfg.timing.setpoint_hz < 2 * cfg.timing.loop_hz:
+        raise ConfigError(f"timing.setpoint_hz: {cfg.timing.setpoint_hz} must be at least twice "
+                          f"timing.loop_hz ({cfg.timing.loop_hz})")
+    if cfg.link.telemetry_timeout_s <= 1.0 / cfg.timing.loop_hz:
+        raise ConfigError(f"link.telemetry_timeout_s: {cfg.link.telemetry_timeout_s} must exceed one loop period "
+                          f"({1.0 / cfg.timing.loop_hz:.3f} s)")
+    if (cfg.obstacles.source == "zenoh" or cfg.obstacles.publish) and not (cfg.obstacles.connect or
+                                                                           cfg.obstacles.listen):
+        raise ConfigError("obstacles.connect: source is 'zenoh' (or publish = true) but no endpoints are given "
+                          "(connect or listen)")
+    for ep in [*cfg.obstacles.connect, *cfg.obstacles.listen]:
+        if not ep.startswith(("tcp/", "udp/", "unixsock-stream/")):
+            raise ConfigError(f"obstacles endpoints: {ep!r} is not a Zenoh endpoint (expected e.g. tcp/127.0.0.1:7447)")
+    if not cfg.vehicle.name or "/" in cfg.vehicle.name or "*" in cfg.vehicle.name:
+        raise ConfigError(f"vehicle.name: {cfg.vehicle.name!r}: expected a non-empty name without '/' or '*'")
+
+
+def config_from_dict(data: dict[str, Any], *, base_dir: str | Path = ".") -> OnboardConfig:
+    """Validate a parsed TOML document and build the config (missing keys take their defaults)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"config: expected a table, got {type(data).__name__}")
+    sections = {}
+    for name, table in data.items():
+        if name not in SECTIONS:
+            raise ConfigError(f"unknown section [{name}] (known sections: {', '.join(SECTIONS)})")
+        sections[name] = _build_section(name, SECTIONS[name], table)
+    cfg = OnboardConfig(**sections, base_dir=str(base_dir))
+    _validate_cross(cfg)
+    return cfg
+
+
+def loads_config(text: str, *, base_dir: str | Path = ".", source: str = "<string>") -> OnboardConfig:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
+    return config_from_dict(data, base_dir=base_dir)
+
+
+def load_config(path: str | Path) -> OnboardConfig:
+    """Read and validate a TOML config file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"config file {str(path)!r}: cannot read: {exc.strerror or exc}") from exc
+    return loads_config(text, base_dir=path.resolve().parent, source=str(path))
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    return str(v)
+
+
+def dumps_config(cfg: OnboardConfig) -> str:
+    """Serialise a config to TOML (round-trips through :func:`loads_config`)."""
+    lines = []
+    for name in SECTIONS:
+        section = getattr(cfg, name)
+        lines.append(f"[{name}]")
+        for f in dataclasses.fields(section):
+            lines.append(f"{f.name} = {_toml_value(getattr(section, f.name))}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def field_docs() -> dict[str, str]:
+    """``section.key -> doc`` for every documented key (used by the sample config test)."""
+    out = {}
+    for name, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            out[f"{name}.{f.name}"] = f.metadata.get("doc", "")
+    return out

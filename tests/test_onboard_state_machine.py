@@ -1,0 +1,436 @@
+"""The onboard state machine as a pure class: every transition, failsafe and the pilot-respect rules."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightstack.onboard.config import OnboardConfig, config_from_dict
+from flightstack.onboard.state_machine import (
+    EXIT_HANDED_BACK,
+    EXIT_MISSION_FAILED,
+    EXIT_OK,
+    Fault,
+    MissionStateMachine,
+    Observation,
+    Phase,
+)
+
+DT = 0.1
+
+
+def cfg(**sections) -> OnboardConfig:
+    base = {"mission": {"start": "auto"}}
+    for k, v in sections.items():
+        base.setdefault(k, {}).update(v)
+    return config_from_dict(base)
+
+
+class Sim:
+    """Drives a state machine with observations; a minimal vehicle responds to its commands."""
+
+    def __init__(self, config: OnboardConfig) -> None:
+        self.sm = MissionStateMachine(config)
+        self.t = 0.0
+        self.obs = Observation(now_s=0.0, link_ok=True, telemetry_ok=True, pos_enu_m=(0.0, 0.0, 0.0), mode="posctl")
+        self.decisions = []
+        self.commands = []
+
+    def set(self, **kw) -> None:
+        self.obs = dataclasses.replace(self.obs, **kw)
+
+    def step(self, n: int = 1, **kw):
+        self.set(**kw)
+        d = None
+        for _ in range(n):
+            self.t += DT
+            self.obs = dataclasses.replace(self.obs, now_s=self.t)
+            d = self.sm.step(self.obs)
+            self.decisions.append(d)
+            self.commands.extend(d.commands)
+            if d.exit_code is not None:
+                break
+        return d
+
+    def respond(self, d) -> None:
+        """The vehicle obeys commands instantly."""
+        for c in d.commands:
+            if c == ("set_mode", "offboard"):
+                self.set(offboard=True, autopilot_hold=False, landing=False, mode="offboard")
+            elif c == ("set_mode", "hold"):
+                self.set(offboard=False, autopilot_hold=True, landing=False, mode="hold")
+            elif c == ("arm",):
+                self.set(armed=True)
+            elif c == ("land",):
+                self.set(offboard=False, landing=True, mode="land")
+
+    def run_until(self, phase: Phase, limit_s: float = 30.0, **kw):
+        self.set(**kw)
+        d = None
+        while self.t < limit_s:
+            d = self.step()
+            self.respond(d)
+            if self.sm.phase == phase or d.exit_code is not None:
+                return d
+        raise AssertionError(f"did not reach {phase}; at {self.sm.phase} {self.sm.fault}")
+
+    def fly_to_track(self):
+        self.run_until(Phase.TAKEOFF)
+        d = self.step()
+        assert d.stream == "hold" and d.setpoint.pos_enu_m[2] > 0.0
+        self.set(in_air=True, pos_enu_m=(0.0, 0.0, 1.0))
+        d = self.step()
+        assert self.sm.phase == Phase.TRACK and d.mission_start == "zero"
+        return d
+
+
+def test_nominal_auto_mission_sequence():
+    s = Sim(cfg())
+    d = s.step(link_ok=False)
+    assert d.phase == Phase.WAIT_LINK and d.stream == "none" and d.commands == []
+    d = s.step(link_ok=True)
+    assert d.phase == Phase.STREAM_SETPOINTS and d.stream == "hold"
+    assert d.setpoint.pos_enu_m == (0.0, 0.0, 0.0)
+    # pre-offboard streaming: no mode command before preoffboard_s (1 s)
+    d = s.step(8)
+    assert all(c == [] for c in (x.commands for x in s.decisions))
+    s.run_until(Phase.ARM)
+    assert ("set_mode", "offboard") in s.commands
+    first_mode_t = next(t for t, _f, to, _r in s.sm.transitions if to.startswith("ARM"))
+    assert first_mode_t >= 1.0
+    s.run_until(Phase.TAKEOFF)
+    assert ("arm",) in s.commands and ("takeoff", 1.0) in s.commands
+    # climb ramp: the setpoint rises at takeoff_climb_mps
+    zs = [s.step().setpoint.pos_enu_m[2] for _ in range(5)]
+    assert all(b > a for a, b in zip(zs, zs[1:], strict=False)) and zs[-1] <= 1.0
+    s.set(in_air=True, pos_enu_m=(0.0, 0.0, 0.9))
+    d = s.step()
+    assert d.phase == Phase.TRACK and d.stream == "plan" and d.run_planner and d.clock_running
+    assert d.mission_start == "zero"
+    d = s.step(5)
+    assert d.phase == Phase.TRACK and d.mission_start is None
+    s.set(goal_reached=True, pos_enu_m=(0.0, 5.0, 1.0))
+    d = s.step()
+    assert d.phase == Phase.LAND and d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 5.0, 1.0)
+    assert not d.clock_running and not d.run_planner
+    # land command after land_hold_s
+    n_before = len(s.commands)
+    d = s.step(9)
+    assert ("land",) not in s.commands[n_before:]
+    d = s.step(2)
+    assert ("land",) in s.commands[n_before:]
+    s.set(landing=True, offboard=False, mode="land")
+    d = s.step()
+    assert d.stream == "none" and d.phase == Phase.LAND
+    d = s.step(in_air=False, armed=False, pos_enu_m=(0.0, 5.0, 0.0))
+    assert d.phase == Phase.DONE and d.exit_code == EXIT_OK and s.sm.outcome == "landed at the goal"
+    # DONE is final
+    assert s.step().exit_code == EXIT_OK
+
+
+def test_wait_state_waits_for_the_landed_state():
+    s = Sim(cfg())
+    d = s.step(5, landed_known=False)
+    assert d.phase == Phase.WAIT_STATE and d.stream == "none"
+    d = s.step(landed_known=True)
+    assert d.phase == Phase.STREAM_SETPOINTS
+
+
+def test_pilot_start_never_arms_or_sets_mode():
+    s = Sim(cfg(mission={"start": "pilot"}))
+    d = s.step(40)
+    assert s.sm.phase == Phase.STREAM_SETPOINTS and d.stream == "hold"
+    assert s.commands == []
+    assert any("waiting for the pilot" in e for x in s.decisions for e in x.events)
+    s.set(offboard=True, mode="offboard")
+    s.step()
+    assert s.sm.phase == Phase.ARM
+    d = s.step(200)  # no arm timeout when the pilot arms
+    assert s.sm.phase == Phase.ARM and ("arm",) not in s.commands
+    s.set(armed=True)
+    d = s.step()
+    assert s.sm.phase == Phase.TAKEOFF and d.stream == "hold"
+
+
+def test_arm_timeout_ends_mission_on_ground():
+    s = Sim(cfg(mission={"start": "auto", "arm_timeout_s": 2.0}))
+    s.run_until(Phase.ARM)
+    d = s.step(40, armed=False)  # vehicle never arms (we do not respond)
+    assert d.phase == Phase.DONE and d.exit_code == EXIT_MISSION_FAILED
+    assert s.commands.count(("arm",)) >= 2  # retried
+    assert "not armed" in s.sm.outcome
+
+
+def test_pilot_override_in_track_stops_commanding_forever():
+    s = Sim(cfg())
+    s.fly_to_track()
+    s.step(3)
+    d = s.step(offboard=False, mode="posctl")
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.PILOT_OVERRIDE and d.stream == "none"
+    assert any("stopped commanding" in e for e in d.events)
+    n = len(s.commands)
+    # even when OFFBOARD comes back (pilot flips the switch), we do not take control again
+    d = s.step(50, offboard=True, mode="offboard")
+    assert s.sm.fault == Fault.PILOT_OVERRIDE and d.stream == "none" and not d.run_planner
+    assert len(s.commands) == n
+    d = s.step(5, in_air=False, armed=False, offboard=False, mode="posctl")
+    assert d.phase == Phase.DONE and d.exit_code == EXIT_HANDED_BACK
+
+
+@pytest.mark.parametrize("mode_ok", ["offboard", "hold"])
+def test_restart_in_air_resume_never_arms_or_takes_off(mode_ok):
+    s = Sim(cfg(failsafe={"on_restart_in_air": "resume"}))
+    s.set(armed=True, in_air=True, pos_enu_m=(1.0, 2.0, 1.5), offboard=mode_ok == "offboard",
+          autopilot_hold=mode_ok == "hold", mode=mode_ok)
+    d = s.step()
+    assert d.phase == Phase.STREAM_SETPOINTS and d.stream == "hold" and d.setpoint.pos_enu_m == (1.0, 2.0, 1.5)
+    d = s.run_until(Phase.TRACK)
+    assert d.mission_start == "nearest" and d.stream == "plan"
+    assert ("arm",) not in s.commands and not any(c[0] == "takeoff" for c in s.commands)
+    assert (("set_mode", "offboard") in s.commands) == (mode_ok == "hold")
+
+
+def test_restart_in_air_hold_and_pilot_mode():
+    s = Sim(cfg(failsafe={"on_restart_in_air": "hold"}))
+    s.set(armed=True, in_air=True, pos_enu_m=(1.0, 2.0, 1.5), offboard=True, mode="offboard")
+    d = s.step(20)
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.RESTART_IN_AIR and d.stream == "hold"
+    assert d.setpoint.pos_enu_m == (1.0, 2.0, 1.5) and s.commands == []
+    # restarted while the pilot flies in POSCTL: even "resume" must not grab control
+    s2 = Sim(cfg(failsafe={"on_restart_in_air": "resume"}))
+    s2.set(armed=True, in_air=True, pos_enu_m=(1.0, 2.0, 1.5), offboard=False, mode="posctl")
+    d = s2.step(30)
+    assert d.stream == "none" and s2.commands == [] and s2.sm.fault == Fault.RESTART_IN_AIR
+    assert any("keeps control" in e for x in s2.decisions for e in x.events)
+
+
+def test_telemetry_timeout_holds_last_position_and_recovers():
+    s = Sim(cfg())
+    s.fly_to_track()
+    s.set(pos_enu_m=(0.0, 3.0, 1.0))
+    s.step(2)
+    d = s.step(telemetry_ok=False)
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.TELEMETRY_TIMEOUT
+    assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 3.0, 1.0)
+    assert not d.clock_running and not d.run_planner
+    d = s.step(20)
+    assert d.fault == Fault.TELEMETRY_TIMEOUT and d.setpoint.pos_enu_m == (0.0, 3.0, 1.0)
+    d = s.step(5, telemetry_ok=True, pos_enu_m=(0.0, 3.1, 1.0))
+    assert d.phase == Phase.FAILSAFE  # needs recover_after_s of clean data
+    d = s.step(8)
+    assert d.phase == Phase.TRACK and d.stream == "plan" and d.clock_running
+    assert s.commands.count(("arm",)) == 1
+
+
+def test_telemetry_timeout_without_recover_then_hold_timeout_lands():
+    s = Sim(cfg(failsafe={"recover": False, "hold_timeout_s": 3.0}))
+    s.fly_to_track()
+    s.step(telemetry_ok=False)
+    d = s.step(10, telemetry_ok=True)
+    assert d.phase == Phase.FAILSAFE
+    s.run_until(Phase.LAND)
+    d = s.step(12)
+    assert ("land",) in s.commands
+
+
+def test_planner_fallbacks_enter_failsafe_and_recover():
+    s = Sim(cfg(planner={"max_fallback_plans": 3}))
+    s.fly_to_track()
+    d = s.step(2, plan_ok=False)
+    assert d.phase == Phase.TRACK and d.stream == "plan"
+    d = s.step(plan_ok=False)
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.PLANNER and d.stream == "hold" and d.run_planner
+    d = s.step(3, plan_ok=False)
+    assert d.fault == Fault.PLANNER
+    d = s.step(12, plan_ok=True)
+    assert d.phase == Phase.TRACK
+    # a good plan in between resets the count
+    s.step(2, plan_ok=False)
+    s.step(plan_ok=True)
+    d = s.step(2, plan_ok=False)
+    assert d.phase == Phase.TRACK
+
+
+def test_stale_obstacles_failsafe():
+    s = Sim(cfg())
+    s.fly_to_track()
+    d = s.step(obstacles_ok=False)
+    assert d.fault == Fault.STALE_OBSTACLES and d.stream == "hold" and not d.run_planner
+    d = s.step(15, obstacles_ok=True)
+    assert d.phase == Phase.TRACK
+
+
+def test_link_loss_and_return_resumes_from_autopilot_hold():
+    s = Sim(cfg())
+    s.fly_to_track()
+    s.set(pos_enu_m=(0.0, 2.0, 1.0))
+    d = s.step(link_ok=False, telemetry_ok=False)
+    assert d.fault == Fault.LINK_LOST and d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 2.0, 1.0)
+    # the autopilot's own failsafe switched to HOLD meanwhile: not a pilot override
+    d = s.step(10, offboard=False, autopilot_hold=True, mode="hold")
+    assert d.fault == Fault.LINK_LOST
+    n = len(s.commands)
+    d = s.step(link_ok=True, telemetry_ok=True)
+    assert ("set_mode", "offboard") in s.commands[n:] and d.stream == "hold"
+    s.respond(d)
+    d = s.run_until(Phase.TRACK)
+    assert d.stream == "plan"
+
+
+def test_telemetry_timeout_escalates_to_link_loss_and_resumes():
+    """Link loss shows first as a telemetry timeout (0.5 s < 1.5 s); the autopilot's HOLD after it is no override."""
+    s = Sim(cfg())
+    s.fly_to_track()
+    s.set(pos_enu_m=(0.0, 2.0, 1.0))
+    d = s.step(telemetry_ok=False)
+    assert d.fault == Fault.TELEMETRY_TIMEOUT
+    d = s.step(10, link_ok=False)
+    assert d.fault == Fault.LINK_LOST and d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 2.0, 1.0)
+    s.set(offboard=False, autopilot_hold=True, mode="hold")
+    d = s.step(link_ok=True, telemetry_ok=True)
+    assert d.fault == Fault.LINK_LOST and ("set_mode", "offboard") in d.commands
+    s.respond(d)
+    d = s.run_until(Phase.TRACK)
+    assert d.stream == "plan" and s.commands.count(("arm",)) == 1
+
+
+def test_link_return_hold_option_hands_back():
+    s = Sim(cfg(failsafe={"on_link_return": "hold"}))
+    s.fly_to_track()
+    s.step(3, link_ok=False)
+    n = len(s.commands)
+    d = s.step(link_ok=True, offboard=False, autopilot_hold=True, mode="hold")
+    assert d.fault == Fault.PILOT_OVERRIDE and d.stream == "none"
+    d = s.step(20)
+    assert d.stream == "none" and s.commands[n:] == []
+
+
+def test_link_return_still_offboard_recovers():
+    s = Sim(cfg())
+    s.fly_to_track()
+    s.step(5, link_ok=False)
+    d = s.step(15, link_ok=True)
+    assert d.phase == Phase.TRACK
+
+
+def test_sigterm_in_track_holds_then_lands():
+    s = Sim(cfg(failsafe={"sigterm_hold_s": 1.0}))
+    s.fly_to_track()
+    s.set(pos_enu_m=(0.0, 4.0, 1.0))
+    d = s.step(stop_requests=1)
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.STOP_REQUESTED and d.stream == "hold"
+    assert d.setpoint.pos_enu_m == (0.0, 4.0, 1.0) and d.exit_code is None
+    d = s.step(8)
+    assert ("land",) not in s.commands
+    d = s.run_until(Phase.LAND)
+    d = s.step()
+    s.respond(d)
+    assert ("land",) in s.commands
+    d = s.step(in_air=False, armed=False)
+    assert d.exit_code == EXIT_OK and "stop request" in s.sm.outcome
+
+
+def test_sigterm_handback_sets_hold_mode_and_exits():
+    s = Sim(cfg(failsafe={"on_sigterm": "handback", "sigterm_hold_s": 0.5}))
+    s.fly_to_track()
+    s.step(stop_requests=1)
+    d = s.run_until(Phase.DONE)
+    assert d.exit_code == EXIT_OK and ("set_mode", "hold") in s.commands and ("land",) not in s.commands
+    assert d.stream == "none"
+
+
+def test_sigterm_on_ground_and_second_signal():
+    s = Sim(cfg())
+    s.step(3)
+    d = s.step(stop_requests=1)
+    assert d.phase == Phase.DONE and d.exit_code == EXIT_OK and s.commands == []
+    s = Sim(cfg(failsafe={"sigterm_hold_s": 5.0}))
+    s.fly_to_track()
+    s.step(stop_requests=1)
+    d = s.step(stop_requests=2)
+    s.respond(d)
+    d = s.run_until(Phase.DONE)
+    assert ("set_mode", "hold") in s.commands and d.exit_code == EXIT_OK and s.t < 10
+
+
+def test_mission_time_limit_lands_with_failure_code():
+    s = Sim(cfg())
+    s.fly_to_track()
+    d = s.step(mission_over=True)
+    assert d.phase == Phase.LAND
+    for _ in range(15):
+        s.respond(s.step())
+    assert ("land",) in s.commands
+    d = s.step(in_air=False, armed=False)
+    assert d.exit_code == EXIT_MISSION_FAILED and "time limit" in s.sm.outcome
+
+
+def test_at_goal_hold_keeps_tracking_past_the_time_limit_until_stopped():
+    s = Sim(cfg(mission={"at_goal": "hold"}))
+    s.fly_to_track()
+    d = s.step(goal_reached=True)
+    assert d.phase == Phase.TRACK and any("holding there" in e for e in d.events)
+    d = s.step(20, mission_over=True)
+    assert d.phase == Phase.TRACK and d.stream == "plan"
+    s.step(stop_requests=1)
+    s.run_until(Phase.LAND)
+    for _ in range(15):
+        s.respond(s.step())
+    d = s.step(in_air=False, armed=False)
+    assert d.exit_code == EXIT_OK
+
+
+def test_failsafe_action_land():
+    s = Sim(cfg(failsafe={"action": "land"}))
+    s.fly_to_track()
+    d = s.step(telemetry_ok=False)
+    assert d.phase == Phase.LAND
+
+
+obs_strategy = st.fixed_dictionaries({
+    "link_ok": st.booleans(), "telemetry_ok": st.booleans(), "armed": st.booleans(), "in_air": st.booleans(),
+    "offboard": st.booleans(), "autopilot_hold": st.booleans(), "landing": st.booleans(),
+    "obstacles_ok": st.booleans(), "plan_ok": st.sampled_from([None, True, False]),
+    "goal_reached": st.booleans(), "stop_requests": st.sampled_from([0, 0, 0, 0, 1, 2]),
+    "z": st.floats(0.0, 3.0),
+})
+
+
+@settings(max_examples=60, deadline=None)
+@given(seq=st.lists(st.tuples(obs_strategy, st.integers(1, 15)), min_size=1, max_size=25),
+       start=st.sampled_from(["auto", "pilot"]), restart=st.sampled_from(["resume", "hold"]))
+def test_invariants_under_random_observations(seq, start, restart):
+    """Never arm or take off in the air; after a pilot override never command again; stop requests end."""
+    sm = MissionStateMachine(cfg(mission={"start": start}, failsafe={"on_restart_in_air": restart}))
+    t = 0.0
+    overridden = False
+    stop_seen = None
+    for o, n in seq:
+        z = o.pop("z")
+        stops = o.pop("stop_requests")
+        if stop_seen is not None:
+            stops = max(stops, 1)
+        for _ in range(n):
+            t += DT
+            obs = Observation(now_s=t, pos_enu_m=(0.0, 0.0, z), mode="x", stop_requests=stops, **o)
+            d = sm.step(obs)
+            if stops and stop_seen is None:
+                stop_seen = t
+            if obs.in_air:
+                assert ("arm",) not in d.commands
+            if overridden:
+                assert d.commands == [] and d.stream == "none"
+            if d.fault == Fault.PILOT_OVERRIDE:
+                overridden = True
+            assert d.stream in ("none", "hold", "plan")
+            if d.stream == "hold":
+                assert d.setpoint is not None
+            if d.exit_code is not None:
+                assert sm.phase == Phase.DONE
+                return
+    if stop_seen is not None:
+        # a stop request finishes within hold + handback/land budget (when it keeps being observed)
+        assert t - stop_seen <= 1.0 + 3.0 + 30.0 + 3.5 + 1.0 or sm.phase == Phase.DONE
