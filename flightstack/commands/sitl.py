@@ -1,0 +1,852 @@
+"""`flightstack sitl`: a full simulated flight with every part in its own process, talking over loopback.
+
+Processes: the mock PX4 autopilot (``flightstack sim-autopilot``, real MAVLink 2 over UDP, rotorpy plant in
+real time), the obstacle source (publishes the scenario's obstacles over Zenoh, ``tcp/127.0.0.1``) and the
+onboard process (``flightstack run --config``, exactly what runs on the Jetson). This process only
+orchestrates them (and, with ``--fault``, relays the MAVLink traffic to inject link faults), then judges the
+flight from the autopilot's ground truth: collision by the exact scale test on the flown poses, goal reached,
+navigation time, cost, the 10 Hz loop's deadline misses, the largest setpoint gap measured at the autopilot,
+solve-time statistics.
+
+Exit code 0 only on success (goal reached, landed, no collision), 1 on a failed flight, 2 on bad arguments.
+``--save DIR`` writes ``flight.json``, ``trajectory.npz`` (the autopilot's ground truth) and ``world.json``
+like ``flightstack fly --save``, plus the processes' logs, the onboard summary and the .rrd recording.
+
+Faults (``--fault KIND@T[:ARG]``, T in seconds after tracking starts; repeatable):
+``link-loss@T:D`` (no traffic either way for D s), ``setpoint-loss@T:D`` (onboard -> autopilot dropped),
+``telemetry-freeze@T:D`` (autopilot -> onboard dropped except HEARTBEAT/COMMAND_ACK), ``telemetry-stale@T:D``
+(telemetry keeps arriving but every message is a replay of the last one before T), ``obstacle-loss@T:D``
+(the obstacle source process is stopped with SIGSTOP for D s, so the onboard's obstacle data goes stale),
+``pilot-mode@T:MODE`` (a ground station switches the autopilot to MODE, e.g. POSCTL), ``sigterm@T``
+(SIGTERM to the onboard process), ``restart@T`` (SIGKILL the onboard process, i.e. a crash, and start it
+again while the vehicle flies; the times of faults listed after it count from the restarted process's return to
+tracking).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import math
+import os
+import re
+import select
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+EXIT_SUCCESS, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+FAULT_KINDS = ("link-loss", "setpoint-loss", "telemetry-freeze", "telemetry-stale", "obstacle-loss", "pilot-mode",
+               "sigterm", "restart")
+PASS_DURING_FREEZE = {0, 77, 253}  # HEARTBEAT, COMMAND_ACK, STATUSTEXT
+TRACK_PATTERN = re.compile(r"-> TRACK")
+PILOT_WAIT_PATTERN = re.compile(r"waiting for the pilot to select OFFBOARD")
+SITL_BUDGET_S = 0.06  # scale_admm compute budget per plan in SITL (its default 0.08 s leaves the loop no slack)
+
+
+# ---------------------------------------------------------------------------------------------- arguments
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="wall", help="world to fly (sim.world: paper, wall, gap, corridor)")
+    parser.add_argument("--seed", type=int, default=0, help="scenario seed")
+    parser.add_argument("--planner", default="scale_admm", help="planner name (flightstack.planners.registry)")
+    parser.add_argument("--planner-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="planner option (VALUE parsed as JSON, else a string); repeatable. Default for "
+                        f"scale_admm: budget_s={SITL_BUDGET_S} (room for the rest of the 100 ms loop)")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="overrides",
+                        help="onboard config override, e.g. failsafe.on_sigterm=handback (VALUE as JSON/string)")
+    parser.add_argument("--headless", action="store_true", help="do not open a Rerun viewer on the recording")
+    parser.add_argument("--save", default=None, metavar="DIR", help="write flight.json, trajectory.npz, world.json "
+                        "(+ logs, onboard summary, flight.rrd) into DIR")
+    parser.add_argument("--fault", action="append", default=[], metavar="KIND@T[:ARG]",
+                        help=f"inject a fault T s after tracking starts; KIND in {', '.join(FAULT_KINDS)}")
+    parser.add_argument("--timeout", type=float, default=None, metavar="S",
+                        help="wall-clock limit for the whole flight (default: scenario limit + 60 s)")
+    parser.add_argument("--autopilot-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for `flightstack sim-autopilot`, one token per use "
+                        "(e.g. --autopilot-arg=--gust-std=0.5)")
+    parser.add_argument("--pilot-start", action="store_true", help="fly with mission.start = 'pilot' (the deployed "
+                        "default): a ground station selects OFFBOARD and arms, as the pilot would")
+    parser.add_argument("--nice", type=int, default=0, metavar="N",
+                        help="run the SITL processes at this nice value (e.g. -5 on a busy machine; < 0 needs root): "
+                        "on the vehicle the autopilot and the onboard computer do not share CPUs with other work")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--result-json", default=None, metavar="FILE", help="write the full result as JSON")
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str
+    t_s: float
+    arg: str = ""
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.arg) if self.arg else 0.0
+
+
+def parse_fault(text: str) -> Fault:
+    """``KIND@T[:ARG]`` -> Fault (ValueError naming the problem)."""
+    kind, at, rest = text.partition("@")
+    if not at or kind not in FAULT_KINDS:
+        raise ValueError(f"--fault {text!r}: expected KIND@T[:ARG] with KIND in {', '.join(FAULT_KINDS)}")
+    t_s, _, arg = rest.partition(":")
+    try:
+        t = float(t_s)
+    except ValueError:
+        raise ValueError(f"--fault {text!r}: T {t_s!r} is not a number") from None
+    if not (math.isfinite(t) and t >= 0):
+        raise ValueError(f"--fault {text!r}: T must be >= 0")
+    if kind in ("link-loss", "setpoint-loss", "telemetry-freeze", "telemetry-stale", "obstacle-loss"):
+        try:
+            d = float(arg)
+        except ValueError:
+            raise ValueError(f"--fault {text!r}: {kind} needs a duration, e.g. {kind}@5:2") from None
+        if not (math.isfinite(d) and d > 0):
+            raise ValueError(f"--fault {text!r}: duration must be > 0")
+    if kind == "pilot-mode":
+        from flightstack.link.profiles import FlightMode
+
+        try:
+            FlightMode[arg.upper()]
+        except KeyError:
+            raise ValueError(f"--fault {text!r}: mode {arg!r} unknown (e.g. POSCTL, HOLD, LAND)") from None
+    return Fault(kind, t, arg)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _kv(items: list[str], what: str) -> dict[str, Any]:
+    out = {}
+    for item in items:
+        key, eq, val = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"{what} {item!r}: expected KEY=VALUE")
+        out[key.strip()] = _parse_value(val)
+    return out
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# ---------------------------------------------------------------------------------------------- relay
+def mavlink_msgid(datagram: bytes) -> int | None:
+    """Message id of the first MAVLink packet in a datagram (v2 0xFD or v1 0xFE), None if not MAVLink."""
+    if len(datagram) >= 10 and datagram[0] == 0xFD:
+        return datagram[7] | (datagram[8] << 8) | (datagram[9] << 16)
+    if len(datagram) >= 6 and datagram[0] == 0xFE:
+        return datagram[5]
+    return None
+
+
+class MavlinkRelay:
+    """UDP relay between the onboard process and the autopilot that can drop traffic on command.
+
+    The autopilot sends to ``autopilot_side_port`` (its --send-port); the relay forwards to the onboard's
+    ``onboard_port`` from its own ``onboard_side`` socket, and what the onboard sends back goes to the
+    autopilot's listen port. Modes per direction: pass, drop, "freeze" (drop all but HEARTBEAT,
+    COMMAND_ACK, STATUSTEXT) or "stale" (autopilot -> onboard: each message type is replaced by its last copy
+    from before the mode was set, bytes and all: old values, old timestamps).
+    """
+
+    def __init__(self, autopilot_port: int, onboard_port: int) -> None:
+        self.autopilot_addr = ("127.0.0.1", autopilot_port)
+        self.onboard_addr = ("127.0.0.1", onboard_port)
+        self.a_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.a_sock.bind(("127.0.0.1", 0))
+        self.o_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.o_sock.bind(("127.0.0.1", 0))
+        self.autopilot_side_port = int(self.a_sock.getsockname()[1])
+        self.down = "pass"  # autopilot -> onboard
+        self.up = "pass"  # onboard -> autopilot
+        self.counts = {"down": 0, "down_dropped": 0, "up": 0, "up_dropped": 0, "down_replayed": 0}
+        self._last_down: dict[int, bytes] = {}
+        self._stale: dict[int, bytes] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mavlink-relay", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.a_sock.close()
+        self.o_sock.close()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self.a_sock, self.o_sock], [], [], 0.05)
+            except (OSError, ValueError):
+                return
+            for s in ready:
+                try:
+                    data, _addr = s.recvfrom(65535)
+                except OSError:
+                    continue
+                if s is self.a_sock:
+                    mode, key, dest, out = self.down, "down", self.onboard_addr, self.o_sock
+                else:
+                    mode, key, dest, out = self.up, "up", self.autopilot_addr, self.a_sock
+                if mode == "drop" or (mode == "freeze" and mavlink_msgid(data) not in PASS_DURING_FREEZE):
+                    self.counts[key + "_dropped"] += 1
+                    continue
+                if key == "down":
+                    mid = mavlink_msgid(data)
+                    if mode == "stale" and mid is not None and mid not in PASS_DURING_FREEZE:
+                        if self._stale is None:
+                            self._stale = dict(self._last_down)
+                        if mid in self._stale:
+                            data = self._stale[mid]
+                            self.counts["down_replayed"] += 1
+                    elif mode != "stale":
+                        self._stale = None
+                        if mid is not None:
+                            self._last_down[mid] = data
+                self.counts[key] += 1
+                with contextlib.suppress(OSError):
+                    out.sendto(data, dest)
+
+
+def send_pilot_command(autopilot_port: int, command: int, params: tuple[float, ...]) -> None:
+    """A ground station (system 255, as the pilot) sends COMMAND_LONG ``command`` to the autopilot (3 copies)."""
+    from flightstack.link.connection import mavlink_dialect
+
+    mav_mod = mavlink_dialect()
+    mav = mav_mod.MAVLink(None, srcSystem=255, srcComponent=190)
+    p = list(params) + [0.0] * (7 - len(params))
+    data = mav_mod.MAVLink_command_long_message(1, 1, command, 0, *p).pack(mav)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for _ in range(3):
+            s.sendto(data, ("127.0.0.1", autopilot_port))
+            time.sleep(0.05)
+
+
+def send_pilot_mode(autopilot_port: int, mode_name: str) -> None:
+    """A ground station (system 255) asks the autopilot for ``mode_name`` with MAV_CMD_DO_SET_MODE."""
+    from flightstack.link.profiles import FlightMode, PX4Profile
+
+    cmd = PX4Profile().set_mode_command(FlightMode[mode_name.upper()])
+    send_pilot_command(autopilot_port, cmd.command, cmd.params)
+
+
+# ---------------------------------------------------------------------------------------------- obstacle source
+def serve_obstacles(mission_path: str, endpoint: str, vehicle: str, rate_hz: float,
+                    stop: threading.Event) -> dict[str, Any]:
+    """Publish the mission's obstacles as full snapshots on flightstack/<vehicle>/obstacles until ``stop``;
+    meanwhile count what the onboard publishes (state / plan / status) on the same session."""
+    from flightstack.bus import FleetView, ObstaclePublisher, open_session, zenoh_config
+    from flightstack.onboard.mission import load_mission
+
+    mission = load_mission(mission_path)
+    session = open_session(zenoh_config(listen=[endpoint]))
+    seen: dict[str, Any] = {"snapshots": 0, "state": 0, "plan": 0, "status": 0, "phases": []}
+    lock = threading.Lock()
+
+    def on_message(topic: str, msg: Any) -> None:
+        with lock:
+            seen[topic] += 1
+            if topic == "status" and (not seen["phases"] or seen["phases"][-1] != msg.mode):
+                seen["phases"].append(msg.mode)
+
+    fleet = FleetView(session, on_message=on_message)
+    try:
+        with ObstaclePublisher(session, vehicle) as pub:
+            ids = [o.name or f"obs{j:02d}" for j, o in enumerate(mission.obstacles)]
+            while not stop.is_set():
+                pub.publish(mission.obstacles, stamp_s=time.time(), ids=ids)
+                seen["snapshots"] += 1
+                stop.wait(1.0 / rate_hz)
+    finally:
+        fleet.close()
+        session.close()
+    with lock:
+        return dict(seen)
+
+
+def _obstacle_source_main(argv: list[str]) -> int:
+    """``python -m flightstack.commands.sitl obstacles MISSION ENDPOINT VEHICLE RATE``: the obstacle process."""
+    logging.basicConfig(level=logging.WARNING)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    mission, endpoint, vehicle, rate = argv
+    sys.stdout.write(f"obstacle source: {mission} on {endpoint} for {vehicle}\n")
+    sys.stdout.flush()
+    seen = serve_obstacles(mission, endpoint, vehicle, float(rate), stop)
+    sys.stdout.write(f"obstacle source: published {seen['snapshots']} snapshots\n")
+    sys.stdout.write("BUS " + json.dumps(seen) + "\n")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- processes
+class Child:
+    """A child process with its combined output teed to a log file and scanned for patterns."""
+
+    def __init__(self, name: str, cmd: list[str], env: dict[str, str], log_path: Path,
+                 watch: re.Pattern[str] | None = None, watch2: re.Pattern[str] | None = None,
+                 nice: int = 0) -> None:
+        self.name = name
+        self.log_path = log_path
+        self._log = open(log_path, "w", encoding="utf-8")  # noqa: SIM115 - closed in wait()
+        self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     bufsize=1, start_new_session=True)
+        if nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, self.proc.pid, nice)
+            except OSError as exc:  # not permitted (needs root / CAP_SYS_NICE for < 0): run at normal priority
+                logger.warning("cannot set nice %d for %s: %s", nice, name, exc)
+        self.watch = watch
+        self.matched_at: float | None = None
+        self.watch2 = watch2
+        self.matched2_at: float | None = None
+        self._reader = threading.Thread(target=self._read, name=f"log-{name}", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self._log.write(line)
+            self._log.flush()
+            if self.watch is not None and self.matched_at is None and self.watch.search(line):
+                self.matched_at = time.monotonic()
+            if self.watch2 is not None and self.matched2_at is None and self.watch2.search(line):
+                self.matched2_at = time.monotonic()
+
+    def terminate(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+
+    def wait(self, timeout_s: float) -> int:
+        try:
+            rc = self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            logger.warning("%s did not exit within %.0f s: killing it", self.name, timeout_s)
+            self.proc.kill()
+            rc = self.proc.wait(timeout=5.0)
+        self._reader.join(2.0)
+        self._log.close()
+        return rc
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            return "".join(self.log_path.read_text(encoding="utf-8", errors="replace").splitlines(True)[-n:])
+        except OSError:
+            return ""
+
+
+def child_env(home: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    for key, sub in (("HOME", ""), ("XDG_CONFIG_HOME", ".config"), ("XDG_DATA_HOME", ".local/share"),
+                     ("XDG_CACHE_HOME", ".cache")):
+        p = home / sub if sub else home
+        p.mkdir(parents=True, exist_ok=True)
+        env[key] = str(p)
+    env.setdefault("OMP_NUM_THREADS", "1")
+    env["PYTHONUNBUFFERED"] = "1"
+    env.pop("NOTIFY_SOCKET", None)
+    repo = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = repo + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def _toml_value(v: Any) -> str:
+    from flightstack.onboard.config import _toml_value as tv
+
+    return tv(v)
+
+
+def write_onboard_config(path: Path, sections: dict[str, dict[str, Any]]) -> None:
+    lines = []
+    for name, table in sections.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+        lines.append("")
+    path.write_text("\n".join(lines), encoding="utf-8")
+
+
+# ---------------------------------------------------------------------------------------------- analysis
+def _interp_rows(t_query: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(t_query, t, x[:, i]) for i in range(x.shape[1])], axis=1)
+
+
+def cost_weights_of(planner_cfg: dict[str, Any] | None) -> dict[str, np.ndarray]:
+    from sim.lockstep import DEFAULT_COST_WEIGHTS
+
+    w = {k: np.asarray(v, float) for k, v in DEFAULT_COST_WEIGHTS.items()}
+    for k in ("Q_s", "Q_u"):
+        if planner_cfg and planner_cfg.get(k) is not None and len(planner_cfg[k]) == len(w[k]):
+            w[k] = np.asarray(planner_cfg[k], float)
+    return w
+
+
+def navigation_cost(t_ap: np.ndarray, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray, track_t0_ap: float,
+                    t_end_mission: float, reference: Any, plan_records: list[dict[str, Any]],
+                    weights: dict[str, np.ndarray]) -> tuple[float, float]:
+    """The paper's navigation cost over 0.1 s control steps of mission time (sim.lockstep's definition),
+    with the true state from the autopilot and the input the latest applied plan scheduled at each step."""
+    from flightstack.onboard.loop import rpy_from_quat_wxyz
+    from flightstack.planners.base import YAW
+
+    tk = np.arange(0.0, max(t_end_mission, 0.0) + 1e-9, 0.1)
+    ta = tk + track_t0_ap
+    ok = ta <= t_ap[-1]
+    tk, ta = tk[ok], ta[ok]
+    if tk.size == 0:
+        return 0.0, 0.0
+    P, V, Q = _interp_rows(ta, t_ap, pos), _interp_rows(ta, t_ap, vel), _interp_rows(ta, t_ap, quat)
+    applied = [(r["t_mission_s"], r["u0"]) for r in plan_records if r.get("applied") and r.get("u0")]
+    ts_plan = np.array([a for a, _ in applied]) if applied else np.zeros(0)
+    cs = cu = 0.0
+    for i, t in enumerate(tk):
+        s = np.concatenate([P[i], V[i], rpy_from_quat_wxyz(Q[i])])
+        e = s - reference.window(float(t), 0.1, 1)[0]
+        e[YAW] = math.remainder(float(e[YAW]), math.tau)
+        cs += float(np.sum(weights["Q_s"] * e * e))
+        j = int(np.searchsorted(ts_plan, t, side="right")) - 1
+        u = np.asarray(applied[j][1], float) if j >= 0 else weights["u_hover"]
+        du = u - weights["u_hover"]
+        cu += float(np.sum(weights["Q_u"] * du * du))
+    return cs, cu
+
+
+def autopilot_t0_monotonic(ap_summary: dict[str, Any], ob_summary: dict[str, Any]) -> tuple[float | None, str]:
+    """Monotonic time of the autopilot's t = 0 (both processes share CLOCK_MONOTONIC)."""
+    for key in ("monotonic_start_s", "start_monotonic_s", "wall0_monotonic_s"):
+        if isinstance(ap_summary.get(key), (int, float)):
+            return float(ap_summary[key]), key
+    if isinstance(ob_summary.get("autopilot_boot_monotonic_s"), (int, float)):
+        return float(ob_summary["autopilot_boot_monotonic_s"]), "telemetry time_boot_ms"
+    # estimate: our accepted arm command (onboard monotonic at the ACK) vs the autopilot's "armed" event
+    armed = [e for e in ap_summary.get("events", []) if e.get("event") == "armed"]
+    acks = [c for c in ob_summary.get("commands", []) if c["cmd"] == ["arm"] and c["result"] == "ACCEPTED"]
+    if armed and acks:
+        return float(acks[0]["t"]) - float(armed[0]["t_s"]), "arm-ack"
+    return None, "unknown"
+
+
+def analyse(work: Path, scenario: Any, ob_summary: dict[str, Any], ap_summary: dict[str, Any],
+            traj: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Judge the flight from the autopilot's ground truth."""
+    from flightstack.collision import first_collision
+    from flightstack.geometry.robot import quadrotor_body
+    from sim.lockstep import quat_wxyz_to_rotation
+
+    t, pos, quat = traj["t"], traj["pos_enu"], traj["quat_wxyz"]
+    vel = traj.get("vel_enu", np.zeros_like(pos))
+    parts = quadrotor_body()
+    collision = None
+    if len(t):
+        hit = first_collision(parts, list(scenario.obstacles), quat_wxyz_to_rotation(quat), pos)
+        if hit is not None:
+            collision = {"t_s": float(t[hit.k]), "step": int(hit.k), "part": int(hit.part),
+                         "part_name": parts[hit.part].name, "obstacle": int(hit.obstacle),
+                         "obstacle_name": scenario.obstacles[hit.obstacle].name, "alpha": float(hit.alpha),
+                         "pos_enu_m": [float(v) for v in pos[hit.k]]}
+    goal = np.asarray(scenario.goal_enu_m, float)
+    dist = np.linalg.norm(pos - goal[None, :], axis=1) if len(t) else np.zeros(0)
+    reached_idx = np.flatnonzero(dist <= scenario.goal_tolerance_m)
+    t0_mono, t0_src = autopilot_t0_monotonic(ap_summary, ob_summary)
+    track_mono = ob_summary.get("track_monotonic_t0_s")
+    track_t0_ap = (track_mono - t0_mono) if (track_mono is not None and t0_mono is not None) else None
+    nav_time = None
+    if reached_idx.size and track_t0_ap is not None:
+        nav_time = float(t[reached_idx[0]] - track_t0_ap)
+    records = ob_summary.get("plan_records", [])
+    weights = cost_weights_of(ob_summary.get("planner_config"))
+    t_end = nav_time if nav_time is not None else (max((r["t_mission_s"] for r in records), default=0.0))
+    cs = cu = math.nan
+    if track_t0_ap is not None and len(t):
+        cs, cu = navigation_cost(t, pos, vel, quat, track_t0_ap, t_end, scenario.reference, records, weights)
+    final = ap_summary.get("final", {})
+    loop = ob_summary.get("loop", {})
+    landed = final.get("landed_state") == "ON_GROUND"
+    reached = bool(reached_idx.size)
+    success = (reached and collision is None and ob_summary.get("exit_code") == 0 and landed
+               and "goal" in str(ob_summary.get("outcome", "")))
+    solve = loop.get("solve_s", {})
+    return {
+        "success": bool(success),
+        "collision": collision is not None,
+        "collision_event": collision,
+        "reached_goal": reached,
+        "nav_time_s": nav_time,
+        "final_goal_distance_m": float(dist[-1]) if dist.size else None,
+        "cost": cs + cu, "cost_state": cs, "cost_input": cu,
+        "cost_weights": {k: v.tolist() for k, v in weights.items()},
+        "deadline_misses": loop.get("deadline_misses"),
+        "loop_iterations": loop.get("iterations"),
+        "deadline_miss_fraction": loop.get("deadline_miss_fraction"),
+        "loop_jitter_s": loop.get("jitter_s"),
+        "solve_time_s": solve,
+        "max_setpoint_gap_s": ap_summary.get("setpoint_max_gap_offboard_s"),
+        "max_setpoint_gap_any_s": ap_summary.get("setpoint_max_gap_s"),
+        "onboard_streamer_max_gap_s": (ob_summary.get("streamer") or {}).get("max_gap_s"),
+        "onboard_outcome": ob_summary.get("outcome"),
+        "onboard_exit_code": ob_summary.get("exit_code"),
+        "autopilot_final": final,
+        "landed": landed,
+        "track_start_autopilot_t_s": track_t0_ap,
+        "clock_alignment": t0_src,
+        "flight_time_s": float(t[-1]) if len(t) else 0.0,
+    }
+
+
+def save_flight_dir(out: Path, scenario: Any, planner_name: str, result: dict[str, Any], ob_summary: dict[str, Any],
+                    traj: dict[str, np.ndarray], options: dict[str, Any]) -> None:
+    """flight.json / trajectory.npz / world.json in the format of `flightstack fly --save` (sim.flight_io)."""
+    from flightstack.geometry.robot import quadrotor_body
+    from sim.flight_io import save_flight
+    from sim.lockstep import CollisionEvent, FlightResult, PlanRecord
+
+    records = ob_summary.get("plan_records", [])
+    plans = [PlanRecord(index=i, t_start_s=float(r["t_mission_s"]), solve_time_s=float(r["solve_time_s"]),
+                        latency_s=float(r["solve_time_s"]), t_apply_s=float(r["t_mission_s"] + r["solve_time_s"]),
+                        status=str(r["status"]), applied=bool(r["applied"]),
+                        overrun=bool(r["solve_time_s"] > 0.1), iterations=int(r.get("iterations", 0)),
+                        min_alpha=float(r["min_alpha"]) if r.get("min_alpha") is not None else math.inf,
+                        message=str(r.get("message", ""))) for i, r in enumerate(records)]
+    ce = result.get("collision_event")
+    collision = None if ce is None else CollisionEvent(
+        step=ce["step"], t_s=ce["t_s"], part=ce["part"], part_name=ce["part_name"], obstacle=ce["obstacle"],
+        obstacle_name=ce["obstacle_name"], alpha=ce["alpha"], pos_enu_m=tuple(ce["pos_enu_m"]))
+    t, pos = traj["t"], traj["pos_enu"]
+    K = len(t)
+    outcome = "success" if result["success"] else ("collision" if collision else "timeout")
+    loop = ob_summary.get("loop", {})
+    fr = FlightResult(
+        scenario=scenario.name, seed=scenario.seed, planner=planner_name, outcome=outcome,
+        reached_goal=bool(result["reached_goal"]), nav_time_s=result["nav_time_s"], collision=collision,
+        flight_time_s=float(t[-1]) if K else 0.0, cost=float(result["cost"]), cost_state=float(result["cost_state"]),
+        cost_input=float(result["cost_input"]), cost_weights=result["cost_weights"],
+        cost_weights_source="planner config" if ob_summary.get("planner_config") else "default",
+        compute_scale=1.0, planner_period_s=float(loop.get("period_s", 0.1)), plant_rate_hz=200.0, plans=plans,
+        deadline_overruns=int(loop.get("deadline_misses") or 0), skipped_ticks=int(loop.get("skipped_slots") or 0),
+        planner_errors=int((ob_summary.get("plans") or {}).get("errors", 0)),
+        rejected_plans=int((ob_summary.get("plans") or {}).get("rejected", 0)),
+        final_pos_enu_m=pos[-1].copy() if K else np.zeros(3),
+        final_goal_distance_m=float(result["final_goal_distance_m"] or 0.0), t_s=t, pos_enu_m=pos,
+        quat_wxyz=traj["quat_wxyz"], vel_enu_mps=traj.get("vel_enu", np.zeros_like(pos)),
+        setpoint_pos_enu_m=np.full((K, 3), np.nan), plan_index=np.full(K, -1, dtype=np.int64),
+        obstacles=list(scenario.obstacles), robot_parts=quadrotor_body(), goal_enu_m=np.asarray(scenario.goal_enu_m),
+        goal_tolerance_m=float(scenario.goal_tolerance_m), start_enu_m=np.asarray(scenario.start_enu_m),
+        bounds_enu_m=np.asarray(scenario.bounds_enu_m), reference_t_s=np.asarray(scenario.reference.t_s),
+        reference_pos_enu_m=np.asarray(scenario.reference.pos_enu_m), wall_time_s=float(options.get("wall_s", 0.0)),
+        options={"sitl": True, "trajectory_time": "seconds since the mock autopilot started",
+                 "track_start_autopilot_t_s": result["track_start_autopilot_t_s"],
+                 "max_setpoint_gap_s": result["max_setpoint_gap_s"],
+                 "deadline_miss_fraction": result["deadline_miss_fraction"], **options},
+    )
+    save_flight(fr, out)
+
+
+def summary_text(scenario: Any, planner: str, r: dict[str, Any]) -> str:
+    st = r.get("solve_time_s") or {}
+    lines = [f"sitl {scenario.name} seed {scenario.seed} planner {planner}: {'SUCCESS' if r['success'] else 'FAILED'}"
+             f" ({r['onboard_outcome']}, onboard exit {r['onboard_exit_code']})"]
+    if r["collision_event"]:
+        c = r["collision_event"]
+        lines.append(f"  COLLISION at t = {c['t_s']:.2f} s: {c['part_name']} vs {c['obstacle_name']} "
+                     f"(alpha* = {c['alpha']:.3f})")
+    else:
+        lines.append("  collision: none (exact scale test on the autopilot's ground truth)")
+    nav = r["nav_time_s"]
+    lines.append(f"  goal reached: {r['reached_goal']}" + (f" after {nav:.2f} s of tracking" if nav is not None else "")
+                 + (f"; final distance {r['final_goal_distance_m']:.2f} m" if r["final_goal_distance_m"] is not None
+                    else "") + f"; landed: {r['landed']}")
+    lines.append(f"  flight time {r['flight_time_s']:.1f} s (autopilot clock; the whole run took "
+                 f"{r.get('wall_s', 0.0):.1f} s)")
+    lines.append(f"  cost {r['cost']:.1f} (state {r['cost_state']:.1f}, input {r['cost_input']:.1f})")
+    it, miss = r.get("loop_iterations") or 0, r.get("deadline_misses") or 0
+    lines.append(f"  10 Hz loop: {miss}/{it} deadline misses ({100.0 * miss / max(it, 1):.2f} %)")
+    gap = r["max_setpoint_gap_s"]
+    lines.append("  max setpoint gap at the autopilot (OFFBOARD): " + (f"{gap:.3f} s" if gap is not None else "n/a"))
+    if st.get("n"):
+        lines.append(f"  solve time: n {st['n']}, median {1e3 * st['median']:.1f} ms, p95 {1e3 * st['p95']:.1f} ms, "
+                     f"max {1e3 * st['max']:.1f} ms")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------- the flight
+def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: dict[str, Any],
+             overrides: dict[str, Any], faults: list[Fault], work: Path, timeout_s: float | None,
+             autopilot_args: list[str], pilot_start: bool = False, nice: int = 0) -> dict[str, Any]:
+    """Fly one SITL mission in ``work``; returns the result dict (see :func:`analyse`) plus bookkeeping."""
+    from flightstack.onboard.config import ConfigError, config_from_dict
+    from flightstack.onboard.mission import mission_from_scenario, save_mission
+    from sim.world import make_scenario
+
+    wall0 = time.monotonic()
+    scenario = make_scenario(scenario_name, seed)
+    work.mkdir(parents=True, exist_ok=True)
+    mission_path = save_mission(mission_from_scenario(scenario), work / "mission.json")
+    ap_port, ob_port, z_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
+    endpoint = f"tcp/127.0.0.1:{z_port}"
+    start = np.asarray(scenario.start_enu_m, float)
+    sections: dict[str, dict[str, Any]] = {
+        "vehicle": {"name": "sitl"},
+        "link": {"url": f"udpin://127.0.0.1:{ob_port}", "autopilot": "px4"},
+        "mission": {"file": "mission.json", "start": "pilot" if pilot_start else "auto",
+                    "takeoff_alt_m": float(max(start[2], 0.5)),
+                    "goal_tolerance_m": float(scenario.goal_tolerance_m)},
+        "planner": {"name": planner, "options": planner_options},
+        "timing": {"preoffboard_s": 1.2},
+        "obstacles": {"source": "zenoh", "connect": [endpoint], "listen": [], "publish": True},
+        "record": {"rrd_path": "flight.rrd", "summary_path": "onboard_summary.json"},
+        "systemd": {"notify": False},
+    }
+    for key, val in overrides.items():
+        sec, dot, name = key.partition(".")
+        if not dot:
+            raise ValueError(f"--set {key}: expected SECTION.KEY")
+        sections.setdefault(sec, {})[name] = val
+    try:
+        config_from_dict(sections, base_dir=work)
+    except ConfigError as exc:
+        raise ValueError(f"onboard config: {exc}") from None
+    write_onboard_config(work / "onboard.toml", sections)
+    env = child_env(work / "home")
+    py = sys.executable
+    link_faults = [f for f in faults if f.kind in ("link-loss", "setpoint-loss", "telemetry-freeze", "telemetry-stale")]
+    relay = MavlinkRelay(ap_port, ob_port) if link_faults else None
+    send_port = relay.autopilot_side_port if relay else ob_port
+    if relay:
+        relay.start()
+    children: list[Child] = []
+    ap_dir = work / "autopilot"
+    ob_rc: int | None = None
+    fault_log: list[dict[str, Any]] = []
+    try:
+        obstacles = Child("obstacles", [py, "-m", "flightstack.commands.sitl", "obstacles", str(mission_path), endpoint,
+                                        "sitl", "10"], env, work / "obstacles.log", nice=nice)
+        children.append(obstacles)
+        autopilot = Child("autopilot", [py, "-m", "flightstack.cli", "sim-autopilot", "--listen-port", str(ap_port),
+                                        "--send-port", str(send_port), "--seed", str(seed), "--start",
+                                        str(start[0]), str(start[1]), "0.0", "--save", str(ap_dir),
+                                        *autopilot_args], env, work / "autopilot.log", nice=nice)
+        children.append(autopilot)
+        onboard_cmd = [py, "-m", "flightstack.cli", "run", "--config", str(work / "onboard.toml")]
+        onboard = Child("onboard", onboard_cmd, env, work / "onboard.log", watch=TRACK_PATTERN,
+                        watch2=PILOT_WAIT_PATTERN, nice=nice)
+        pilot_started = False
+        children.append(onboard)
+        n_restarts = 0
+        limit = timeout_s if timeout_s is not None else scenario.time_limit_s + 60.0
+        deadline = wall0 + limit
+        # faults given after a restart count from the restarted process's own return to TRACK
+        segments: list[list[Fault]] = [[]]
+        for f in faults:
+            segments[-1].append(f)
+            if f.kind == "restart":
+                segments.append([])
+        pending = sorted(segments.pop(0), key=lambda f: f.t_s)
+        track_t0: float | None = None
+        resume_obstacles_at: float | None = None
+        restore: list[tuple[float, str, str]] = []  # (time, direction, mode)
+        while onboard.proc.poll() is None and time.monotonic() < deadline:
+            if autopilot.proc.poll() is not None:
+                logger.error("the mock autopilot exited early (rc %s)", autopilot.proc.returncode)
+                break
+            now = time.monotonic()
+            if pilot_start and not pilot_started and onboard.matched2_at is not None:
+                pilot_started = True  # the pilot selects OFFBOARD, then arms (what a person does with the RC)
+                fault_log.append({"kind": "pilot-start", "arg": "OFFBOARD+arm", "t_after_track_s": None})
+                send_pilot_mode(ap_port, "OFFBOARD")
+                time.sleep(0.3)
+                send_pilot_command(ap_port, 400, (1.0,))
+            if track_t0 is None and onboard.matched_at is not None:
+                track_t0 = onboard.matched_at
+            if track_t0 is not None:
+                t_track = now - track_t0
+                while pending and pending[0].t_s <= t_track:
+                    f = pending.pop(0)
+                    fault_log.append({"kind": f.kind, "arg": f.arg, "t_after_track_s": t_track})
+                    logger.warning("fault %s %s at %.2f s after tracking started", f.kind, f.arg, t_track)
+                    if f.kind == "sigterm":
+                        onboard.terminate()
+                    elif f.kind == "restart":
+                        onboard.proc.kill()
+                        onboard.wait(5.0)
+                        n_restarts += 1
+                        onboard = Child(f"onboard{n_restarts + 1}", onboard_cmd, env,
+                                        work / f"onboard{n_restarts + 1}.log", watch=TRACK_PATTERN, nice=nice)
+                        children.append(onboard)
+                        pending = sorted(pending + (segments.pop(0) if segments else []), key=lambda f: f.t_s)
+                        track_t0 = None
+                        break
+                    elif f.kind == "pilot-mode":
+                        send_pilot_mode(ap_port, f.arg)
+                    elif f.kind == "obstacle-loss":
+                        obstacles.proc.send_signal(signal.SIGSTOP)
+                        resume_obstacles_at = now + f.duration_s
+                    elif relay is not None:
+                        dirs = {"link-loss": ("up", "down"), "setpoint-loss": ("up",),
+                                "telemetry-freeze": ("down",), "telemetry-stale": ("down",)}[f.kind]
+                        mode = {"telemetry-freeze": "freeze", "telemetry-stale": "stale"}.get(f.kind, "drop")
+                        for d in dirs:
+                            setattr(relay, d, mode)
+                            restore.append((now + f.duration_s, d, "pass"))
+            if resume_obstacles_at is not None and now >= resume_obstacles_at:
+                obstacles.proc.send_signal(signal.SIGCONT)
+                resume_obstacles_at = None
+                fault_log.append({"kind": "restore", "arg": "obstacles", "t_after_track_s": now - (track_t0 or now)})
+            for item in list(restore):
+                if now >= item[0]:
+                    setattr(relay, item[1], item[2])
+                    restore.remove(item)
+                    fault_log.append({"kind": "restore", "arg": item[1], "t_after_track_s": now - (track_t0 or now)})
+            time.sleep(0.02)
+        if onboard.proc.poll() is None:
+            logger.warning("flight wall-clock limit (%.0f s) reached: stopping the onboard process", limit)
+            onboard.terminate()
+        ob_rc = onboard.wait(45.0)
+        time.sleep(0.5)  # the autopilot records a little more ground truth after the onboard exits
+    finally:
+        for c in children:
+            if c.name == "obstacles" and c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGCONT)
+        for c in reversed(children):
+            c.terminate()
+        for c in reversed(children):
+            c.wait(20.0)
+        if relay is not None:
+            relay.stop()
+    ob_summary: dict[str, Any] = {}
+    ap_summary: dict[str, Any] = {}
+    traj: dict[str, np.ndarray] = {"t": np.zeros(0), "pos_enu": np.zeros((0, 3)), "quat_wxyz": np.zeros((0, 4))}
+    problems = []
+    try:
+        ob_summary = json.loads((work / "onboard_summary.json").read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        problems.append(f"onboard summary missing ({exc}); onboard log tail:\n{onboard.tail()}")
+    try:
+        ap_summary = json.loads((ap_dir / "autopilot.json").read_text())
+        with np.load(ap_dir / "trajectory.npz") as z:
+            traj = {k: z[k] for k in z.files}
+    except (OSError, json.JSONDecodeError, ValueError) as exc:
+        problems.append(f"autopilot record missing ({exc}); autopilot log tail:\n{autopilot.tail()}")
+    bus_seen = None
+    for line in obstacles.tail(5).splitlines():
+        if line.startswith("BUS "):
+            bus_seen = json.loads(line[4:])
+    result = analyse(work, scenario, ob_summary, ap_summary, traj)
+    result["bus_received"] = bus_seen
+    result.update({"scenario": scenario.name, "seed": seed, "planner": planner, "onboard_rc": ob_rc,
+                   "faults": fault_log, "problems": problems, "wall_s": time.monotonic() - wall0,
+                   "work_dir": str(work), "relay": relay.counts if relay else None,
+                   "autopilot_events": ap_summary.get("events", []),
+                   "setpoint_t": traj.get("setpoint_t", np.zeros(0)).tolist(),
+                   "onboard_transitions": ob_summary.get("transitions", []),
+                   "onboard_commands": ob_summary.get("commands", [])})
+    if ob_rc not in (0, None) and ob_rc != ob_summary.get("exit_code"):
+        result["problems"].append(f"onboard exit code {ob_rc}; log tail:\n{onboard.tail()}")
+    result["_scenario_obj"] = scenario
+    result["_ob_summary"] = ob_summary
+    result["_traj"] = traj
+    return result
+
+
+def _open_viewer(rrd: Path) -> None:
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        print(f"  recording: {rrd} (no display; view it with `rerun {rrd}`)")
+        return
+    exe = shutil.which("rerun")
+    if exe is None:
+        print(f"  recording: {rrd} (`rerun` viewer not found on PATH)")
+        return
+    subprocess.Popen([exe, str(rrd)], start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    print(f"  recording: {rrd} (opened in the Rerun viewer)")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        faults = [parse_fault(f) for f in args.fault]
+        planner_options = _kv(args.planner_option, "--planner-option")
+        if args.planner in ("scale_admm", "proposed"):
+            planner_options.setdefault("budget_s", SITL_BUDGET_S)
+        overrides = _kv(args.overrides, "--set")
+        from sim.world import list_scenarios
+
+        if args.scenario not in list_scenarios():
+            raise ValueError(f"--scenario {args.scenario!r}: expected one of {', '.join(list_scenarios())}")
+    except ValueError as exc:
+        sys.stderr.write(f"flightstack sitl: error: {exc}\n")
+        return EXIT_USAGE
+    def _interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)  # children are stopped by run_sitl's cleanup
+    tmp = None
+    if args.save:
+        work = Path(args.save) / "sitl"
+    else:
+        tmp = tempfile.mkdtemp(prefix="flightstack-sitl-")
+        work = Path(tmp)
+    try:
+        result = run_sitl(args.scenario, args.seed, planner=args.planner, planner_options=planner_options,
+                          overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
+                          autopilot_args=list(args.autopilot_arg), pilot_start=args.pilot_start,
+                          nice=args.nice)
+    except ValueError as exc:
+        sys.stderr.write(f"flightstack sitl: error: {exc}\n")
+        return EXIT_USAGE
+    scenario = result.pop("_scenario_obj")
+    ob_summary = result.pop("_ob_summary")
+    traj = result.pop("_traj")
+    if args.save and len(traj["t"]):
+        save_flight_dir(Path(args.save), scenario, args.planner, result, ob_summary, traj,
+                        {"wall_s": result["wall_s"], "faults": [f.__dict__ for f in faults]})
+    if args.result_json:
+        Path(args.result_json).write_text(json.dumps(result, indent=1, default=_json_default))
+    if args.json:
+        print(json.dumps(result, default=_json_default))
+    else:
+        print(summary_text(scenario, args.planner, result))
+        for p in result["problems"]:
+            print(f"  problem: {p}")
+        if args.save:
+            print(f"  saved: {args.save} (flight.json, trajectory.npz, world.json; logs in {work})")
+    if not args.headless and (work / "flight.rrd").exists():
+        _open_viewer(work / "flight.rrd")
+    if tmp is not None and result["success"]:
+        shutil.rmtree(tmp, ignore_errors=True)
+    elif tmp is not None:
+        print(f"  logs kept in {tmp}")
+    return EXIT_SUCCESS if result["success"] else EXIT_FAILURE
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return str(o)
+
+
+if __name__ == "__main__":  # the obstacle-source child process
+    if len(sys.argv) >= 2 and sys.argv[1] == "obstacles":
+        sys.exit(_obstacle_source_main(sys.argv[2:]))
+    sys.exit(EXIT_USAGE)

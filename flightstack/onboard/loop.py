@@ -1,0 +1,682 @@
+"""The onboard process: MAVLink link, 10 Hz MPC loop, setpoint streamer, state machine, failsafes.
+
+Threads: the commander's reader/ticker (telemetry, heartbeats), the setpoint streamer (>= 20 Hz, sends the
+latest plan interpolated in time), a command worker (arm / mode / land commands wait for their ACK there,
+never in the loop), the recorder's worker, and the main loop here:
+
+    every 1/loop_hz (absolute schedule; an overrun skips slots and counts a deadline miss):
+        observe (telemetry snapshot, link/telemetry ages, obstacle freshness, last plan verdict)
+        decision = state_machine.step(observation)
+        apply it (streamer source, mission clock, commands to the worker, events to log/recorder/sd_notify)
+        if decision.run_planner: plan from the latest state, check it, hand it to the streamer
+        sd_notify WATCHDOG=1
+
+Mission time (the reference's time axis) runs only while tracking (:class:`MissionClock`); plans are
+computed and interpolated in it. ``VehicleState.t_s`` is the mission time at which the state was measured.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flightstack.onboard.config import OnboardConfig
+from flightstack.onboard.mission import Mission, load_mission
+from flightstack.onboard.sdnotify import SdNotifier
+from flightstack.onboard.state_machine import Decision, MissionStateMachine, Observation, Phase
+from flightstack.onboard.streamer import SetpointStreamer
+from flightstack.onboard.timing import LoopStats, MissionClock, PeriodicSchedule
+from flightstack.planners.base import Plan, PlanStatus, TrajectorySetpoint, VehicleState
+
+logger = logging.getLogger(__name__)
+
+SUMMARY_SCHEMA = "flightstack.onboard-summary/1"
+
+
+def make_planner_from_config(name: str, options: dict[str, Any]) -> Any:
+    """``flightstack.planners.registry.make_planner(name, **options)`` (direct import while it is missing)."""
+    try:
+        from flightstack.planners.registry import make_planner
+    except ImportError:
+        make_planner = None
+    if make_planner is not None:
+        return make_planner(name, **options)
+    if name in ("scale_admm", "proposed"):  # pragma: no cover - until the registry lands
+        from flightstack.planners.scale_admm import ScaleADMMConfig, ScaleADMMPlanner
+
+        return ScaleADMMPlanner(ScaleADMMConfig(**options))
+    raise ValueError(f"planner.name: {name!r}: no planner registry available")
+
+
+def rpy_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
+    """ZYX Euler angles (roll, pitch, yaw) of a body FLU -> world ENU quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in np.asarray(q, float) / np.linalg.norm(q))
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([roll, pitch, yaw])
+
+
+def plan_problem(plan: Any, min_alpha: float) -> str | None:
+    """Why a plan must not reach the vehicle (None: usable)."""
+    if not isinstance(plan, Plan):
+        return f"not a Plan ({type(plan).__name__})"
+    try:
+        status = PlanStatus(plan.status)
+    except ValueError:
+        return f"unknown status {plan.status!r}"
+    if status == PlanStatus.FAILED:
+        return f"planner failed: {plan.message}"
+    s = np.asarray(plan.states)
+    if s.ndim != 2 or s.shape[1] != 9 or s.shape[0] < 2 or not np.all(np.isfinite(s)):
+        return f"malformed or non-finite states {s.shape}"
+    if not (math.isfinite(plan.dt_s) and plan.dt_s > 0 and math.isfinite(plan.t0_s)):
+        return f"bad timing t0={plan.t0_s} dt={plan.dt_s}"
+    ma = float(plan.min_alpha)
+    if not status.is_fallback and not math.isnan(ma) and ma < min_alpha:
+        return f"unsafe: min alpha* {ma:.3f} < {min_alpha:g}"
+    return None
+
+
+class CommandWorker:
+    """Runs blocking MAVLink commands (ACK waits) off the loop thread, one at a time, deduplicated."""
+
+    def __init__(self, execute: Callable[[tuple], str]) -> None:
+        self._execute = execute
+        self._q: queue.Queue[tuple | None] = queue.Queue()
+        self._pending: set[tuple] = set()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="command-worker", daemon=True)
+        self.results: list[tuple[float, tuple, str]] = []
+        self.n_failed = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def submit(self, cmd: tuple) -> bool:
+        with self._lock:
+            if cmd in self._pending:
+                return False
+            self._pending.add(cmd)
+        self._q.put(cmd)
+        return True
+
+    def idle(self) -> bool:
+        with self._lock:
+            return not self._pending
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        self._q.put(None)
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            cmd = self._q.get()
+            if cmd is None:
+                return
+            try:
+                result = self._execute(cmd)
+            except Exception as exc:  # noqa: BLE001 - a failed command is reported, never fatal
+                self.n_failed += 1
+                result = f"failed: {type(exc).__name__}: {exc}"
+                logger.warning("command %s %s", cmd, result)
+            else:
+                logger.info("command %s: %s", cmd, result)
+            self.results.append((time.monotonic(), cmd, result))
+            with self._lock:
+                self._pending.discard(cmd)
+
+
+class StaticObstacles:
+    """The mission file's obstacles (never stale)."""
+
+    def __init__(self, obstacles: list) -> None:
+        self._obstacles = list(obstacles)
+
+    def obstacles(self) -> list:
+        return self._obstacles
+
+    def fresh(self) -> bool:
+        return True
+
+    def counts(self) -> dict[str, object]:
+        return {"source": "mission", "n": len(self._obstacles)}
+
+    def close(self) -> None:
+        pass
+
+
+def open_bus_session(cfg: OnboardConfig) -> Any:
+    """A Zenoh session on the ``[obstacles]`` endpoints (flightstack.bus: loopback, no scouting)."""
+    from flightstack.bus import open_session, zenoh_config
+
+    return open_session(zenoh_config(listen=list(cfg.obstacles.listen), connect=list(cfg.obstacles.connect)))
+
+
+class BusPublishers:
+    """State / plan / status on ``flightstack/<vehicle>/...``; a failed put is counted, never raised."""
+
+    def __init__(self, session: Any, vehicle: str) -> None:
+        from flightstack.bus import PlanPublisher, StatePublisher, StatusPublisher
+
+        self.state = StatePublisher(session, vehicle)
+        self.plan = PlanPublisher(session, vehicle)
+        self.status = StatusPublisher(session, vehicle)
+        self.n_errors = 0
+        self.n_sent = 0
+
+    def _do(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> None:
+        try:
+            fn(*args, **kw)
+            self.n_sent += 1
+        except Exception as exc:  # noqa: BLE001 - telemetry to the ground is never worth the flight
+            self.n_errors += 1
+            if self.n_errors <= 3 or self.n_errors % 100 == 0:
+                logger.warning("bus publish failed (%d so far): %s", self.n_errors, exc)
+
+    def publish_state(self, tel: Any) -> None:
+        if np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz)):
+            self._do(self.state.publish, tel.pos_enu_m, np.nan_to_num(tel.vel_enu_mps), tel.quat_wxyz, time.time())
+
+    def publish_plan(self, plan: Plan) -> None:
+        self._do(self.plan.publish, plan, time.time())
+
+    def publish_status(self, phase: str, armed: bool, fault: str, text: str) -> None:
+        self._do(self.status.publish, phase, time.time(), armed=armed, failsafe="" if fault == "none" else fault,
+                 text=text)
+
+    def close(self) -> None:
+        for p in (self.state, self.plan, self.status):
+            with contextlib.suppress(Exception):
+                p.close()
+
+
+class ZenohObstacles:
+    """Snapshots on ``flightstack/<vehicle>/obstacles`` (flightstack.bus), stale after ``timeout_s``."""
+
+    def __init__(self, cfg: OnboardConfig, session: Any) -> None:
+        from flightstack.bus import ObstacleMap, ObstacleSubscriber
+
+        self.timeout_s = cfg.obstacles.timeout_s
+        self.session = session
+        self.map = ObstacleMap(cfg.vehicle.name)
+        self.sub = ObstacleSubscriber(self.session, cfg.vehicle.name, self.map)
+
+    def obstacles(self) -> list:
+        return self.map.polytopes()
+
+    def fresh(self) -> bool:
+        return not self.map.is_stale(self.timeout_s)
+
+    def counts(self) -> dict[str, object]:
+        return {"source": "zenoh", "age_s": self.map.age_s(), **self.map.counts()}
+
+    def close(self) -> None:
+        self.sub.close()
+
+
+class OnboardProcess:
+    """Everything the onboard process runs; :meth:`run` blocks until the mission ends or a stop request.
+
+    Args:
+        cfg: the validated configuration.
+        mission: the mission (default: ``cfg.mission.file``).
+        planner: a planner instance (default: ``make_planner(cfg.planner.name, **cfg.planner.options)``).
+        environ: environment for sd_notify (default ``os.environ``).
+    """
+
+    def __init__(self, cfg: OnboardConfig, *, mission: Mission | None = None, planner: Any = None,
+                 environ: dict[str, str] | None = None) -> None:
+        self.cfg = cfg
+        self.mission = mission if mission is not None else load_mission(cfg.resolve_path(cfg.mission.file))
+        self.planner = planner if planner is not None else make_planner_from_config(cfg.planner.name,
+                                                                                   dict(cfg.planner.options))
+        self.notifier = SdNotifier(environ, enabled=cfg.systemd.notify)
+        self.sm = MissionStateMachine(cfg)
+        self.clock = MissionClock()
+        self.stats = LoopStats(period_s=1.0 / cfg.timing.loop_hz)
+        self.stop_requests = 0
+        self._stop_event = threading.Event()
+        self.conn: Any = None
+        self.commander: Any = None
+        self.streamer: SetpointStreamer | None = None
+        self.worker: CommandWorker | None = None
+        self.obstacle_source: Any = None
+        self.bus_session: Any = None
+        self.bus: BusPublishers | None = None
+        self.recorder: Any = None
+        self.plan: Plan | None = None
+        self.plan_ok: bool | None = None
+        self.plan_records: list[dict[str, Any]] = []
+        self.events: list[tuple[float, str]] = []
+        self.n_plan_rejected = 0
+        self.n_plan_fallback = 0
+        self.n_planner_errors = 0
+        self._ground_z: float | None = None
+        self._first_tel_s: float | None = None
+        self._last_t_boot = math.nan
+        self._t_boot_changed = time.monotonic()
+        self._track_wall_t0: float | None = None  # time.time() at mission time 0
+        self._track_mono_t0: float | None = None  # time.monotonic() at mission time 0
+        self._t_start = time.monotonic()
+        self.exit_code: int | None = None
+        self.warm_up_s = math.nan
+        self.n_tick_errors = 0
+        self._consecutive_tick_errors = 0
+        self.boot_offset_s: float | None = None  # monotonic time of the autopilot's boot (time_boot_ms = 0)
+
+    # -- lifecycle -------------------------------------------------------------------------------------
+    def request_stop(self, signum: int | None = None, frame: Any = None) -> None:
+        """SIGTERM/SIGINT handler: the state machine finishes cleanly (hold, then land or hand back)."""
+        self.stop_requests += 1
+        logger.warning("stop requested (%s, #%d)", signal.Signals(signum).name if signum else "call",
+                       self.stop_requests)
+
+    def install_signal_handlers(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self.request_stop)
+            signal.signal(signal.SIGINT, self.request_stop)
+
+    def warm_up(self) -> float:
+        """One throw-away solve at the reference start (allocations, JIT, CUDA context) before flight."""
+        ref = self.mission.reference
+        state = VehicleState(t_s=0.0, pos_enu_m=np.array(ref.pos_enu_m[0], float), vel_enu_mps=np.zeros(3),
+                             rpy_rad=np.array([0.0, 0.0, float(ref.yaw_rad[0])]))
+        w0 = time.perf_counter()
+        try:
+            self.planner.plan(state, ref, list(self.mission.obstacles))
+        except Exception as exc:  # noqa: BLE001 - reported; the flight loop handles planner errors itself
+            logger.warning("planner warm-up failed: %s: %s", type(exc).__name__, exc)
+        if callable(getattr(self.planner, "reset", None)):
+            self.planner.reset()
+        return time.perf_counter() - w0
+
+    def open(self) -> None:
+        """Open the link, start the threads (streamer, commander, worker, recorder, obstacles)."""
+        from flightstack.link.commander import Commander
+        from flightstack.link.connection import MavlinkConnection
+        from flightstack.link.profiles import profile_for
+
+        lc = self.cfg.link
+        self.conn = MavlinkConnection(lc.url, source_system=lc.source_system, source_component=lc.source_component,
+                                      allow_non_loopback=lc.allow_non_loopback)
+        self.commander = Commander(self.conn, profile=profile_for(lc.autopilot), target_system=lc.target_system,
+                                   target_component=lc.target_component, heartbeat_hz=lc.heartbeat_hz)
+        self.commander.start()
+        self.streamer = SetpointStreamer(self.commander.send_trajectory_setpoint, self.cfg.timing.setpoint_hz)
+        self.streamer.start()
+        self.worker = CommandWorker(self._execute)
+        self.worker.start()
+        if self.cfg.obstacles.source == "zenoh" or self.cfg.obstacles.publish:
+            self.bus_session = open_bus_session(self.cfg)
+        if self.cfg.obstacles.publish:
+            self.bus = BusPublishers(self.bus_session, self.cfg.vehicle.name)
+        if self.cfg.obstacles.source == "zenoh":
+            self.obstacle_source = ZenohObstacles(self.cfg, self.bus_session)
+        else:
+            self.obstacle_source = StaticObstacles(self.mission.obstacles)
+        if self.cfg.record.rrd_path:
+            try:
+                from flightstack.record import FlightRecorder
+
+                self.recorder = FlightRecorder(self.cfg.resolve_path(self.cfg.record.rrd_path))
+                from flightstack.geometry.robot import quadrotor_body
+
+                self.recorder.log_robot_parts(getattr(self.planner, "parts", None) or quadrotor_body())
+                self.recorder.log_obstacles(self.mission.obstacles)
+                self.recorder.log_reference(self.mission.reference.pos_enu_m)
+            except Exception as exc:  # noqa: BLE001 - recording is never worth a flight
+                logger.warning("recording disabled: %s", exc)
+                self.recorder = None
+
+    def close(self) -> None:
+        for name, fn in (("streamer", lambda: self.streamer and self.streamer.stop()),
+                         ("worker", lambda: self.worker and self.worker.stop()),
+                         ("commander", lambda: self.commander and self.commander.close()),
+                         ("obstacles", lambda: self.obstacle_source and self.obstacle_source.close()),
+                         ("bus", lambda: self.bus and self.bus.close()),
+                         ("bus session", lambda: self.bus_session and self.bus_session.close()),
+                         ("recorder", lambda: self.recorder and self.recorder.close())):
+            try:
+                fn()
+            except Exception as exc:  # noqa: BLE001
+                logger.warning("closing %s failed: %s", name, exc)
+        self.notifier.close()
+
+    # -- commands --------------------------------------------------------------------------------------
+    def _execute(self, cmd: tuple) -> str:
+        from flightstack.link.profiles import FlightMode
+
+        c = self.commander
+        kind = cmd[0]
+        if kind == "set_mode":
+            mode = {"offboard": FlightMode.OFFBOARD, "hold": FlightMode.HOLD, "land": FlightMode.LAND}[cmd[1]]
+            r = c.set_mode(mode, timeout_s=0.5)
+        elif kind == "arm":
+            if c.telemetry().in_air:
+                return "refused: vehicle in the air"  # belt and braces: never arm in flight
+            r = c.arm(timeout_s=0.5)
+        elif kind == "land":
+            r = c.land(timeout_s=0.5)
+        elif kind == "takeoff":
+            if self.cfg.link.autopilot != "ardupilot":
+                return "offboard climb (no takeoff command for PX4)"
+            r = c.takeoff(float(cmd[1]), timeout_s=0.5)
+        else:
+            return f"unknown command {cmd}"
+        if not r.accepted:
+            self._event(f"command {cmd} {r.result_name}", "WARN")
+        return r.result_name
+
+    # -- observation -----------------------------------------------------------------------------------
+    def observe(self, now: float) -> tuple[Observation, Any]:
+        from flightstack.link.profiles import FlightMode, LandedState
+
+        tel = self.commander.telemetry()
+        if math.isfinite(tel.stamp_s) and math.isfinite(tel.t_boot_s) and tel.t_boot_s > 0:
+            off = tel.stamp_s - tel.t_boot_s  # >= the true offset (arrival after sending)
+            if self.boot_offset_s is None or off < self.boot_offset_s:
+                self.boot_offset_s = off
+        lc = self.cfg.link
+        link_ok = tel.heartbeat_age_s < lc.link_timeout_s
+        finite = bool(np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz)))
+        # Fresh means: arriving, and the autopilot's own sample time moving on (a stuck estimator or a link
+        # replaying old packets keeps arriving with the same time_boot_ms).
+        if tel.t_boot_s != self._last_t_boot:
+            self._last_t_boot, self._t_boot_changed = tel.t_boot_s, now
+        sample_age = now - self._t_boot_changed if math.isfinite(tel.t_boot_s) else 0.0
+        telemetry_ok = finite and max(tel.position_age_s, tel.attitude_age_s, sample_age) < lc.telemetry_timeout_s
+        pos = tuple(float(v) for v in tel.pos_enu_m) if finite else None
+        if pos is not None and not tel.armed and telemetry_ok:
+            self._ground_z = pos[2]
+        if telemetry_ok and self._first_tel_s is None:
+            self._first_tel_s = now
+        landed_known = tel.landed_state != LandedState.UNDEFINED or (
+            self._first_tel_s is not None and now - self._first_tel_s > 2.0)
+        if tel.landed_state != LandedState.UNDEFINED:
+            in_air = tel.in_air
+        else:
+            in_air = bool(tel.armed and pos is not None and pos[2] > (self._ground_z or 0.0) + 0.3)
+        yaw = tel.yaw_rad if finite else 0.0
+        goal_reached = mission_over = False
+        if pos is not None and self.sm.phase == Phase.TRACK:
+            goal_reached = float(np.linalg.norm(np.asarray(pos) - self.mission.goal_enu_m)) <= \
+                self.cfg.mission.goal_tolerance_m
+            limit = self.cfg.mission.time_limit_s or self.mission.time_limit_s
+            mission_over = self.clock.now() > limit
+        obs = Observation(
+            now_s=now, link_ok=link_ok, telemetry_ok=telemetry_ok, armed=tel.armed, in_air=in_air,
+            offboard=tel.mode == FlightMode.OFFBOARD, autopilot_hold=tel.mode in (FlightMode.HOLD, FlightMode.BRAKE),
+            landing=tel.mode in (FlightMode.LAND, FlightMode.RTL) or tel.landed_state == LandedState.LANDING,
+            mode=tel.mode.name, landed_known=landed_known, pos_enu_m=pos,
+            yaw_rad=float(yaw) if math.isfinite(yaw) else 0.0,
+            obstacles_ok=self.obstacle_source.fresh(), plan_ok=self.plan_ok, goal_reached=goal_reached,
+            mission_over=mission_over, stop_requests=self.stop_requests)
+        self.plan_ok = None
+        return obs, tel
+
+    # -- decision --------------------------------------------------------------------------------------
+    def apply(self, d: Decision, obs: Observation) -> None:
+        if d.mission_start == "zero":
+            self.clock.start(0.0)
+            self._track_wall_t0 = time.time()
+            self._track_mono_t0 = time.monotonic()
+            self.plan = None
+            if callable(getattr(self.planner, "reset", None)):
+                self.planner.reset()
+        elif d.mission_start == "nearest" and obs.pos_enu_m is not None:
+            t = self.mission.nearest_time_s(np.asarray(obs.pos_enu_m))
+            self.clock.start(t)
+            self._track_wall_t0 = time.time() - t
+            self._track_mono_t0 = time.monotonic() - t
+            self._event(f"resuming the mission at t = {t:.1f} s (nearest reference point)")
+        if d.clock_running:
+            self.clock.start()
+        else:
+            self.clock.pause()
+        st = self.streamer
+        if d.stream == "none":
+            st.stop_sending()
+        elif d.stream == "hold" and d.setpoint is not None:
+            st.set_hold(d.setpoint)
+        elif d.stream == "plan" and st.mode != "plan":
+            fresh = self.plan is not None and abs(self.clock.now() - self.plan.t0_s) < 1.0
+            if fresh:
+                st.set_plan(self.plan, self.clock.at)
+            elif obs.pos_enu_m is not None:
+                st.set_hold(TrajectorySetpoint.hold(np.asarray(obs.pos_enu_m), obs.yaw_rad))
+        for cmd in d.commands:
+            if cmd[0] == "arm" and obs.in_air:
+                self._event("refusing to arm: the vehicle is in the air", "ERROR")
+                continue
+            self.worker.submit(cmd)
+        for e in d.events:
+            self._event(e, "WARN" if self.sm.phase == Phase.FAILSAFE else "INFO")
+
+    def _event(self, text: str, level: str = "INFO") -> None:
+        t = time.monotonic() - self._t_start
+        self.events.append((t, text))
+        logger.log(logging.WARNING if level in ("WARN", "ERROR") else logging.INFO, "%s", text)
+        if self.recorder is not None:
+            self.recorder.log_event(t, text, level)
+
+    # -- planning --------------------------------------------------------------------------------------
+    def run_planner(self, tel: Any, *, send: bool = True) -> None:
+        """Plan from the latest state; hand a usable plan to the streamer when ``send``."""
+        if not (np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz))):
+            return
+        t_state = self.clock.at(tel.stamp_s if math.isfinite(tel.stamp_s) else time.monotonic())
+        state = VehicleState(t_s=t_state, pos_enu_m=np.array(tel.pos_enu_m, float),
+                             vel_enu_mps=np.nan_to_num(np.array(tel.vel_enu_mps, float)),
+                             rpy_rad=rpy_from_quat_wxyz(tel.quat_wxyz))
+        obstacles = self.obstacle_source.obstacles()
+        w0 = time.perf_counter()
+        plan, err = None, ""
+        try:
+            plan = self.planner.plan(state, self.mission.reference, obstacles)
+        except Exception as exc:  # noqa: BLE001 - the loop never dies on a planner exception
+            err = f"{type(exc).__name__}: {exc}"
+            self.n_planner_errors += 1
+            logger.exception("planner raised")
+        solve_s = time.perf_counter() - w0
+        self.stats.solve_s.append(solve_s)
+        problem = err or plan_problem(plan, self.cfg.planner.min_plan_alpha)
+        if err:
+            status = "ERROR"
+        elif isinstance(plan, Plan) and plan.status in {int(x) for x in PlanStatus}:
+            status = PlanStatus(plan.status).name
+            if problem is not None and plan.status != PlanStatus.FAILED:
+                status = "REJECTED"
+        else:
+            status = "REJECTED"
+        if problem is None:
+            self.plan = plan
+            if send:
+                self.streamer.set_plan(plan, self.clock.at)
+                if self.bus is not None:
+                    self.bus.publish_plan(plan)
+            fallback = PlanStatus(plan.status).is_fallback
+            self.n_plan_fallback += int(fallback)
+            self.plan_ok = not fallback
+        else:
+            self.n_plan_rejected += 1
+            self.plan_ok = False
+            if self.n_plan_rejected <= 5 or self.n_plan_rejected % 50 == 0:
+                logger.warning("plan not sent (%d so far): %s", self.n_plan_rejected, problem)
+        u0 = np.asarray(plan.inputs[0], float).tolist() if problem is None and len(plan.inputs) else None
+        self.plan_records.append({
+            "t_mission_s": t_state, "wall_s": time.time(), "solve_time_s": solve_s, "status": status,
+            "applied": problem is None, "message": problem or (plan.message if isinstance(plan, Plan) else ""),
+            "iterations": int(getattr(plan, "iterations", 0) or 0), "u0": u0,
+            "timings_s": {k: float(v) for k, v in (getattr(plan, "timings_s", None) or {}).items()},
+            "min_alpha": float(plan.min_alpha) if isinstance(plan, Plan) and math.isfinite(plan.min_alpha) else None,
+        })
+        if self.recorder is not None:
+            t_rec = time.monotonic() - self._t_start
+            if problem is None:
+                self.recorder.log_plan(t_rec, plan)
+            self.recorder.log_metrics(t_rec, plan if isinstance(plan, Plan) else None,
+                                      deadline_misses=self.stats.n_deadline_misses,
+                                      setpoint_gap_s=self.streamer.max_gap_s,
+                                      extra={"solve_time_s/loop": solve_s, "mission_time_s": t_state})
+
+    # -- main loop -------------------------------------------------------------------------------------
+    def run(self) -> int:
+        """Open, loop until the state machine ends, close; returns the process exit code."""
+        self.open()
+        self.warm_up_s = self.warm_up()
+        self.notifier.ready(f"phase {self.sm.phase.value}; link {self.cfg.link.url}")
+        self._event(f"onboard process up: link {self.cfg.link.url} ({self.cfg.link.autopilot}), planner "
+                    f"{getattr(self.planner, 'name', self.cfg.planner.name)}, mission {self.mission.name!r}")
+        try:
+            return self._loop()
+        finally:
+            self.notifier.stopping(f"exit {self.exit_code}: {self.sm.outcome}")
+            self.write_summary()
+            self.close()
+
+    def _loop(self) -> int:
+        sched = PeriodicSchedule(self.stats.period_s)
+        self._last_phase: tuple | None = None
+        self._last_status = -math.inf
+        while True:
+            scheduled, skipped = sched.wait(self._stop_event)
+            self.stats.n_skipped_slots += skipped
+            started = time.monotonic()
+            try:
+                code = self._tick(scheduled, started)
+            except Exception:  # noqa: BLE001 - a bug or bad data must not end the flight loop
+                self.n_tick_errors += 1
+                self._consecutive_tick_errors += 1
+                if self._consecutive_tick_errors <= 3 or self.n_tick_errors % 50 == 0:
+                    logger.exception("loop tick failed (%d so far); the streamer keeps the last command",
+                                     self.n_tick_errors)
+                # no watchdog ping: if this persists, systemd's watchdog restarts the process
+                continue
+            self._consecutive_tick_errors = 0
+            self.notifier.watchdog()
+            if code is not None:
+                return code
+
+    def _tick(self, scheduled: float, started: float) -> int | None:
+        obs, tel = self.observe(started)
+        d = self.sm.step(obs)
+        self.apply(d, obs)
+        if d.run_planner and d.exit_code is None:
+            self.run_planner(tel, send=d.stream == "plan")
+        ended = time.monotonic()
+        if self.sm.phase in (Phase.TRACK, Phase.FAILSAFE, Phase.TAKEOFF, Phase.LAND):
+            self.stats.record(scheduled, started, ended)
+        changed = (self.sm.phase, self.sm.fault) != self._last_phase
+        if changed:
+            self._last_phase = (self.sm.phase, self.sm.fault)
+            self.notifier.status(self.status_line())
+        if self.recorder is not None and obs.pos_enu_m is not None and obs.telemetry_ok:
+            self.recorder.log_vehicle(started - self._t_start, tel.pos_enu_m, tel.quat_wxyz)
+        if self.bus is not None:
+            self.bus.publish_state(tel)
+            if changed or started - self._last_status >= 1.0:
+                self._last_status = started
+                self.bus.publish_status(self.sm.phase.value, bool(tel.armed), self.sm.fault.value,
+                                        self.status_line())
+        if d.exit_code is not None:
+            self.exit_code = d.exit_code
+            self._event(f"mission ended: {self.sm.outcome} (exit {d.exit_code})")
+            self._drain_commands()
+            return d.exit_code
+        return None
+
+    def _drain_commands(self, timeout_s: float = 3.0) -> None:
+        """Let a final command (hand back / land) go out before closing the link."""
+        deadline = time.monotonic() + timeout_s
+        while self.worker is not None and not self.worker.idle() and time.monotonic() < deadline:
+            time.sleep(0.05)
+
+    def status_line(self) -> str:
+        s = self.stats
+        return (f"phase {self.sm.phase.value}" + (f" ({self.sm.fault.value})" if self.sm.fault.value != "none" else "")
+                + f"; loop misses {s.n_deadline_misses}/{s.n_iterations}; max setpoint gap "
+                f"{(self.streamer.max_gap_s if self.streamer else 0.0):.3f} s")
+
+    # -- summary ---------------------------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        return {
+            "schema": SUMMARY_SCHEMA,
+            "exit_code": self.exit_code,
+            "outcome": self.sm.outcome,
+            "phase": self.sm.phase.value,
+            "fault": self.sm.fault.value,
+            "mission": self.mission.name,
+            "planner": str(getattr(self.planner, "name", self.cfg.planner.name)),
+            "track_wall_t0_s": self._track_wall_t0,
+            "track_monotonic_t0_s": self._track_mono_t0,
+            "planner_config": _planner_config(self.planner),
+            "planner_warm_up_s": self.warm_up_s,
+            "autopilot_boot_monotonic_s": self.boot_offset_s,
+            "loop": self.stats.summary(),
+            "streamer": self.streamer.summary() if self.streamer else None,
+            "tick_errors": self.n_tick_errors,
+            "plans": {"n": len(self.plan_records), "rejected": self.n_plan_rejected,
+                      "fallback": self.n_plan_fallback, "errors": self.n_planner_errors},
+            "plan_records": self.plan_records,
+            "commands": [{"t": t, "cmd": list(c), "result": r} for t, c, r in (self.worker.results if self.worker
+                                                                               else [])],
+            "transitions": [{"t": t, "from": a, "to": b, "reason": r} for t, a, b, r in self.sm.transitions],
+            "events": [{"t": t, "text": e} for t, e in self.events],
+            "obstacles": self.obstacle_source.counts() if self.obstacle_source else None,
+            "link": {"sent": getattr(self.conn, "n_sent", 0), "received": getattr(self.conn, "n_received", 0),
+                     "rejected": getattr(getattr(self.commander, "decoder", None), "n_rejected", 0)},
+            "sd_notify": {"sent": self.notifier.n_sent, "errors": self.notifier.n_errors},
+            "bus": {"sent": self.bus.n_sent, "errors": self.bus.n_errors} if self.bus else None,
+        }
+
+    def write_summary(self) -> None:
+        path = self.cfg.record.summary_path
+        s = self.summary()
+        st = s["loop"]
+        logger.warning("summary: %s; exit %s; loop %d iterations, %d deadline misses; solve median %.1f ms max %.1f ms;"
+                       " max setpoint gap %.3f s", s["outcome"], s["exit_code"], st["iterations"],
+                       st["deadline_misses"], 1e3 * st["solve_s"]["median"], 1e3 * st["solve_s"]["max"],
+                       (s["streamer"] or {}).get("max_gap_s", math.nan))
+        if not path:
+            return
+        try:
+            p = self.cfg.resolve_path(path)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(str(p) + ".tmp")
+            tmp.write_text(json.dumps(s, default=_json_default, indent=1), encoding="utf-8")
+            tmp.replace(p)
+        except OSError as exc:
+            logger.warning("cannot write the summary to %s: %s", path, exc)
+
+
+def _planner_config(planner: Any) -> dict[str, Any] | None:
+    """The planner's settings (a dataclass ``config``), JSON-ready, for the record."""
+    import dataclasses
+
+    cfg = getattr(planner, "config", None) or getattr(planner, "cfg", None)
+    if cfg is not None and dataclasses.is_dataclass(cfg):
+        return {k: v for k, v in dataclasses.asdict(cfg).items() if isinstance(v, (int, float, str, bool, tuple, list))
+                or v is None}
+    return None
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return str(o)

@@ -1,0 +1,184 @@
+"""Full SITL flights: mock PX4 autopilot, Zenoh obstacle source and the onboard process as separate processes
+on 127.0.0.1 (real UDP MAVLink, real Zenoh), judged on the autopilot's ground truth.
+
+Each test is one short real-time flight of the `wall` scenario (about 20-45 s wall clock).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flightstack.commands.sitl import parse_fault, run_sitl
+
+pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(240)]
+
+PLANNER = "scale_admm"
+PLANNER_OPTIONS = {"budget_s": 0.06}  # leaves room for the rest of the 100 ms loop on a loaded 2-core machine
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _env(tmp_path: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    home = tmp_path / "home"
+    for key, sub in (("HOME", ""), ("XDG_CONFIG_HOME", ".config"), ("XDG_DATA_HOME", ".local/share")):
+        (home / sub).mkdir(parents=True, exist_ok=True)
+        env[key] = str(home / sub)
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    return env
+
+
+def fly(tmp_path: Path, *faults: str, overrides: dict | None = None, autopilot_args: list[str] | None = None,
+        timeout_s: float = 120.0, pilot_start: bool = False) -> dict:
+    return run_sitl("wall", 0, planner=PLANNER, planner_options=dict(PLANNER_OPTIONS), overrides=overrides or {},
+                    faults=[parse_fault(f) for f in faults], work=tmp_path / "work", timeout_s=timeout_s,
+                    autopilot_args=list(autopilot_args or []), pilot_start=pilot_start)
+
+
+def transitions(r: dict) -> list[str]:
+    return [t["to"] for t in r["onboard_transitions"]]
+
+
+def armed_events(r: dict) -> list[dict]:
+    return [e for e in r["autopilot_events"] if e["event"] == "armed"]
+
+
+def assert_safe_end(r: dict) -> None:
+    """No collision (exact test on the ground truth), armed once, and the vehicle landed or holding."""
+    assert r["problems"] == [], r["problems"]
+    assert r["collision"] is False, r["collision_event"]
+    assert len(armed_events(r)) == 1, armed_events(r)
+    final = r["autopilot_final"]
+    if final["landed_state"] != "ON_GROUND":
+        assert final["mode"] in ("HOLD", "POSCTL", "OFFBOARD", "LAND"), final
+        assert final["pos_enu_m"][2] > 0.3, final
+
+
+def _onboard_log(r: dict, name: str = "onboard.log") -> str:
+    return (Path(r["work_dir"]) / name).read_text()
+
+
+def test_sitl_cli_wall_takeoff_track_avoid_land(tmp_path):
+    """`flightstack sitl` (the README's main job): reaches the goal around the wall, lands, no collision."""
+    save = tmp_path / "out"
+    res = tmp_path / "result.json"
+    cmd = [sys.executable, "-m", "flightstack.cli", "sitl", "--scenario", "wall", "--headless", "--save", str(save),
+           "--result-json", str(res), "--planner", PLANNER]
+    for k, v in PLANNER_OPTIONS.items():
+        cmd += ["--planner-option", f"{k}={v}"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=200, env=_env(tmp_path), cwd=REPO)
+    out = p.stdout
+    assert "collision: none" in out and "deadline misses" in out and "max setpoint gap" in out, out + p.stderr
+    r = json.loads(res.read_text())
+    # timing requirements, measured where they matter
+    assert r["max_setpoint_gap_s"] is not None and r["max_setpoint_gap_s"] < 0.5, r["max_setpoint_gap_s"]
+    assert r["deadline_miss_fraction"] < 0.01, (r["deadline_misses"], r["loop_iterations"])
+    assert r["solve_time_s"]["n"] > 20
+    # the three files of `fly --save`, re-checked independently from the files alone
+    for f in ("flight.json", "trajectory.npz", "world.json"):
+        assert (save / f).is_file(), f
+    from sim.flight_io import load_trajectory, recheck
+
+    rc = recheck(save)
+    assert not rc.collision, rc.to_dict()
+    traj = load_trajectory(save)
+    pos = traj["pos_enu"]
+    assert pos[:, 2].max() > 0.8  # took off
+    assert pos[-1, 2] < 0.1 and r["landed"]  # landed
+    assert r["success"] and p.returncode == 0, out + p.stderr[-3000:]
+    # avoided the wall (x -2.1..0.9, y 4.85..5.15, z 0..2): passed y = 5 beside it
+    k = int(np.argmin(np.abs(pos[:, 1] - 5.0)))
+    assert pos[k, 0] > 0.9 or pos[k, 0] < -2.1 or pos[k, 2] > 2.0, pos[k]
+    _check_bus_and_recording(r, save / "sitl" / "flight.rrd")
+    assert r["reached_goal"] and r["nav_time_s"] is not None and np.isfinite(r["cost"])
+    assert "SUCCESS" in out
+
+
+def _check_bus_and_recording(r: dict, rrd_path: Path) -> None:
+    bus = r["bus_received"]
+    assert bus["snapshots"] > 50 and bus["state"] > 50 and bus["plan"] > 20, bus
+    assert "TRACK" in bus["phases"] and bus["phases"][-1] in ("LAND", "DONE"), bus
+    chunk = pytest.importorskip("rerun.chunk")
+    entities = {c.entity_path for c in chunk.RrdReader(str(rrd_path)).stream()}
+    for e in ("/world/vehicle", "/world/plan", "/events", "/world/obstacles/wall"):
+        assert e in entities, sorted(entities)
+    assert any(e.startswith("/metrics/") for e in entities), sorted(entities)
+
+
+def test_sitl_telemetry_freeze_stale_obstacles_link_loss_and_return(tmp_path):
+    r = fly(tmp_path, "telemetry-freeze@2:1", "obstacle-loss@5:1.5", "link-loss@9:2.5", "telemetry-stale@16:1",
+            timeout_s=150.0)
+    tr = transitions(r)
+    i = 0
+    for fault in ("telemetry_timeout", "stale_obstacles", "link_lost", "telemetry_timeout"):
+        i = tr.index(f"FAILSAFE/{fault}", i)
+        assert "TRACK/none" in tr[i:], (fault, tr)  # resumed tracking after each fault cleared
+        i += 1
+    assert r["relay"]["down_replayed"] > 10  # the stale replay happened (and was detected: 2nd telemetry_timeout)
+    # the autopilot's own offboard-loss failsafe held the vehicle; we re-entered OFFBOARD afterwards
+    modes = [(e["new"], e["source"]) for e in r["autopilot_events"] if e["event"] == "mode"]
+    assert ("HOLD", "failsafe") in modes and modes.index(("HOLD", "failsafe")) < len(modes) - 1
+    assert r["relay"]["down_dropped"] > 0 and r["relay"]["up_dropped"] > 0
+    assert_safe_end(r)
+    assert r["landed"] and r["onboard_exit_code"] in (0, 1)
+    assert "flightstack run: " in _onboard_log(r).splitlines()[-1]
+
+
+def test_sitl_pilot_start_then_pilot_mode_change_stops_commanding(tmp_path):
+    """mission.start = 'pilot' (the deployed default): we never arm or select OFFBOARD ourselves; the pilot does.
+    Then the pilot switches to POSCTL mid-track: we stop commanding at once and never take control back."""
+    r = fly(tmp_path, "pilot-mode@3:POSCTL", "sigterm@7", pilot_start=True)
+    cmds = [c["cmd"] for c in r["onboard_commands"]]
+    assert ["arm"] not in cmds and ["set_mode", "offboard"] not in cmds, cmds
+    assert "waiting for the pilot" in _onboard_log(r)
+    tr = transitions(r)
+    assert "FAILSAFE/pilot_override" in tr, tr
+    t_mode = next(e["t_s"] for e in r["autopilot_events"] if e["event"] == "mode" and e["new"] == "POSCTL")
+    sp = np.asarray(r["setpoint_t"])
+    # the mock announces a mode change with an immediate HEARTBEAT (PX4 itself waits for its 1 Hz beat, so
+    # there the reaction takes up to ~1.1 s): we stop within a loop tick or two of learning it
+    late = sp[sp > t_mode + 0.3]
+    assert late.size == 0, f"{late.size} setpoints arrived after the pilot took over (first at {late[:1]})"
+    t_over = next(t["t"] for t in r["onboard_transitions"] if t["to"] == "FAILSAFE/pilot_override")
+    assert not [c for c in r["onboard_commands"] if c["t"] > t_over + 0.5], r["onboard_commands"]
+    assert r["onboard_exit_code"] == 0 and "pilot has control" in r["onboard_outcome"]
+    final = r["autopilot_final"]
+    assert final["mode"] == "POSCTL" and final["armed"] and final["landed_state"] != "ON_GROUND"
+    assert_safe_end(r)
+
+
+def test_sitl_crash_restart_in_air_resumes_without_rearming_then_sigterm_lands(tmp_path):
+    # SIGTERM 1.5 s after the restarted process resumed tracking (a fault after "restart" counts from there)
+    r = fly(tmp_path, "restart@3", "sigterm@1.5", overrides={"failsafe.on_restart_in_air": "resume"},
+            autopilot_args=["--failsafe-hold", "30"])
+    log2 = _onboard_log(r, "onboard2.log")
+    assert "already in the air" in log2 and "resumed tracking after restart" in log2, log2[-2000:]
+    cmds = [c["cmd"][0] for c in r["onboard_commands"]]  # the restarted process's commands
+    assert "arm" not in cmds and "takeoff" not in cmds and "land" in cmds, cmds
+    tr = transitions(r)
+    assert "TRACK/none" in tr and tr[-1] == "DONE/none", tr
+    # SIGTERM while tracking: hold, then land (unless the resumed flight had already landed at the goal)
+    assert "FAILSAFE/stop_requested" in tr or "goal" in r["onboard_outcome"], tr
+    assert r["onboard_exit_code"] == 0 and ("stop request" in r["onboard_outcome"] or "goal" in r["onboard_outcome"])
+    assert r["landed"] and not r["autopilot_final"]["armed"]
+    assert_safe_end(r)
+
+
+def test_sitl_unsafe_plans_hold_then_land(tmp_path):
+    """Every plan fails the safety threshold: the vehicle holds (FAILSAFE planner), then lands after the hold
+    timeout; the process exits with a clear non-zero code."""
+    r = fly(tmp_path, overrides={"planner.min_plan_alpha": 1000.0, "failsafe.hold_timeout_s": 3.0})
+    tr = transitions(r)
+    assert "FAILSAFE/planner" in tr and "LAND/none" in tr, tr
+    assert r["onboard_exit_code"] == 1 and r["landed"]
+    log = _onboard_log(r)
+    assert "consecutive fallback or unsafe plans" in log and "held 3 s in FAILSAFE (planner)" in log
+    assert log.splitlines()[-1] == "flightstack run: landed (held 3 s in FAILSAFE (planner)) (exit 1)"
+    assert_safe_end(r)

@@ -1,0 +1,158 @@
+"""The SITL harness's parts without a flight: fault parsing, the MAVLink relay (real UDP), the pilot's mode
+command as the autopilot decodes it, clock alignment and the navigation cost."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from flightstack.commands.sitl import (  # noqa: E402
+    MavlinkRelay,
+    autopilot_t0_monotonic,
+    cost_weights_of,
+    free_port,
+    mavlink_msgid,
+    navigation_cost,
+    parse_fault,
+    send_pilot_mode,
+)
+from flightstack.link.connection import mavlink_dialect  # noqa: E402
+from flightstack.planners.base import Reference  # noqa: E402
+
+
+def test_parse_fault():
+    f = parse_fault("link-loss@5:2.5")
+    assert (f.kind, f.t_s, f.duration_s) == ("link-loss", 5.0, 2.5)
+    assert parse_fault("sigterm@3").kind == "sigterm"
+    assert parse_fault("pilot-mode@2:posctl").arg == "posctl"
+    for bad, needle in [("explode@1", "KIND"), ("link-loss@x:1", "not a number"), ("link-loss@1", "duration"),
+                        ("pilot-mode@1:WARP", "unknown"), ("sigterm@-1", ">= 0"), ("telemetry-freeze@1:0", "> 0")]:
+        with pytest.raises(ValueError, match=needle):
+            parse_fault(bad)
+
+
+def _packet(name: str, *args, src: int = 1) -> bytes:
+    m = mavlink_dialect()
+    mav = m.MAVLink(None, srcSystem=src, srcComponent=1)
+    return getattr(mav, f"{name}_encode")(*args).pack(mav)
+
+
+def test_mavlink_msgid():
+    hb = _packet("heartbeat", 2, 12, 0, 0, 4)
+    lp = _packet("local_position_ned", 0, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0)
+    assert mavlink_msgid(hb) == 0 and mavlink_msgid(lp) == 32
+    assert mavlink_msgid(b"hello world") is None and mavlink_msgid(b"") is None
+
+
+def _recv_all(sock: socket.socket, wait_s: float = 0.3) -> list[bytes]:
+    out = []
+    sock.settimeout(wait_s)
+    try:
+        while True:
+            out.append(sock.recvfrom(4096)[0])
+    except TimeoutError:
+        pass
+    return out
+
+
+def test_relay_pass_drop_freeze_over_real_udp():
+    ap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ap.bind(("127.0.0.1", 0))
+    ob = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ob.bind(("127.0.0.1", 0))
+    relay = MavlinkRelay(ap.getsockname()[1], ob.getsockname()[1])
+    relay.start()
+    try:
+        hb = _packet("heartbeat", 2, 12, 0, 0, 4)
+        lp = _packet("local_position_ned", 0, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0)
+        to_relay = ("127.0.0.1", relay.autopilot_side_port)
+        ap.sendto(hb, to_relay)
+        ap.sendto(lp, to_relay)
+        got = _recv_all(ob)
+        assert got == [hb, lp]
+        # the onboard answers the relay's address; it reaches the autopilot's port
+        ob.sendto(b"\xfdsetpoint", ("127.0.0.1", relay.o_sock.getsockname()[1]))
+        assert _recv_all(ap) == [b"\xfdsetpoint"]
+        relay.down = "freeze"
+        ap.sendto(lp, to_relay)
+        ap.sendto(hb, to_relay)
+        assert _recv_all(ob) == [hb]
+        # stale: the same bytes as before (old values, old time_boot_ms) keep arriving
+        relay.down = "pass"
+        ap.sendto(lp, to_relay)
+        _recv_all(ob, 0.2)
+        relay.down = "stale"
+        lp2 = _packet("local_position_ned", 500, 9.0, 9.0, 9.0, 0.0, 0.0, 0.0)
+        ap.sendto(lp2, to_relay)
+        ap.sendto(hb, to_relay)
+        assert _recv_all(ob) == [lp, hb]
+        assert relay.counts["down_replayed"] == 1
+        relay.down = "pass"
+        ap.sendto(lp2, to_relay)
+        assert _recv_all(ob) == [lp2]
+        relay.down, relay.up = "drop", "drop"
+        ap.sendto(hb, to_relay)
+        ob.sendto(b"\xfdx", ("127.0.0.1", relay.o_sock.getsockname()[1]))
+        assert _recv_all(ob, 0.2) == [] and _recv_all(ap, 0.2) == []
+        assert relay.counts["down_dropped"] == 2 and relay.counts["up_dropped"] == 1
+    finally:
+        relay.stop()
+        ap.close()
+        ob.close()
+
+
+def test_pilot_mode_command_is_a_valid_do_set_mode():
+    ap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ap.bind(("127.0.0.1", 0))
+    try:
+        send_pilot_mode(ap.getsockname()[1], "POSCTL")
+        data = _recv_all(ap)[0]
+        m = mavlink_dialect()
+        msg = m.MAVLink(None).parse_char(data)
+        assert msg.get_type() == "COMMAND_LONG" and msg.command == 176 and msg.get_srcSystem() == 255
+        assert (msg.param1, msg.param2, msg.param3) == (1.0, 3.0, 0.0)  # custom mode, PX4 main mode POSCTL
+    finally:
+        ap.close()
+
+
+def test_free_port_is_bindable():
+    p = free_port()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", p))
+
+
+def test_clock_alignment_sources():
+    assert autopilot_t0_monotonic({"monotonic_start_s": 5.0}, {}) == (5.0, "monotonic_start_s")
+    assert autopilot_t0_monotonic({}, {"autopilot_boot_monotonic_s": 7.5})[0] == 7.5
+    ap = {"events": [{"t_s": 3.0, "event": "armed"}]}
+    ob = {"commands": [{"t": 103.02, "cmd": ["arm"], "result": "ACCEPTED"}]}
+    t0, src = autopilot_t0_monotonic(ap, ob)
+    assert math.isclose(t0, 100.02) and src == "arm-ack"
+    assert autopilot_t0_monotonic({}, {}) == (None, "unknown")
+
+
+def test_navigation_cost_zero_on_the_reference_and_grows_with_error():
+    t = np.linspace(0, 4, 401)
+    ref = Reference(t_s=t, pos_enu_m=np.stack([0 * t, t, 1 + 0 * t], 1),
+                    vel_enu_mps=np.stack([0 * t, 1 + 0 * t, 0 * t], 1), yaw_rad=0 * t)
+    w = cost_weights_of(None)
+    t_ap = t + 10.0  # the autopilot's clock runs 10 s ahead of mission time
+    pos = ref.pos_enu_m.copy()
+    vel = ref.vel_enu_mps.copy()
+    quat = np.tile([1.0, 0, 0, 0], (len(t), 1))
+    hover = [{"t_mission_s": 0.0, "applied": True, "u0": list(w["u_hover"])}]
+    cs, cu = navigation_cost(t_ap, pos, vel, quat, 10.0, 3.0, ref, hover, w)
+    assert cs < 1e-9 and cu < 1e-12
+    pos2 = pos + np.array([0.5, 0, 0])
+    cs2, _ = navigation_cost(t_ap, pos2, vel, quat, 10.0, 3.0, ref, hover, w)
+    n_steps = 31  # 0.0, 0.1, ..., 3.0
+    assert math.isclose(cs2, n_steps * w["Q_s"][0] * 0.25, rel_tol=1e-9)
+    tilt = [{"t_mission_s": 1.0, "applied": True, "u0": [0.1, 0.0, 0.0, float(w["u_hover"][3])]}]
+    _, cu3 = navigation_cost(t_ap, pos, vel, quat, 10.0, 3.0, ref, tilt, w)
+    assert math.isclose(cu3, 21 * w["Q_u"][0] * 0.01, rel_tol=1e-9)  # from t = 1.0 on: 21 steps
