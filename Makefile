@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/flightstack demo
+	$(VENV)/bin/flightstack sitl --scenario wall --headless --save runs/sitl-wall
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
