@@ -1,0 +1,116 @@
+"""`flightstack bench paper`: the paper's benchmark (Table I, Figs. 2 and 4) in the lockstep simulation.
+
+Example::
+
+    flightstack bench paper --trials 100 --methods proposed,obca,rda --compute-scale 1 --out runs/paper \\
+        [--workers W] [--resume] [--save-trajectories]
+
+Seeds ``--first-seed .. --first-seed + trials - 1``, the same for every method. Per-trial JSON lines are appended
+to ``OUT/results.jsonl`` as trials finish (``--resume`` skips the (seed, method) pairs already there), then
+``summary.json``, ``table.md`` and the plots (``tools/plot_bench.py``) are written. Exit code 0 when every trial
+ran (whatever its outcome), 1 when some trial errored, 2 on invalid arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_TRIAL_ERRORS, EXIT_USAGE = 0, 1, 2
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", metavar="BENCH")
+    p = sub.add_parser("paper", help="the paper's 100-trial comparison of proposed, OBCA and RDA",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--trials", type=int, default=100, help="number of seeds (default 100)")
+    p.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--methods", default="proposed,obca,rda", help="comma-separated: proposed, obca, rda")
+    p.add_argument("--compute-scale", type=float, default=1.0, metavar="K",
+                   help="multiply measured compute times by K (emulate a slower onboard computer; default 1)")
+    p.add_argument("--out", required=False, default=None, metavar="DIR", help="run folder")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel trial processes (default: one per CPU core, each with one torch/RDA thread; "
+                        "parallel workers share the machine and inflate the measured latency)")
+    p.add_argument("--resume", action="store_true", help="continue a run in DIR (skip finished trials)")
+    p.add_argument("--save-trajectories", action="store_true",
+                   help="save each flight (flight.json, trajectory.npz, world.json) under DIR/trials/")
+    p.add_argument("--scenario", default="paper", help="world (default: paper; e.g. wall for quick checks)")
+    p.add_argument("--max-time", type=float, default=None, metavar="S",
+                   help="simulated-time limit per trial (default: the scenario's)")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--plots-only", action="store_true", help="only (re)write summary, table and figures of DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--note", default="", help="free text stored in summary.json and table.md")
+
+
+def _error(msg: str) -> int:
+    sys.stderr.write(f"flightstack bench: error: {msg}\n")
+    return EXIT_USAGE
+
+
+def _plot(out: Path) -> None:
+    path = Path(__file__).resolve().parents[2] / "tools" / "plot_bench.py"
+    if not path.exists():
+        sys.stderr.write(f"flightstack bench: {path} not found; no figures\n")
+        return
+    spec = importlib.util.spec_from_file_location("_plot_bench", path)
+    mod = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(mod)
+    for f in mod.make_plots(out):
+        print(f"wrote {f}")
+
+
+def run(args: argparse.Namespace) -> int:
+    if getattr(args, "bench", None) != "paper":
+        return _error("expected a benchmark name: paper")
+    from sim.bench import METHODS, BenchError, run_benchmark, write_outputs
+
+    if args.out is None:
+        return _error("--out: a run folder is required")
+    out = Path(args.out)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        return _error(f"--methods: unknown {bad or methods!r}; expected some of {sorted(METHODS)}")
+    if args.plots_only:
+        if not (out / "results.jsonl").exists():
+            return _error(f"--plots-only: {out / 'results.jsonl'} does not exist")
+        summary = write_outputs(out, methods, args.note)
+        if not args.no_plots:
+            _plot(out)
+        print((out / "table.md").read_text())
+        return EXIT_OK
+    if args.trials < 1:
+        return _error(f"--trials: {args.trials}, expected >= 1")
+    if args.first_seed < 0:
+        return _error(f"--first-seed: {args.first_seed}, expected >= 0")
+    ncpu = os.cpu_count() or 1
+    workers = args.workers if args.workers is not None else ncpu
+    if workers < 1:
+        return _error(f"--workers: {workers}, expected >= 1")
+    seeds = range(args.first_seed, args.first_seed + args.trials)
+    sys.stderr.write(f"flightstack bench paper: {len(methods)} methods x {args.trials} seeds, compute_scale "
+                     f"{args.compute_scale:g}, {workers} worker(s) on {ncpu} cores (latency is measured: one trial "
+                     "per worker process, one trial per core by default)\n")
+    try:
+        recs = run_benchmark(out, methods=methods, seeds=seeds, scenario=args.scenario,
+                             compute_scale=args.compute_scale, max_time_s=args.max_time, workers=workers,
+                             resume=args.resume, save_trajectories=args.save_trajectories,
+                             progress=not args.no_progress)
+    except BenchError as exc:
+        return _error(str(exc))
+    summary = write_outputs(out, methods, args.note)
+    if not args.no_plots:
+        try:
+            _plot(out)
+        except Exception as exc:  # figures must not lose a finished run
+            sys.stderr.write(f"flightstack bench: plotting failed: {type(exc).__name__}: {exc}\n")
+    print((out / "table.md").read_text())
+    n_err = sum(r.get("outcome") == "error" for r in recs)
+    del summary
+    return EXIT_TRIAL_ERRORS if n_err else EXIT_OK
