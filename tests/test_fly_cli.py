@@ -119,7 +119,9 @@ def test_human_summary(capsys):
 @pytest.mark.slow
 def test_success_exit_0(capsys):
     _need_registry()
-    code, out, _ = _run(["--scenario", "gap", "--planner", "scale_admm", "--compute-scale", "0"], capsys)
+    # compute budgets that never bind (iteration caps decide), so that the outcome does not depend on the load
+    opts = ["--planner-option", "budget_s=30", "--planner-option", "escape_budget_s=30"]
+    code, out, _ = _run(["--scenario", "gap", "--planner", "scale_admm", "--compute-scale", "0", *opts], capsys)
     assert code == 0, out
     assert "SUCCESS" in out
 

@@ -418,7 +418,10 @@ def test_flight_recorded_to_rerun(tmp_path):
 # ----------------------------------------------------------------------------------------------- real planner
 def _real_planner():
     registry = pytest.importorskip("flightstack.planners.registry", reason="planner registry not available yet")
-    return registry.make_planner("scale_admm")
+    # the default planner with compute budgets that never bind (iteration caps decide): with compute_scale=0 the
+    # flight then does not depend on this machine's load (the 80 ms default budget cut the ADMM to 2-3 iterations
+    # at load 5-10 on 2 cores and made the outcome load-dependent)
+    return registry.make_planner("scale_admm", budget_s=30.0, escape_budget_s=30.0)
 
 
 # These flights check what the planner can do, not how fast this machine is: compute_scale=0 (its compute time

@@ -101,6 +101,29 @@ def test_check_trajectory_min_alpha_is_exact() -> None:
     assert rep_far.safe and rep_far.n_exact == 0 and rep_far.min_alpha > 10
 
 
+def test_substeps_catch_a_corner_clipped_between_samples() -> None:
+    """Two samples 0.8 m apart on either side of a thin post: both samples clear, the midpoint is inside it."""
+    post = [Polytope.box((0.05, 0.05, 1.0), (0.0, 0.0, 1.0), name="post")]
+    states = np.zeros((3, 9))
+    states[:, 2] = 1.0
+    states[0, 0:2] = (-1.0, -1.0)
+    states[1, 0:2] = (-0.4, 0.4)  # sample 1 left of the post, sample 2 right of it: the segment crosses the post
+    states[2, 0:2] = (0.4, -0.4)
+    obs = ObstaclePack.from_obstacles(post)
+    samples = check_trajectory(PACK, obs, MODEL, states)
+    assert samples.safe  # the samples alone miss the post
+    for sub in (2, 4):
+        rep = check_trajectory(PACK, obs, MODEL, states, substeps=sub)
+        assert not rep.safe and rep.worst is not None and rep.worst[2] == 2, rep.message
+        assert rep.alpha_steps.shape == (3,) and rep.alpha_steps[2] < 1.0 <= rep.alpha_steps[1]
+        # the midpoint's alpha* by the reference LP (independent of the interpolation code)
+        mid = 0.5 * (states[1] + states[2])
+        ref = min(scale_mod.min_scale(part, np.eye(3), mid[0:3], post[0]) for part in PARTS)
+        assert rep.min_alpha <= ref + 1e-9
+    with pytest.raises(ValueError, match="substeps"):
+        check_trajectory(PACK, obs, MODEL, states, substeps=0)
+
+
 def test_check_trajectory_rejects_bad_input_and_flags_nan() -> None:
     with pytest.raises(ValueError, match="states"):
         check_trajectory(PACK, ObstaclePack.from_obstacles([]), MODEL, np.zeros((4, 8)))

@@ -71,7 +71,7 @@ def test_config_and_registry() -> None:
 # ------------------------------------------------------------------------------------------------ algebra
 def test_penalty_terms_residuals_and_subset_batch_are_consistent() -> None:
     torch.manual_seed(0)
-    pl = ScaleADMMPlanner(ScaleADMMConfig())
+    pl = ScaleADMMPlanner(ScaleADMMConfig.paper_exact())
     obs = [Polytope.box((0.3, 0.1, 0.3), (0.0, 2.0, 1.0)), Polytope.box((0.2, 0.2, 0.2), (0.5, 1.0, 1.2))]
     geom = pl._geometry(obs)
     s0 = torch.tensor([0, 0, 1.0, 0, 1, 0, 0.05, -0.03, 0.2], dtype=torch.float64)
@@ -117,7 +117,7 @@ def test_penalty_terms_residuals_and_subset_batch_are_consistent() -> None:
 
 # ------------------------------------------------------------------------------------------------ plans
 def test_box_ahead_plan_is_collision_free_and_uses_one_lemke_batch_per_iteration() -> None:
-    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=30.0))
+    pl = ScaleADMMPlanner(ScaleADMMConfig.paper_exact(budget_s=30.0))
     plan = pl.plan(START, REF, BOX_AHEAD)
     assert not plan.status.is_fallback, plan.message
     alpha = _exact_alpha(pl, BOX_AHEAD, plan.states)
@@ -138,7 +138,9 @@ def test_box_ahead_plan_is_collision_free_and_uses_one_lemke_batch_per_iteration
 
 
 def test_narrow_slot_real_shape() -> None:
-    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=30.0))
+    # the paper's algorithm (the slot leaves 6 cm above and below the body: no room for the default 0.1 m planning
+    # clearance; the defaults' active set + input-rate cost end this cold single plan in a fallback, measured)
+    pl = ScaleADMMPlanner(ScaleADMMConfig.paper_exact(budget_s=30.0))
     radius = max(p.radius_about(np.zeros(3)) for p in pl.parts)  # bounding sphere about the centre of mass
     assert 2 * radius > 0.2 + 0.25  # the sphere model could not pass the 0.2 m slot at all
     # the reference runs 7 cm above the slot's centre: followed exactly, the rotor guards hit the upper box
@@ -170,7 +172,8 @@ def test_narrow_slot_real_shape() -> None:
     ids=["box-paper", "box-active", "slot-paper", "slot-active"],
 )
 def test_cost_gap_to_reference_nlp(obstacles, kw, bound) -> None:
-    cfg = ScaleADMMConfig(alpha_margin=0.0, budget_s=60.0, **kw)  # same constraints as the NLP (alpha* >= 1)
+    # the paper's problem, the same constraints and cost as the NLP (alpha* >= 1, true obstacles, no input-rate term)
+    cfg = ScaleADMMConfig.paper_exact(alpha_margin=0.0, budget_s=60.0, **kw)
     pl = ScaleADMMPlanner(cfg)
     plan = pl.plan(START, REF, obstacles)
     assert not plan.status.is_fallback, plan.message
@@ -259,7 +262,7 @@ def test_no_obstacles_tracks_reference_with_one_qp() -> None:
 
 
 def test_float32_plan_is_collision_free() -> None:
-    pl = ScaleADMMPlanner(ScaleADMMConfig(dtype="float32", budget_s=30.0))
+    pl = ScaleADMMPlanner(ScaleADMMConfig.paper_exact(dtype="float32", budget_s=30.0))  # as written for the paper
     plan = pl.plan(START, REF, BOX_AHEAD)
     assert plan.states.dtype == np.float64  # the plan itself is float64 (rolled out in float64)
     assert _exact_alpha(pl, BOX_AHEAD, plan.states).min() >= 1.0  # whatever happened, what it sends is safe
@@ -289,3 +292,37 @@ def test_obstacle_inflation_grows_the_planning_obstacles_only() -> None:
     assert _exact_alpha(pl, BOX_AHEAD, plan.states).min() >= 1.0
     with pytest.raises(ValueError, match="obstacle_inflation_m"):
         ScaleADMMConfig(obstacle_inflation_m=-0.1)
+
+
+# ------------------------------------------------------------------------------------------- local-minimum escape
+WALL = [Polytope.box((1.5, 0.15, 1.0), (-0.6, 5.0, 1.0), name="wall")]  # sim.world's wall scenario: x -2.1..0.9
+
+
+def _plans_in_front_of_wall(escape: bool, n: int = 3) -> tuple[ScaleADMMPlanner, list]:
+    """Hovering 0.55 m in front of the wall while the reference is already behind it (a blocked vehicle: the
+    same measured state every tick)."""
+    ref = _straight((0, 0, 1), (0, 10, 1), 5.0)
+    cfg = ScaleADMMConfig(budget_s=10.0, escape=escape, escape_after=3)
+    pl = ScaleADMMPlanner(cfg)
+    plans = []
+    for k in range(n):
+        st = VehicleState(4.0 + 0.1 * k, np.array([0.0, 4.3, 1.0]), np.zeros(3), np.zeros(3))
+        plans.append(pl.plan(st, ref, WALL))
+    return pl, plans
+
+
+def test_escape_leaves_the_local_minimum_in_front_of_a_wall() -> None:
+    _, stuck = _plans_in_front_of_wall(escape=False)
+    for p in stuck:  # the ADMM alone presses against the wall: its plans end in front of it
+        assert p.states[-1, 1] < 4.85 and "escape" not in p.message
+    pl, plans = _plans_in_front_of_wall(escape=True)
+    k = pl.config.escape_after - 1  # the escape_after-th stalled plan tries the detours
+    assert all("escape" not in p.message for p in plans[:k])
+    assert "took" in plans[k].message, plans[k].message
+    esc = plans[k]
+    assert esc.status in (PlanStatus.CONVERGED, PlanStatus.MAX_ITERATIONS, PlanStatus.DEADLINE)
+    assert esc.states[-1, 1] > 5.15  # past the wall's far face (y = 5.15)
+    assert _exact_alpha(pl, WALL, esc.states).min() >= 1.0  # collision-free by the HiGHS reference
+    assert esc.info["tracking_cost"] < stuck[k].info["tracking_cost"]
+    with pytest.raises(ValueError, match="escape_after"):
+        ScaleADMMConfig(escape_after=0)

@@ -3,8 +3,10 @@
 For M obstacles (boxes along a 2 m/s corridor, all inside the sensing box) and horizon T, N = 5 robot parts, the
 vehicle follows each plan's first step exactly (so the next call is a realistic warm-started MPC step) and every
 ``plan()`` call is timed: median / p95 / p99 / max of the total, ADMM iterations, the share of each phase (dual /
-state / multiplier / safety / other) and the plan statuses. Two variants: ``paper`` (all N*M*T dual QPs every
-iteration) and ``active`` (exact-alpha* active set, ``active_alpha=0.05``).
+state / multiplier / safety / other) and the plan statuses. Variants: ``paper`` (``ScaleADMMConfig.paper_exact()``:
+all N*M*T dual QPs every iteration, true obstacles, no input-rate term, no escape), ``default`` (the planner's
+defaults: exact-alpha* active set ``active_alpha=0.05``, 0.1 m planning clearance, input-rate weights, safety check
+with 2 poses per step, local-minimum escape) and ``active`` (paper_exact with only ``active_alpha=0.05``).
 
 Usage: ``python tools/bench_mpc.py [--quick] [--steps K] [--device cpu|cuda|all] [--out tools/results]``.
 Writes ``bench_mpc.json`` (metadata via tools/_benchmeta.py, per-step records) and ``bench_mpc.md``.
@@ -51,7 +53,11 @@ except ImportError:  # pragma: no cover - run from another working directory
     bench_metadata = None
 
 PHASES = ("dual", "state", "multiplier", "safety", "other")
-VARIANTS = {"paper": {}, "active": {"active_alpha": 0.05}}
+VARIANTS = {
+    "paper": lambda **kw: ScaleADMMConfig.paper_exact(**kw),
+    "default": lambda **kw: ScaleADMMConfig(**kw),
+    "active": lambda **kw: ScaleADMMConfig.paper_exact(active_alpha=0.05, **kw),
+}
 
 
 def corridor(m: int, seed: int = 0) -> tuple[list[Polytope], Reference]:
@@ -77,7 +83,7 @@ def corridor(m: int, seed: int = 0) -> tuple[list[Polytope], Reference]:
 
 def run_case(m: int, T: int, variant: str, steps: int, warmup: int, device: str) -> dict:
     obs, ref = corridor(m)
-    cfg = ScaleADMMConfig(horizon=T, device=device, **VARIANTS[variant])
+    cfg = VARIANTS[variant](horizon=T, device=device)
     pl = ScaleADMMPlanner(cfg)
     st = VehicleState(0.0, np.array([0.0, 0.0, 1.0]), np.array([0.0, 2.0, 0.0]), np.zeros(3))
     recs = []
@@ -141,9 +147,10 @@ def markdown(results: list[dict], meta: dict) -> str:
         f"{meta.get('blas_omp_threads')}, cpu {meta.get('cpu_model')}",
         f"- loadavg start {meta.get('loadavg')} end {meta.get('loadavg_end')}: {meta.get('note')}",
         f"- commit {meta.get('git_commit')} (dirty: {meta.get('git_dirty')}), {meta.get('timestamp_utc')}",
-        "- corridor of M boxes along a 2 m/s reference (every 8th on the path), N = 5 parts, default "
-        "ScaleADMMConfig (budget 80 ms, 25 iterations max); `paper` = all N*M*T dual QPs per iteration, "
-        "`active` = active_alpha 0.05; the vehicle follows each plan's first step (warm-started steps)",
+        "- corridor of M boxes along a 2 m/s reference (every 8th on the path), N = 5 parts, budget 80 ms, 25 "
+        "iterations max; `paper` = ScaleADMMConfig.paper_exact() (all N*M*T dual QPs per iteration), `default` = "
+        "the planner's defaults (active set, 0.1 m clearance, input-rate cost, 2 poses per step checked, escape), "
+        "`active` = paper_exact + active_alpha 0.05; the vehicle follows each plan's first step (warm-started steps)",
         "",
         "| variant | device | M | T | median ms | p95 | p99 | max | iters med/max | dual | state | mult | safety "
         "| other | statuses | min alpha* |",
@@ -167,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="timed steps per case (default 30, quick 12)")
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--device", default="auto", help="cpu, cuda, all or auto (cpu + cuda when present)")
-    ap.add_argument("--variants", default="paper,active")
+    ap.add_argument("--variants", default="paper,default,active")
     ap.add_argument("--threads", type=int, default=1, help="torch and BLAS/OpenMP threads (default 1)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args(argv)
@@ -193,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
                     results.append(r)
                     t = r["total_ms"]
                     print(
-                        f"{variant:6s} {dev:4s} M={m:2d} T={T:2d}: median {t['median']:7.1f} ms  p99 {t['p99']:7.1f}"
+                        f"{variant:7s} {dev:4s} M={m:2d} T={T:2d}: median {t['median']:7.1f} ms  p99 {t['p99']:7.1f}"
                         f"  max {t['max']:7.1f}  iters {r['iterations']['median']:.0f}  {r['statuses']}",
                         flush=True,
                     )

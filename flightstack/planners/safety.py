@@ -311,8 +311,14 @@ def check_trajectory(
     lp_band: float = 0.02,
     exact_lp: bool = True,
     refine_below: float = 1.0,
+    substeps: int = 1,
 ) -> SafetyReport:
     """alpha* along ``states (T+1, 9)`` for all parts and obstacles.
+
+    ``substeps > 1`` also checks ``substeps - 1`` poses between consecutive samples, linearly interpolated (position,
+    velocity and roll/pitch/yaw, as :meth:`Plan.setpoint_at` interpolates the setpoint the autopilot tracks), so a
+    plan cannot clip an obstacle corner between two 0.1 s samples; ``alpha_steps[t]`` is then the minimum over the
+    poses in ``(t-1, t]`` and ``worst`` names the step ending that interval.
 
     Face-plane lower bounds clear most triples (``lb >= 1 + margin + prefilter_slack``); the rest get the
     separating-axis alpha* (exact, vectorised); those with ``alpha* < 1 + margin + lp_band`` (the ones that
@@ -327,6 +333,25 @@ def check_trajectory(
         return SafetyReport(False, -math.inf, np.full(n_t, -math.inf), 0, None, "plan has non-finite states")
     if obs.m == 0:
         return SafetyReport(True, math.inf, np.full(n_t, math.inf), 0, None, "no obstacles")
+    if not (isinstance(substeps, int | np.integer) and substeps >= 1):
+        raise ValueError(f"substeps: {substeps!r}, expected an int >= 1")
+    if substeps > 1 and n_t > 1:
+        w = np.arange(1, substeps + 1, dtype=float) / substeps  # (S,) fractions of each interval, ending at 1
+        fine = states[:-1, None, :] + w[None, :, None] * (states[1:, None, :] - states[:-1, None, :])
+        fine_states = np.concatenate([states[:1], fine.reshape(-1, 9)], axis=0)
+        rep = check_trajectory(parts, obs, model, fine_states, margin, prefilter_slack, lp_band, exact_lp,
+                               refine_below, 1)
+        a = rep.alpha_steps
+        steps = np.concatenate([a[:1], a[1:].reshape(n_t - 1, substeps).min(axis=1)])
+        worst = None
+        if rep.worst is not None:
+            wi, wj, wt = rep.worst
+            worst = (wi, wj, 0 if wt == 0 else int(math.ceil(wt / substeps)))
+        msg = rep.message
+        if worst is not None:
+            msg = msg.replace(f"step {rep.worst[2]} ", f"step {worst[2]} ")
+        msg += f" [{substeps} poses per step]"
+        return SafetyReport(rep.safe, rep.min_alpha, steps, rep.n_exact, worst, msg)
     st = torch.as_tensor(states, dtype=torch.float64)
     R = model.rotation(st).numpy()
     p = states[:, 0:3]

@@ -27,12 +27,38 @@ or a solver failure is replaced by the previous plan shifted (if still safe) or 
 Warm start across MPC steps: states, inputs, duals, multipliers and Lemke bases shifted by the elapsed steps and
 remapped by obstacle identity (:func:`~flightstack.planners.obstacle_select.obstacle_keys`).
 
-Options beyond the paper: ``active_alpha`` (default None = paper) restricts the ADMM to the triples whose exact
-alpha* at the iterate is below ``1 + alpha_margin + active_alpha`` (the others are strictly feasible, their
-multipliers 0): far fewer dual QPs and, measured, much faster convergence, because in the paper's splitting every
-(i, j, t) term pins its part's distance to the obstacle during the state update (the min-norm dual solution scales
-mu so that T = 0 with gamma = 0), which makes the ADMM slow on small robot parts (see tests/test_scale_admm.py for
-the measured gaps to the reference NLP).
+Beyond the paper (all on by default; ``ScaleADMMConfig.paper_exact()`` switches them off, the paper's algorithm
+stays selectable; measured on closed-loop lockstep flights with the rotorpy plant, ``compute_scale=0``):
+
+- ``active_alpha=0.05`` (``None`` = paper): the ADMM only carries the triples whose exact alpha* at the iterate is
+  below ``1 + alpha_margin + active_alpha`` (the others are strictly feasible, their multipliers 0). In the paper's
+  splitting every (i, j, t) term pins its part's distance to the obstacle during the state update (the min-norm
+  dual solution scales mu so that T = 0 with gamma = 0), so the full ADMM converges slowly on small robot parts
+  (see tests/test_scale_admm.py for the measured gaps to the reference NLP); the paper-exact planner timed out in
+  every scenario, the active set converges in a few iterations (median 14 ms at M = 32, T = 16).
+- ``obstacle_inflation_m=0.1``: the ADMM plans around obstacles grown by 0.1 m (alpha margins are relative to a
+  part's size; a metric clearance covers the autopilot's tracking error, measured median 1.3 cm, p95 4 cm, max
+  16-20 cm). The safety check uses the true obstacles (``safety_inflation_m`` can grow them too). 0.1 m is the
+  largest value that still threads the ``gap`` scenario's 0.30 m slot (0.08 m thick body).
+- ``R_du``: input-rate weights. Without them the unconverged iterates chattered between the input bounds (roll and
+  pitch at +-35 deg, yaw rate at its limit, thrust at 0.3 g / 2 g in alternate plans) and the autopilot overshot
+  to 58 deg of roll before colliding in the paper world (seed 0).
+- ``safety_substeps=2``: the exact check also tests the pose halfway between samples (linear interpolation, as
+  the setpoint is interpolated), so a plan cannot clip an obstacle corner between two 0.1 s samples.
+- local-minimum escape (``escape``): MPC with a time-indexed reference stalls in front of an obstacle straight on
+  the reference (``wall`` scenario: 16 s timeout pressed against the wall). When ``escape_after`` consecutive plans
+  end more than ``escape_lag_m`` from the reference's end and progress less than ``escape_progress_m`` over the
+  horizon while the vehicle moved less than ``escape_motion_m`` (or the plan itself is unsafe while stalled), the
+  planner also solves detour guesses around the obstacle that limits the plan (left, right, up, down by the
+  smallest offset that clears its vertices, then forward past it; each a dynamically consistent QP rollout, then
+  ``escape_iterations`` ADMM iterations with the true reference) and flies the cheapest safe one when its tracking
+  cost beats ``escape_gain`` times the plan's own. The next steps warm-start from it, so the detour is kept.
+- the prediction model's attitude time constant / drag are config fields (``model_tau_att_s``,
+  ``model_drag_per_s``, defaults = QuadrotorModel's 0.15 s and 0.1 /s). One-step prediction errors against the
+  rotorpy plant (paper world seed 2, 250 plans): tau 0.15 s / drag 0.1: velocity median 0.11 m/s (p95 0.18), roll
+  and pitch median 1.5 deg (p95 14); tau 0.3 / drag 0.3 fits better (0.05 / 0.12 m/s, 0.8 / 5.6 deg: the
+  autopilot tracks the acceleration setpoint, which lags a first-order attitude response), but flew worse: with it
+  the ``gap`` slot timed out (0.1 m clearance) and tau 0.2 / drag 0.2 collided in the paper world (seed 0).
 
 Performance note: every tensor here is small; on a 2-core CPU shared with other processes, torch and BLAS thread
 pools of 2 oversubscribe the cores and make small ops 10-100x slower (measured). Run the planner process with
@@ -54,7 +80,7 @@ import torch
 from flightstack.collision.dual_qp import DualQPBatch, build_dual_qp
 from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
-from flightstack.models import QuadrotorModel
+from flightstack.models import QuadrotorLimits, QuadrotorModel
 from flightstack.planners.base import STATE_DIM, YAW, Plan, PlanStatus, Reference, VehicleState
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
 from flightstack.planners.safety import (
@@ -92,7 +118,9 @@ class ScaleADMMConfig:
     Q_s: tuple[float, ...] = (4.0, 4.0, 4.0, 0.5, 0.5, 0.5, 0.1, 0.1, 0.5)
     Q_u: tuple[float, ...] = (0.5, 0.5, 0.2, 0.05)
     Q_terminal: tuple[float, ...] | None = None
-    R_du: tuple[float, ...] | None = None
+    # input-rate weights (beyond the paper's cost): without them the unconverged iterates chatter between the input
+    # bounds and the autopilot's attitude overshoots (measured 58 deg roll on a 35 deg plan in the paper world)
+    R_du: tuple[float, ...] | None = (1.0, 1.0, 0.5, 0.02)
     max_iterations: int = 25
     min_iterations: int = 1
     eps_pri: float = 1e-4  # paper's primal criterion (sum over all i, j, t)
@@ -102,13 +130,17 @@ class ScaleADMMConfig:
     safety_margin: float = 0.0  # a plan is accepted when alpha* >= 1 + safety_margin (exact check)
     safety_exact_lp: bool = True  # re-solve the deciding triples with the exact LP
     safety_lp_band: float = 0.02
+    # the safety check tests the obstacles grown by this much (m): a certified clearance for the tracking error
+    safety_inflation_m: float = 0.0
+    # poses checked per 0.1 s step (linearly interpolated between the samples, as the setpoint is): 1 = samples only
+    safety_substeps: int = 2
     sensing_box_m: tuple[float, float, float] = PAPER_SENSING_BOX_M
     max_obstacles: int = 32
     obstacle_faces: int = 6  # pad obstacles to at least this many faces (stable batch shapes)
     # the ADMM plans around obstacles grown by this much (faces pushed out, metres): a clearance in metres for the
     # autopilot's tracking error (alpha margins are relative to each part's size). The safety check uses the
     # true obstacles. 0 = the paper.
-    obstacle_inflation_m: float = 0.0
+    obstacle_inflation_m: float = 0.1
     warm_start: bool = True
     state_bounds: bool = True
     dtype: str = "float64"
@@ -117,10 +149,32 @@ class ScaleADMMConfig:
     lemke_polish: bool = False  # polish = exact vertex of the unregularised LCP (can jump between equal duals)
     # None: all N*M*T triples (paper). Else only the triples with alpha* < 1 + alpha_margin + active_alpha at the
     # iterate enter the dual update and the state QP (an active set; hysteresis keeps a triple once it entered)
-    active_alpha: float | None = None
+    active_alpha: float | None = 0.05
     active_hysteresis: bool = True
     qp_eps_abs: float = 1e-7
     qp_eps_rel: float = 1e-8
+    # local-minimum escape (beyond the paper; see ScaleADMMPlanner._escape): after ``escape_after`` consecutive
+    # stalled plans (end > escape_lag_m from the reference's end, progress < escape_progress_m over the horizon)
+    # during which the vehicle moved less than escape_motion_m, detour guesses around the limiting obstacle are
+    # solved too and the cheapest safe one is flown (also right away when the plan itself is unsafe and stalled)
+    escape: bool = True
+    escape_after: int = 10
+    escape_lag_m: float = 1.0
+    escape_progress_m: float = 0.5
+    escape_motion_m: float = 0.25
+    escape_clearance_m: float = 0.4
+    escape_max_offset_m: float = 3.0
+    escape_min_z_m: float = 0.5
+    escape_iterations: int = 10
+    escape_budget_s: float = 0.05  # per candidate
+    escape_gain: float = 0.9  # a candidate must cost less than this times the plan's own tracking cost
+    # proximal weight on the state change per ADMM state update (a damped SQP step; 0 = the plain SQP step)
+    state_prox: float = 0.0
+    # prediction model used when no ``model`` is passed: QuadrotorModel(tau_att_s=..., drag_per_s=...)
+    # (QuadrotorModel's defaults; a slower fit to the rotorpy plant flew worse, see the module docstring)
+    model_tau_att_s: float = 0.15
+    model_drag_per_s: float = 0.1
+    model_max_tilt_rad: float = math.radians(35.0)
 
     def __post_init__(self) -> None:
         def bad(name: str, expect: str) -> None:
@@ -128,14 +182,27 @@ class ScaleADMMConfig:
 
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
             bad("horizon", "an int >= 1")
-        for name in ("dt_s", "sigma", "budget_s"):
+        for name in ("dt_s", "sigma", "budget_s", "model_tau_att_s", "model_max_tilt_rad"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 bad(name, "a finite number > 0")
-        for name in ("eps_pri", "eps_dual", "alpha_margin", "safety_margin", "safety_lp_band", "obstacle_inflation_m"):
+        for name in ("eps_pri", "eps_dual", "alpha_margin", "safety_margin", "safety_lp_band", "obstacle_inflation_m",
+                     "model_drag_per_s", "state_prox", "safety_inflation_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 bad(name, "a finite number >= 0")
+        for name in ("escape_after", "escape_iterations"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                bad(name, "an int >= 1")
+        for name in ("escape_lag_m", "escape_progress_m", "escape_motion_m", "escape_clearance_m",
+                     "escape_max_offset_m", "escape_budget_s", "escape_gain"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                bad(name, "a finite number > 0")
+        if not (isinstance(self.escape_min_z_m, int | float) and math.isfinite(self.escape_min_z_m)):
+            bad("escape_min_z_m", "a finite number")
+        if not (isinstance(self.safety_substeps, int) and self.safety_substeps >= 1):
+            bad("safety_substeps", "an int >= 1")
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             bad("max_iterations", "an int >= 1")
         if not (isinstance(self.min_iterations, int) and 0 <= self.min_iterations <= self.max_iterations):
@@ -152,6 +219,17 @@ class ScaleADMMConfig:
             bad("sensing_box_m", "3 positive sizes (m)")
         if self.dtype not in _DTYPES:
             bad("dtype", f"one of {sorted(_DTYPES)}")
+
+    @classmethod
+    def paper_exact(cls, **changes: Any) -> ScaleADMMConfig:
+        """The paper's algorithm without this project's additions: every (i, j, t) triple in the ADMM, the true
+        obstacles, the paper's cost (no input-rate term), no local-minimum escape, the safety check at the plan's
+        samples only, and QuadrotorModel's own default time constant and drag. ``changes`` override fields."""
+        m = QuadrotorModel()
+        base = {"active_alpha": None, "obstacle_inflation_m": 0.0, "R_du": None, "escape": False,
+                "safety_substeps": 1, "model_tau_att_s": m.tau_att_s, "model_drag_per_s": m.drag_per_s}
+        base.update(changes)
+        return cls(**base)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ScaleADMMConfig:
@@ -201,6 +279,7 @@ class _Geometry:
     C: torch.Tensor  # (M, no, 3)
     d: torch.Tensor  # (M, no)
     obs_pack: ObstaclePack
+    check_pack: ObstaclePack | None = None  # the obstacles the safety check uses (grown by safety_inflation_m)
 
     @property
     def N(self) -> int:
@@ -264,7 +343,12 @@ class ScaleADMMPlanner:
             config = ScaleADMMConfig.from_dict(config)
         self.config = config or ScaleADMMConfig()
         cfg = self.config
-        self.model = model or QuadrotorModel(dt_s=cfg.dt_s)
+        self.model = model or QuadrotorModel(
+            dt_s=cfg.dt_s,
+            tau_att_s=cfg.model_tau_att_s,
+            drag_per_s=cfg.model_drag_per_s,
+            limits=QuadrotorLimits(max_tilt_rad=cfg.model_max_tilt_rad),
+        )
         if abs(self.model.dt_s - cfg.dt_s) > 1e-12:
             raise ValueError(f"model.dt_s {self.model.dt_s} differs from ScaleADMMConfig.dt_s {cfg.dt_s}")
         self.dt_s = cfg.dt_s
@@ -299,6 +383,9 @@ class ScaleADMMPlanner:
         self.last_safety: SafetyReport | None = None
         self.last_iterate: ADMMState | None = None
         self._iter_times: deque[float] = deque(maxlen=32)
+        self._stall_pos: deque[np.ndarray] = deque(maxlen=64)
+        self._grown_cache: dict[int, tuple[Polytope, float, Polytope]] = {}
+        self._r_body = float(max(np.linalg.norm(p.vertices(), axis=1).max() for p in self.parts))
 
     # ------------------------------------------------------------------ public API
     def reset(self) -> None:
@@ -307,6 +394,7 @@ class ScaleADMMPlanner:
         self._last_plan = None
         self.last_safety = None
         self.last_iterate = None
+        self._stall_pos.clear()
 
     def plan(self, state: VehicleState, reference: Reference, obstacles: list[Polytope]) -> Plan:
         """Plan from ``state`` along ``reference`` around ``obstacles`` (world polytopes); never raises on solver
@@ -326,51 +414,8 @@ class ScaleADMMPlanner:
         stats = _Stats()
         t_setup = time.perf_counter() - t_start
 
-        status = PlanStatus.MAX_ITERATIONS
-        k_done = 0
-        r_pri = r_dual = math.nan
-        failure = ""
         t_loop0 = time.perf_counter()
-        if geom.M == 0:  # no obstacle in range: one QP is the exact solution of the tracking problem
-            ok, msg = self.state_update(it, geom, s0, s_ref, stats, with_collision=False)
-            k_done = 1
-            r_pri = r_dual = 0.0
-            status = PlanStatus.CONVERGED if ok else PlanStatus.FAILED
-            failure = "" if ok else msg
-        else:
-            for k in range(cfg.max_iterations):
-                t_it = time.perf_counter()
-                prev_lam, prev_mu = it.lam, it.mu
-                try:
-                    self.dual_update(it, geom, stats)
-                    ok, msg = self.state_update(it, geom, s0, s_ref, stats, with_collision=True)
-                    if ok:
-                        r_pri = self.multiplier_update(it, geom, stats)
-                except (ValueError, RuntimeError, FloatingPointError) as exc:  # bad numbers: report, never crash
-                    ok, msg = False, f"{type(exc).__name__} in ADMM iteration {k + 1}: {exc}"
-                    logger.exception("scale_admm: ADMM iteration %d failed", k + 1)
-                if not ok:
-                    failure = msg
-                    break
-                if prev_lam is not None and prev_mu is not None:
-                    r_dual = float(((it.lam - prev_lam) ** 2).sum() + ((it.mu - prev_mu) ** 2).sum())
-                else:
-                    r_dual = math.inf
-                k_done = k + 1
-                stats.history.append((r_pri, r_dual))
-                dt_it = time.perf_counter() - t_it
-                if self.qp.n_updates > 0:  # not the iteration that set piqp up (one-off cost)
-                    self._iter_times.append(dt_it)
-                if k_done >= cfg.min_iterations and r_pri <= cfg.eps_pri and r_dual <= cfg.eps_dual:
-                    status = PlanStatus.CONVERGED
-                    break
-                elapsed = time.perf_counter() - t_start
-                # time for one more iteration (this one, or the recent median if that is larger) plus the check
-                recent = float(np.median(self._iter_times)) if self._iter_times else dt_it
-                reserve = max(recent, dt_it) + self._safety_time_est()
-                if k_done < cfg.max_iterations and elapsed + reserve > cfg.budget_s:
-                    status = PlanStatus.DEADLINE
-                    break
+        status, k_done, r_pri, r_dual, failure = self._admm(it, geom, s0, s_ref, stats, t_start, cfg.budget_s)
         t_loop = time.perf_counter() - t_loop0
         self.last_iterate = it
 
@@ -389,6 +434,26 @@ class ScaleADMMPlanner:
             if not report.safe:
                 message = f"ADMM plan unsafe after {k_done} iterations ({status.name}): {report.message}"
         t_safety = time.perf_counter() - t_safe0
+        escape_note = ""
+        if cfg.escape and geom.M > 0:
+            stalled = self._stalled(states if not failure else None, s_ref, s0_np)
+            if stalled:
+                self._stall_pos.append(s0_np[0:3].copy())
+            else:
+                self._stall_pos.clear()
+            # blocked: escape_after stalled plans in a row while the vehicle itself moved < escape_progress_m
+            blocked = len(self._stall_pos) >= cfg.escape_after and float(
+                np.linalg.norm(self._stall_pos[-1] - self._stall_pos[-cfg.escape_after])
+            ) < cfg.escape_motion_m
+            if stalled and (blocked or message):
+                own_cost = self._tracking_cost(states, inputs, s_ref) if not message else math.inf
+                esc = self._escape(s0, s0_np, s_ref, geom, chosen, sel.keys, report, stats, own_cost)
+                if esc is not None:
+                    it, states, inputs, report, status, k_done, escape_note = esc
+                    dyn_defect = float(np.max(np.abs(states - it.states.detach().cpu().numpy())))
+                    plan_status, message, failure = status, "", ""
+                    self.last_iterate = it
+                    self._stall_pos.clear()
         if message:  # fallback: previous plan shifted, else brake
             t_fb0 = time.perf_counter()
             states, inputs, plan_status, report, fb_msg = self._fallback(s0_np, state.t_s, geom)
@@ -397,7 +462,7 @@ class ScaleADMMPlanner:
             logger.warning("scale_admm: %s", message)
             self._warm = None if failure else it  # keep the iterate (multipliers) unless the solver broke
         else:
-            message = f"{status.name.lower()} after {k_done} iterations; {report.message}"
+            message = f"{status.name.lower()} after {k_done} iterations; {report.message}{escape_note}"
             self._warm = it if cfg.warm_start else None
         if self._warm is not None:
             self._warm.t0_s = state.t_s
@@ -445,6 +510,178 @@ class ScaleADMMPlanner:
         }
         self._last_plan = plan  # what the vehicle flies; the next fallback shifts it
         return plan
+
+    def _admm(
+        self,
+        it: ADMMState,
+        geom: _Geometry,
+        s0: torch.Tensor,
+        s_ref: np.ndarray,
+        stats: _Stats,
+        t_start: float,
+        budget_s: float,
+        max_iterations: int | None = None,
+    ) -> tuple[PlanStatus, int, float, float, str]:
+        """The ADMM iterations (dual update -> state update -> multiplier update) on ``it`` in place, until the
+        paper's stopping criteria, the iteration cap or the deadline ``t_start + budget_s`` (perf_counter).
+        Returns ``(status, iterations, primal residual, dual residual, failure message or "")``."""
+        cfg = self.config
+        max_iterations = cfg.max_iterations if max_iterations is None else max_iterations
+        status = PlanStatus.MAX_ITERATIONS
+        k_done = 0
+        r_pri = r_dual = math.nan
+        failure = ""
+        if geom.M == 0:  # no obstacle in range: one QP is the exact solution of the tracking problem
+            ok, msg = self.state_update(it, geom, s0, s_ref, stats, with_collision=False)
+            k_done = 1
+            r_pri = r_dual = 0.0
+            status = PlanStatus.CONVERGED if ok else PlanStatus.FAILED
+            failure = "" if ok else msg
+        else:
+            for k in range(max_iterations):
+                t_it = time.perf_counter()
+                prev_lam, prev_mu = it.lam, it.mu
+                try:
+                    self.dual_update(it, geom, stats)
+                    ok, msg = self.state_update(it, geom, s0, s_ref, stats, with_collision=True)
+                    if ok:
+                        r_pri = self.multiplier_update(it, geom, stats)
+                except (ValueError, RuntimeError, FloatingPointError) as exc:  # bad numbers: report, never crash
+                    ok, msg = False, f"{type(exc).__name__} in ADMM iteration {k + 1}: {exc}"
+                    logger.exception("scale_admm: ADMM iteration %d failed", k + 1)
+                if not ok:
+                    failure = msg
+                    break
+                if prev_lam is not None and prev_mu is not None:
+                    r_dual = float(((it.lam - prev_lam) ** 2).sum() + ((it.mu - prev_mu) ** 2).sum())
+                else:
+                    r_dual = math.inf
+                k_done = k + 1
+                stats.history.append((r_pri, r_dual))
+                dt_it = time.perf_counter() - t_it
+                if self.qp.n_updates > 0:  # not the iteration that set piqp up (one-off cost)
+                    self._iter_times.append(dt_it)
+                if k_done >= cfg.min_iterations and r_pri <= cfg.eps_pri and r_dual <= cfg.eps_dual:
+                    status = PlanStatus.CONVERGED
+                    break
+                elapsed = time.perf_counter() - t_start
+                # time for one more iteration (this one, or the recent median if that is larger) plus the check
+                recent = float(np.median(self._iter_times)) if self._iter_times else dt_it
+                reserve = max(recent, dt_it) + self._safety_time_est()
+                if k_done < max_iterations and elapsed + reserve > budget_s:
+                    status = PlanStatus.DEADLINE
+                    break
+        return status, k_done, r_pri, r_dual, failure
+
+    # ------------------------------------------------------------------ local-minimum escape (beyond the paper)
+    def _stalled(self, states: np.ndarray | None, s_ref: np.ndarray, s0: np.ndarray) -> bool:
+        """The plan makes no progress toward the reference: its end is more than ``escape_lag_m`` from the
+        reference's end and it moves less than ``escape_progress_m`` toward it over the horizon (no plan: stalled
+        when the vehicle itself is that far behind)."""
+        cfg = self.config
+        goal = s_ref[-1, 0:3]
+        to_goal = goal - s0[0:3]
+        dist = float(np.linalg.norm(to_goal))
+        if dist <= cfg.escape_lag_m:
+            return False
+        if states is None:
+            return True
+        end = states[-1, 0:3]
+        progress = float(np.dot(end - s0[0:3], to_goal / dist))
+        return float(np.linalg.norm(goal - end)) > cfg.escape_lag_m and progress < cfg.escape_progress_m
+
+    def _escape_guides(self, s0: np.ndarray, s_ref: np.ndarray, obstacle: Polytope) -> list[tuple[str, np.ndarray]]:
+        """Detour guides around the blocking ``obstacle``: for each of left, right, up (and down when there is
+        room), the smallest sideways offset that clears the obstacle's vertices by the body radius plus
+        ``escape_clearance_m``, reached over the first half of the horizon, then forward past the obstacle over the
+        second half. Returns (label, s_guide (T+1, 9)) for the offsets within ``escape_max_offset_m``."""
+        cfg = self.config
+        T = self.horizon
+        p0 = s0[0:3]
+        to_goal = s_ref[-1, 0:3] - p0
+        fwd = np.array([to_goal[0], to_goal[1], 0.0])
+        if np.linalg.norm(fwd) < 1e-6:
+            fwd = np.array([s0[3], s0[4], 0.0])
+        if np.linalg.norm(fwd) < 1e-6:
+            return []
+        fwd /= np.linalg.norm(fwd)
+        left = np.array([-fwd[1], fwd[0], 0.0])
+        up = np.array([0.0, 0.0, 1.0])
+        V = obstacle.vertices() - p0  # (k, 3)
+        pad = self._r_body + cfg.obstacle_inflation_m + cfg.escape_clearance_m
+        depth = max(float((V @ fwd).max()) + pad, 0.5)
+        half = max(T // 2, 1)
+        w_side = np.minimum(np.arange(T + 1) / half, 1.0)
+        w_fwd = np.clip((np.arange(T + 1) - half) / max(T - half, 1), 0.0, 1.0)
+        out = []
+        for label, d in (("left", left), ("right", -left), ("up", up), ("down", -up)):
+            offset = max(float((V @ d).max()) + pad, cfg.escape_clearance_m)
+            if offset > cfg.escape_max_offset_m:
+                continue
+            if label == "down" and p0[2] - offset < cfg.escape_min_z_m:
+                continue
+            g = s_ref.copy()
+            g[:, 0:3] = p0 + np.outer(w_side * offset, d) + np.outer(w_fwd * depth, fwd)
+            g[:-1, 3:6] = np.diff(g[:, 0:3], axis=0) / self.dt_s
+            g[-1, 3:6] = g[-2, 3:6]
+            g[:, 6:8] = 0.0
+            out.append((label, g))
+        return out
+
+    def _escape(
+        self,
+        s0: torch.Tensor,
+        s0_np: np.ndarray,
+        s_ref: np.ndarray,
+        geom: _Geometry,
+        chosen: list[Polytope],
+        keys: tuple[str, ...],
+        report: SafetyReport | None,
+        stats: _Stats,
+        own_cost: float,
+    ):
+        """Try the detour guides of :meth:`_escape_guides` around the obstacle that limits the plan as initial
+        guesses: one obstacle-free QP toward the guide (a dynamically consistent guess), then up to
+        ``escape_iterations`` ADMM iterations with the true reference and cold multipliers. Returns the safe
+        candidate with the lowest tracking cost if it beats ``escape_gain * own_cost``, else None."""
+        cfg = self.config
+        if report is not None and report.worst is not None and report.worst[1] < len(chosen):
+            j = report.worst[1]
+        else:  # the obstacle nearest to the vehicle
+            dists = [float(np.linalg.norm(ob.vertices().mean(0) - s0_np[0:3])) for ob in chosen]
+            j = int(np.argmin(dists))
+        best = None
+        best_cost = cfg.escape_gain * own_cost
+        tried = []
+        for label, guide in self._escape_guides(s0_np, s_ref, chosen[j]):
+            t_c = time.perf_counter()
+            it = self._cold_iterate(s0, geom, keys)
+            ok, _ = self.state_update(it, geom, s0, guide, stats, with_collision=False)
+            if not ok:
+                tried.append(f"{label}: guide QP failed")
+                continue
+            status, k, _, _, failure = self._admm(
+                it, geom, s0, s_ref, stats, t_c, cfg.escape_budget_s, cfg.escape_iterations
+            )
+            if failure:
+                tried.append(f"{label}: {failure}")
+                continue
+            inputs = it.inputs.detach().cpu().numpy()
+            states = rollout_np(self.model, s0_np, inputs)
+            rep = self._check(states, geom)
+            cost = self._tracking_cost(states, inputs, s_ref)
+            tried.append(f"{label}: cost {cost:.1f} {'safe' if rep.safe else 'unsafe'}")
+            if rep.safe and cost < best_cost:
+                best_cost = cost
+                best = (it, states, inputs, rep, status, k, label)
+        own = "unsafe/failed" if not math.isfinite(own_cost) else f"{own_cost:.1f}"
+        summary = f"; escape around {chosen[j].name or j} (own plan cost {own}): " + ", ".join(tried)
+        if best is None:
+            logger.info("scale_admm: no escape candidate accepted%s", summary)
+            return None
+        it, states, inputs, rep, status, k, label = best
+        logger.info("scale_admm: escape candidate %s accepted%s", label, summary)
+        return it, states, inputs, rep, status, k, f"{summary}; took {label}"
 
     # ------------------------------------------------------------------ ADMM steps
     def active_triples(self, it: ADMMState, geom: _Geometry) -> torch.Tensor:
@@ -622,6 +859,10 @@ class ScaleADMMPlanner:
         if with_collision and it.lam is not None:
             H, g = self.penalty_terms(it, geom)
             H, g = H.detach().cpu().numpy(), g.detach().cpu().numpy()
+            prox = self.config.state_prox
+            if prox > 0:  # proximal term prox/2 ||s_t - s_bar_t||^2 (t = 1..T): damps the SQP step
+                H = H + prox * np.eye(STATE_DIM)[None]
+                g = g - prox * it.states[1:].detach().cpu().numpy()
         u_prev = None
         if self.config.R_du is not None and self._last_plan is not None:
             u_prev = self._last_plan.inputs[0]
@@ -663,8 +904,8 @@ class ScaleADMMPlanner:
         cfg = self.config
         try:
             return check_trajectory(
-                self.parts_pack, geom.obs_pack, self.model, states, cfg.safety_margin,
-                lp_band=cfg.safety_lp_band, exact_lp=cfg.safety_exact_lp,
+                self.parts_pack, geom.check_pack or geom.obs_pack, self.model, states, cfg.safety_margin,
+                lp_band=cfg.safety_lp_band, exact_lp=cfg.safety_exact_lp, substeps=cfg.safety_substeps,
             )
         except (ValueError, RuntimeError, FloatingPointError) as exc:
             logger.exception("scale_admm: safety check failed")
@@ -682,7 +923,24 @@ class ScaleADMMPlanner:
         tk = {"dtype": self.dtype, "device": self.device}
         pack = ObstaclePack.from_obstacles(chosen, self.config.obstacle_faces)
         d = torch.as_tensor(pack.d + self.config.obstacle_inflation_m, **tk)  # unit normals: offset in metres
-        return _Geometry(self._A, self._b, self._c, torch.as_tensor(pack.C, **tk), d, pack)
+        check_pack = None
+        delta = self.config.safety_inflation_m
+        if delta > 0 and chosen:
+            grown = [self._grown(o, delta) for o in chosen]
+            check_pack = ObstaclePack.from_obstacles(grown, self.config.obstacle_faces)
+        return _Geometry(self._A, self._b, self._c, torch.as_tensor(pack.C, **tk), d, pack, check_pack)
+
+    def _grown(self, obstacle: Polytope, delta_m: float) -> Polytope:
+        """``obstacle`` with every face pushed out by ``delta_m`` (cached per obstacle object)."""
+        key = id(obstacle)
+        hit = self._grown_cache.get(key)
+        if hit is not None and hit[0] is obstacle and hit[1] == delta_m:
+            return hit[2]
+        grown = Polytope(obstacle.A, obstacle.b + delta_m, name=obstacle.name)
+        if len(self._grown_cache) > 4096:
+            self._grown_cache.clear()
+        self._grown_cache[key] = (obstacle, delta_m, grown)
+        return grown
 
     def _reference(self, reference: Reference, t0_s: float, s0: np.ndarray) -> np.ndarray:
         s_ref = reference.window(t0_s, self.dt_s, self.horizon + 1)
