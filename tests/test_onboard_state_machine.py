@@ -434,3 +434,22 @@ def test_invariants_under_random_observations(seq, start, restart):
     if stop_seen is not None:
         # a stop request finishes within hold + handback/land budget (when it keeps being observed)
         assert t - stop_seen <= 1.0 + 3.0 + 30.0 + 3.5 + 1.0 or sm.phase == Phase.DONE
+
+
+def test_never_arms_when_telemetry_is_stale_or_the_vehicle_reports_airborne():
+    """Regression (found by the invariant property test): OFFBOARD accepted, then telemetry goes stale while the
+    vehicle reports in_air. The machine must not send an arm command until telemetry is current and on ground."""
+    s = Sim(cfg())
+    for _ in range(40):  # stream setpoints until the machine asks for OFFBOARD
+        d = s.step()
+        if ("set_mode", "offboard") in d.commands:
+            break
+    else:
+        pytest.fail(f"never asked for OFFBOARD: {[x.phase for x in s.decisions[-3:]]}")
+    n_before = len(s.commands)
+    d = s.step(5, offboard=True, in_air=True, telemetry_ok=False)
+    assert ("arm",) not in s.commands[n_before:]
+    d = s.step(5, offboard=True, in_air=True, telemetry_ok=True)
+    assert ("arm",) not in s.commands[n_before:]
+    d = s.step(3, offboard=True, in_air=False, telemetry_ok=True)
+    assert ("arm",) in s.commands[n_before:], d

@@ -320,6 +320,10 @@ class MissionStateMachine:
             d.commands.append(("takeoff", self.cfg.mission.takeoff_alt_m))
             self._phase_takeoff(d, obs)
             return
+        if obs.in_air or not obs.telemetry_ok:
+            # never arm on stale telemetry or while the vehicle reports being airborne (it must be on the ground)
+            self._report_once(d, "arm_blocked", "not arming: telemetry stale or vehicle reported in the air")
+            return
         if self.cfg.mission.start == "auto":
             self._retry(d, obs, ("arm",))
         if self.cfg.mission.start == "auto" and self._elapsed(obs) > self.cfg.mission.arm_timeout_s:
