@@ -1,5 +1,6 @@
-"""Full SITL flights: mock PX4 autopilot, Zenoh obstacle source and the onboard process as separate processes
-on 127.0.0.1 (real UDP MAVLink, real Zenoh), judged on the autopilot's ground truth.
+"""Full SITL flights: mock PX4 autopilot (with its ground-truth feed), simulated perception and the onboard
+process as separate processes on 127.0.0.1 (real UDP MAVLink, real Zenoh through the harness's hub), judged on
+the autopilot's ground truth.
 
 Each test is one short real-time flight of the `wall` scenario (about 20-45 s wall clock).
 """
@@ -8,14 +9,16 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from flightstack.commands.sitl import parse_fault, run_sitl
+from flightstack.commands.sitl import free_port, parse_fault, run_sitl
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -39,7 +42,7 @@ def fly(tmp_path: Path, *faults: str, overrides: dict | None = None, autopilot_a
         timeout_s: float = 120.0, pilot_start: bool = False) -> dict:
     return run_sitl("wall", 0, planner=PLANNER, planner_options=dict(PLANNER_OPTIONS), overrides=overrides or {},
                     faults=[parse_fault(f) for f in faults], work=tmp_path / "work", timeout_s=timeout_s,
-                    autopilot_args=list(autopilot_args or []), pilot_start=pilot_start)
+                    autopilot_args=list(autopilot_args or []), pilot_start=pilot_start, zenoh_port=0)
 
 
 def transitions(r: dict) -> list[str]:
@@ -69,12 +72,25 @@ def test_sitl_cli_wall_takeoff_track_avoid_land(tmp_path):
     """`flightstack sitl` (the README's main job): reaches the goal around the wall, lands, no collision."""
     save = tmp_path / "out"
     res = tmp_path / "result.json"
+    port = free_port(socket.SOCK_STREAM)
     cmd = [sys.executable, "-m", "flightstack.cli", "sitl", "--scenario", "wall", "--headless", "--save", str(save),
-           "--result-json", str(res), "--planner", PLANNER]
+           "--result-json", str(res), "--planner", PLANNER, "--zenoh-port", str(port)]
     for k, v in PLANNER_OPTIONS.items():
         cmd += ["--planner-option", f"{k}={v}"]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=200, env=_env(tmp_path), cwd=REPO)
+    out_path, err_path = tmp_path / "sitl.out", tmp_path / "sitl.err"
+    with open(out_path, "w") as fo, open(err_path, "w") as fe:  # files, not pipes: nothing can block the run
+        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, text=True, env=_env(tmp_path), cwd=REPO)
+        try:
+            outside = _listen_as_outside_tool(f"tcp/127.0.0.1:{port}", proc)
+            proc.wait(timeout=200)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+    p = subprocess.CompletedProcess(cmd, proc.returncode, out_path.read_text(), err_path.read_text())
     out = p.stdout
+    # an outside tool joined the session on the given port and heard perception, the truth feed and the onboard
+    assert outside["obstacles"] > 50 and outside["truth"] > 50 and outside["state"] > 50, outside
     assert "collision: none" in out and "deadline misses" in out and "max setpoint gap" in out, out + p.stderr
     r = json.loads(res.read_text())
     # timing requirements, measured where they matter
@@ -101,10 +117,49 @@ def test_sitl_cli_wall_takeoff_track_avoid_land(tmp_path):
     assert "SUCCESS" in out
 
 
+def _listen_as_outside_tool(endpoint: str, proc: subprocess.Popen, max_s: float = 200.0) -> dict:
+    """A Zenoh client on the SITL's session endpoint counting uav1's obstacles, truth and state until ``proc``
+    exits (bounded by ``max_s``)."""
+    from flightstack.bus import open_session, zenoh_config
+
+    counts = {"obstacles": 0, "truth": 0, "state": 0}
+
+    def counter(name: str):
+        def cb(_sample) -> None:
+            counts[name] += 1
+        return cb
+
+    session = None
+    t_end = time.monotonic() + max_s
+    while session is None and proc.poll() is None and time.monotonic() < t_end:
+        try:  # a client fails at open until the router listens
+            session = open_session(zenoh_config("client", connect=[endpoint]))
+        except Exception:  # noqa: BLE001 - zenoh's own error type; retried
+            time.sleep(0.2)
+    if session is None:
+        return counts
+    try:
+        subs = [session.declare_subscriber(f"flightstack/uav1/{key}", counter(name))
+                for name, key in (("obstacles", "obstacles"), ("truth", "sim/truth"), ("state", "state"))]
+        while proc.poll() is None and time.monotonic() < t_end:
+            time.sleep(0.2)
+        for s in subs:
+            s.undeclare()
+    finally:
+        session.close()
+    return dict(counts)
+
+
 def _check_bus_and_recording(r: dict, rrd_path: Path) -> None:
     bus = r["bus_received"]
     assert bus["snapshots"] > 50 and bus["state"] > 50 and bus["plan"] > 20, bus
     assert "TRACK" in bus["phases"] and bus["phases"][-1] in ("LAND", "DONE"), bus
+    assert bus["truth"] > 50 and bus["obstacle_ids"] == ["wall"], bus
+    # the obstacles came from the simulated perception: sensing box around the true pose at 10 Hz, for uav1
+    perc = r["perception"]
+    assert perc["config"]["vehicle"] == "uav1" and perc["config"]["rate_hz"] == 10.0, perc
+    assert tuple(perc["config"]["sensing_box_m"]) == (20.0, 20.0, 6.0), perc
+    assert perc["pose"]["key"] == "flightstack/uav1/sim/truth" and perc["counts"]["sent"] > 50, perc
     chunk = pytest.importorskip("rerun.chunk")
     entities = {c.entity_path for c in chunk.RrdReader(str(rrd_path)).stream()}
     for e in ("/world/vehicle", "/world/plan", "/events", "/world/obstacles/wall"):

@@ -1,11 +1,13 @@
-"""The SITL harness's parts without a flight: fault parsing, the MAVLink relay (real UDP), the pilot's mode
-command as the autopilot decodes it, clock alignment and the navigation cost."""
+"""The SITL harness's parts without a flight: fault parsing, the MAVLink relay (real UDP), the Zenoh hub (real
+loopback sessions), the pilot's mode command as the autopilot decodes it, clock alignment and the navigation
+cost."""
 
 from __future__ import annotations
 
 import math
 import os
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -13,6 +15,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from flightstack.commands.sitl import (  # noqa: E402
+    BusHub,
     MavlinkRelay,
     autopilot_t0_monotonic,
     cost_weights_of,
@@ -20,6 +23,7 @@ from flightstack.commands.sitl import (  # noqa: E402
     mavlink_msgid,
     navigation_cost,
     parse_fault,
+    run_sitl,
     send_pilot_mode,
 )
 from flightstack.link.connection import mavlink_dialect  # noqa: E402
@@ -156,3 +160,62 @@ def test_navigation_cost_zero_on_the_reference_and_grows_with_error():
     tilt = [{"t_mission_s": 1.0, "applied": True, "u0": [0.1, 0.0, 0.0, float(w["u_hover"][3])]}]
     _, cu3 = navigation_cost(t_ap, pos, vel, quat, 10.0, 3.0, ref, tilt, w)
     assert math.isclose(cu3, 21 * w["Q_u"][0] * 0.01, rel_tol=1e-9)  # from t = 1.0 on: 21 steps
+
+
+def _wait_for(pred, timeout_s: float = 10.0) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
+
+
+def test_bus_hub_counts_peers_and_serves_an_outside_client():
+    """Peers connected to the hub are counted; a client joining the hub's endpoint hears them and can publish."""
+    from flightstack.bus import ObstaclePublisher, StatePublisher, open_session, zenoh_config
+    from flightstack.geometry import Polytope
+    from sim.truth import TruthPublisher
+
+    ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    hub = BusHub(ep, "uav1")
+    peer = open_session(zenoh_config("peer", connect=[ep]))
+    client = open_session(zenoh_config("client", connect=[ep]))
+    heard = []
+    try:
+        sub = client.declare_subscriber("flightstack/uav1/obstacles", lambda s: heard.append(s))
+        box = Polytope.box((1.0, 0.2, 1.0), center=(0.0, 5.0, 1.0), name="wall")
+        obs_pub, state_pub = ObstaclePublisher(peer, "uav1"), StatePublisher(peer, "uav1")
+        truth_pub = TruthPublisher(peer, "uav1")
+        time.sleep(0.5)  # declarations propagate
+        for _ in range(5):
+            now = time.time()
+            obs_pub.publish([box], stamp_s=now, ids=["wall"])
+            truth_pub.publish([0, 0, 1.0], [0, 0, 0], [1, 0, 0, 0], now)
+            state_pub.publish([0, 0, 1.0], [0, 0, 0], [1, 0, 0, 0], now)
+            time.sleep(0.05)
+        assert _wait_for(lambda: hub.counts()["snapshots"] == 5 and hub.counts()["state"] == 5
+                         and hub.counts()["truth"] == 5), hub.counts()
+        assert hub.counts()["obstacle_ids"] == ["wall"] and hub.counts()["max_obstacles"] == 1
+        assert _wait_for(lambda: len(heard) == 5), len(heard)  # the router forwards peer -> client
+        # and client -> hub: an outside tool publishing obstacles reaches the session
+        ObstaclePublisher(client, "uav1").publish([box], stamp_s=time.time() + 0.01, ids=["wall"])
+        assert _wait_for(lambda: hub.counts()["snapshots"] == 6), hub.counts()
+        sub.undeclare()
+    finally:
+        client.close()
+        peer.close()
+        hub.close()
+
+
+def test_bus_hub_busy_port_and_bad_port_are_clear_errors(tmp_path):
+    ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    hub = BusHub(ep, "uav1")
+    try:
+        with pytest.raises(ValueError, match="--zenoh-port: cannot listen on"):
+            BusHub(ep, "uav1")
+    finally:
+        hub.close()
+    with pytest.raises(ValueError, match="--zenoh-port: got 70000"):
+        run_sitl("wall", 0, planner="scale_admm", planner_options={}, overrides={}, faults=[], work=tmp_path,
+                 timeout_s=5.0, autopilot_args=[], zenoh_port=70000)

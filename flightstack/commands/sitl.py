@@ -1,22 +1,34 @@
 """`flightstack sitl`: a full simulated flight with every part in its own process, talking over loopback.
 
 Processes: the mock PX4 autopilot (``flightstack sim-autopilot``, real MAVLink 2 over UDP, rotorpy plant in
-real time), the obstacle source (publishes the scenario's obstacles over Zenoh, ``tcp/127.0.0.1``) and the
-onboard process (``flightstack run --config``, exactly what runs on the Jetson). This process only
-orchestrates them (and, with ``--fault``, relays the MAVLink traffic to inject link faults), then judges the
-flight from the autopilot's ground truth: collision by the exact scale test on the flown poses, goal reached,
-navigation time, cost, the 10 Hz loop's deadline misses, the largest setpoint gap measured at the autopilot,
-solve-time statistics.
+real time, publishing the plant's true state on ``flightstack/<vehicle>/sim/truth``), the simulated perception
+(``flightstack perception``: at 10 Hz, the obstacles inside the scenario's 20 x 20 x 6 m sensing box around the
+vehicle's TRUE pose, on ``flightstack/<vehicle>/obstacles``) and the onboard process (``flightstack run
+--config``, exactly what runs on the Jetson; its planner gets obstacles only over Zenoh). The vehicle is
+``uav1`` unless ``--vehicle`` says otherwise.
+
+Zenoh: this process holds the session that others join, a router listening on ``tcp/127.0.0.1:7447``
+(``--zenoh-port``; 0 picks a free port). Every child connects to it, so an outside tool connecting there in
+client mode (e.g. ``mode = client``, ``connect = tcp/127.0.0.1:7447``) sees and can publish everything. With
+gossip scouting off a router does not forward between two peers, so the children that exchange data also link
+directly: perception listens on a second free loopback port that the autopilot (truth -> perception) and the
+onboard (obstacles -> onboard) connect to.
+
+This process only orchestrates them (and, with ``--fault``, relays the MAVLink traffic to inject link faults),
+counts what crosses the bus, then judges the flight from the autopilot's ground truth: collision by the exact
+scale test on the flown poses, goal reached, navigation time, cost, the 10 Hz loop's deadline misses, the
+largest setpoint gap measured at the autopilot, solve-time statistics.
 
 Exit code 0 only on success (goal reached, landed, no collision), 1 on a failed flight, 2 on bad arguments.
 ``--save DIR`` writes ``flight.json``, ``trajectory.npz`` (the autopilot's ground truth) and ``world.json``
-like ``flightstack fly --save``, plus the processes' logs, the onboard summary and the .rrd recording.
+like ``flightstack fly --save``, plus the processes' logs, the onboard and perception summaries and the .rrd
+recording.
 
 Faults (``--fault KIND@T[:ARG]``, T in seconds after tracking starts; repeatable):
 ``link-loss@T:D`` (no traffic either way for D s), ``setpoint-loss@T:D`` (onboard -> autopilot dropped),
 ``telemetry-freeze@T:D`` (autopilot -> onboard dropped except HEARTBEAT/COMMAND_ACK), ``telemetry-stale@T:D``
 (telemetry keeps arriving but every message is a replay of the last one before T), ``obstacle-loss@T:D``
-(the obstacle source process is stopped with SIGSTOP for D s, so the onboard's obstacle data goes stale),
+(the perception process is stopped with SIGSTOP for D s, so the onboard's obstacle data goes stale),
 ``pilot-mode@T:MODE`` (a ground station switches the autopilot to MODE, e.g. POSCTL), ``sigterm@T``
 (SIGTERM to the onboard process), ``restart@T`` (SIGKILL the onboard process, i.e. a crash, and start it
 again while the vehicle flies; the times of faults listed after it count from the restarted process's return to
@@ -55,6 +67,10 @@ FAULT_KINDS = ("link-loss", "setpoint-loss", "telemetry-freeze", "telemetry-stal
 PASS_DURING_FREEZE = {0, 77, 253}  # HEARTBEAT, COMMAND_ACK, STATUSTEXT
 TRACK_PATTERN = re.compile(r"-> TRACK")
 PILOT_WAIT_PATTERN = re.compile(r"waiting for the pilot to select OFFBOARD")
+DEFAULT_VEHICLE = "uav1"
+DEFAULT_ZENOH_PORT = 7447
+PERCEPTION_RATE_HZ = 10.0
+TRUTH_RATE_HZ = 20.0  # the autopilot's truth feed: perception reads the latest pose at 10 Hz; less load than 50
 SITL_BUDGET_S = 0.06  # scale_admm compute budget per plan in SITL (its default 0.08 s leaves the loop no slack)
 
 
@@ -78,6 +94,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--autopilot-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for `flightstack sim-autopilot`, one token per use "
                         "(e.g. --autopilot-arg=--gust-std=0.5)")
+    parser.add_argument("--perception-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for `flightstack perception`, one token per use "
+                        "(e.g. --perception-arg=--dropout=0.2)")
+    parser.add_argument("--vehicle", default=DEFAULT_VEHICLE,
+                        help=f"vehicle name, keys flightstack/<vehicle>/... (default {DEFAULT_VEHICLE})")
+    parser.add_argument("--zenoh-port", type=int, default=DEFAULT_ZENOH_PORT, metavar="PORT",
+                        help="port of the Zenoh session others join, tcp/127.0.0.1:PORT (default "
+                        f"{DEFAULT_ZENOH_PORT}; 0 = a free port)")
     parser.add_argument("--pilot-start", action="store_true", help="fly with mission.start = 'pilot' (the deployed "
                         "default): a ground station selects OFFBOARD and arms, as the pilot would")
     parser.add_argument("--nice", type=int, default=0, metavar="N",
@@ -252,53 +276,65 @@ def send_pilot_mode(autopilot_port: int, mode_name: str) -> None:
     send_pilot_command(autopilot_port, cmd.command, cmd.params)
 
 
-# ---------------------------------------------------------------------------------------------- obstacle source
-def serve_obstacles(mission_path: str, endpoint: str, vehicle: str, rate_hz: float,
-                    stop: threading.Event) -> dict[str, Any]:
-    """Publish the mission's obstacles as full snapshots on flightstack/<vehicle>/obstacles until ``stop``;
-    meanwhile count what the onboard publishes (state / plan / status) on the same session."""
-    from flightstack.bus import FleetView, ObstaclePublisher, open_session, zenoh_config
-    from flightstack.onboard.mission import load_mission
+# ---------------------------------------------------------------------------------------------- bus hub
+class BusHub:
+    """The Zenoh session that others join: a router listening on ``endpoint`` (``tcp/127.0.0.1:PORT``).
 
-    mission = load_mission(mission_path)
-    session = open_session(zenoh_config(listen=[endpoint]))
-    seen: dict[str, Any] = {"snapshots": 0, "state": 0, "plan": 0, "status": 0, "phases": []}
-    lock = threading.Lock()
+    Every SITL process connects to it; an outside tool connects to it in client mode (a Zenoh router
+    forwards between its peers and its clients; with gossip scouting off, not between two peers, which is
+    why the SITL processes that exchange data also link to each other directly). Meanwhile it counts what
+    crosses the bus: obstacle snapshots (from perception), the plant's truth feed (from the autopilot), the
+    onboard's state / plan / status and the onboard phases in order.
+    """
 
-    def on_message(topic: str, msg: Any) -> None:
-        with lock:
-            seen[topic] += 1
-            if topic == "status" and (not seen["phases"] or seen["phases"][-1] != msg.mode):
-                seen["phases"].append(msg.mode)
+    def __init__(self, endpoint: str, vehicle: str) -> None:
+        from flightstack.bus import FleetView, ObstacleMap, ObstacleSubscriber, open_session, zenoh_config
+        from sim.truth import TruthSubscriber
 
-    fleet = FleetView(session, on_message=on_message)
-    try:
-        with ObstaclePublisher(session, vehicle) as pub:
-            ids = [o.name or f"obs{j:02d}" for j, o in enumerate(mission.obstacles)]
-            while not stop.is_set():
-                pub.publish(mission.obstacles, stamp_s=time.time(), ids=ids)
-                seen["snapshots"] += 1
-                stop.wait(1.0 / rate_hz)
-    finally:
-        fleet.close()
-        session.close()
-    with lock:
-        return dict(seen)
+        try:
+            self.session = open_session(zenoh_config("router", listen=[endpoint]))
+        except Exception as exc:  # zenoh raises its own error type (e.g. address already in use)
+            raise ValueError(f"--zenoh-port: cannot listen on {endpoint} ({exc}); is another session using it? "
+                             "expected a free port (e.g. --zenoh-port 0 picks one)") from None
+        self.endpoint = endpoint
+        self.vehicle = vehicle
+        self._lock = threading.Lock()
+        self._seen: dict[str, Any] = {"snapshots": 0, "truth": 0, "state": 0, "plan": 0, "status": 0,
+                                      "phases": [], "obstacle_ids": [], "max_obstacles": 0}
+        self._ids: set[str] = set()
+        self.fleet = FleetView(self.session, on_message=self._on_fleet)
+        self.truth = TruthSubscriber(self.session, vehicle, on_message=lambda _m: self._count("truth"))
+        self.map = ObstacleMap(vehicle)
+        self.obstacles = ObstacleSubscriber(self.session, vehicle, self.map, on_update=self._on_snapshot)
 
+    def _count(self, key: str) -> None:
+        with self._lock:
+            self._seen[key] += 1
 
-def _obstacle_source_main(argv: list[str]) -> int:
-    """``python -m flightstack.commands.sitl obstacles MISSION ENDPOINT VEHICLE RATE``: the obstacle process."""
-    logging.basicConfig(level=logging.WARNING)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    mission, endpoint, vehicle, rate = argv
-    sys.stdout.write(f"obstacle source: {mission} on {endpoint} for {vehicle}\n")
-    sys.stdout.flush()
-    seen = serve_obstacles(mission, endpoint, vehicle, float(rate), stop)
-    sys.stdout.write(f"obstacle source: published {seen['snapshots']} snapshots\n")
-    sys.stdout.write("BUS " + json.dumps(seen) + "\n")
-    return 0
+    def _on_fleet(self, topic: str, msg: Any) -> None:
+        with self._lock:
+            self._seen[topic] += 1
+            if topic == "status" and (not self._seen["phases"] or self._seen["phases"][-1] != msg.mode):
+                self._seen["phases"].append(msg.mode)
+
+    def _on_snapshot(self, snap: Any) -> None:
+        with self._lock:
+            self._seen["snapshots"] += 1
+            self._ids.update(o.id for o in snap.obstacles)
+            self._seen["max_obstacles"] = max(self._seen["max_obstacles"], len(snap.obstacles))
+
+    def counts(self) -> dict[str, Any]:
+        with self._lock:
+            out = dict(self._seen)
+            out["phases"] = list(self._seen["phases"])
+            out["obstacle_ids"] = sorted(self._ids)
+        return out
+
+    def close(self) -> None:
+        for part in (self.obstacles, self.truth, self.fleet):
+            with contextlib.suppress(Exception):
+                part.close()
+        self.session.close()
 
 
 # ---------------------------------------------------------------------------------------------- processes
@@ -592,8 +628,17 @@ def summary_text(scenario: Any, planner: str, r: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------------------------------- the flight
 def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: dict[str, Any],
              overrides: dict[str, Any], faults: list[Fault], work: Path, timeout_s: float | None,
-             autopilot_args: list[str], pilot_start: bool = False, nice: int = 0) -> dict[str, Any]:
-    """Fly one SITL mission in ``work``; returns the result dict (see :func:`analyse`) plus bookkeeping."""
+             autopilot_args: list[str], pilot_start: bool = False, nice: int = 0,
+             perception_args: list[str] | None = None, vehicle: str = DEFAULT_VEHICLE,
+             zenoh_port: int = DEFAULT_ZENOH_PORT) -> dict[str, Any]:
+    """Fly one SITL mission in ``work``; returns the result dict (see :func:`analyse`) plus bookkeeping.
+
+    ``zenoh_port``: the hub listens on ``tcp/127.0.0.1:<zenoh_port>`` (0 = a free port). ``result["bus_received"]``
+    holds the hub's counts, ``result["perception"]`` the perception process's summary.
+
+    Raises:
+        ValueError: bad overrides / onboard config, a port outside 0..65535 or one the hub cannot listen on.
+    """
     from flightstack.onboard.config import ConfigError, config_from_dict
     from flightstack.onboard.mission import mission_from_scenario, save_mission
     from sim.world import make_scenario
@@ -601,19 +646,24 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
     wall0 = time.monotonic()
     scenario = make_scenario(scenario_name, seed)
     work.mkdir(parents=True, exist_ok=True)
-    mission_path = save_mission(mission_from_scenario(scenario), work / "mission.json")
-    ap_port, ob_port, z_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
-    endpoint = f"tcp/127.0.0.1:{z_port}"
+    # the mission file keeps the static map: with obstacles.source = "zenoh" the onboard plans only around what
+    # arrives over Zenoh and uses the file's map just for the planner warm-up and the recording's world view
+    save_mission(mission_from_scenario(scenario), work / "mission.json")
+    if isinstance(zenoh_port, bool) or not isinstance(zenoh_port, int) or not 0 <= zenoh_port <= 65535:
+        raise ValueError(f"--zenoh-port: got {zenoh_port!r}, expected a port 0..65535 (0 = a free port)")
+    ap_port, ob_port = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{zenoh_port or free_port(socket.SOCK_STREAM)}"
+    perception_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"  # the direct links (see the module doc)
     start = np.asarray(scenario.start_enu_m, float)
     sections: dict[str, dict[str, Any]] = {
-        "vehicle": {"name": "sitl"},
+        "vehicle": {"name": vehicle},
         "link": {"url": f"udpin://127.0.0.1:{ob_port}", "autopilot": "px4"},
         "mission": {"file": "mission.json", "start": "pilot" if pilot_start else "auto",
                     "takeoff_alt_m": float(max(start[2], 0.5)),
                     "goal_tolerance_m": float(scenario.goal_tolerance_m)},
         "planner": {"name": planner, "options": planner_options},
         "timing": {"preoffboard_s": 1.2},
-        "obstacles": {"source": "zenoh", "connect": [endpoint], "listen": [], "publish": True},
+        "obstacles": {"source": "zenoh", "connect": [endpoint, perception_ep], "listen": [], "publish": True},
         "record": {"rrd_path": "flight.rrd", "summary_path": "onboard_summary.json"},
         "systemd": {"notify": False},
     }
@@ -638,13 +688,21 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
     ap_dir = work / "autopilot"
     ob_rc: int | None = None
     fault_log: list[dict[str, Any]] = []
+    hub: BusHub | None = None
+    perception_summary = work / "perception.json"
     try:
-        obstacles = Child("obstacles", [py, "-m", "flightstack.commands.sitl", "obstacles", str(mission_path), endpoint,
-                                        "sitl", "10"], env, work / "obstacles.log", nice=nice)
-        children.append(obstacles)
+        hub = BusHub(endpoint, vehicle)
+        perception = Child("perception", [py, "-m", "flightstack.cli", "perception", "--scenario", scenario_name,
+                                          "--seed", str(seed), "--vehicle", vehicle, "--zenoh-connect", endpoint,
+                                          "--zenoh-listen", perception_ep, "--pose-source", "truth",
+                                          "--rate-hz", str(PERCEPTION_RATE_HZ), "--summary", str(perception_summary),
+                                          *(perception_args or [])], env, work / "perception.log", nice=nice)
+        children.append(perception)
         autopilot = Child("autopilot", [py, "-m", "flightstack.cli", "sim-autopilot", "--listen-port", str(ap_port),
                                         "--send-port", str(send_port), "--seed", str(seed), "--start",
                                         str(start[0]), str(start[1]), "0.0", "--save", str(ap_dir),
+                                        "--zenoh-connect", endpoint, "--zenoh-connect", perception_ep,
+                                        "--vehicle", vehicle, "--truth-rate", str(TRUTH_RATE_HZ),
                                         *autopilot_args], env, work / "autopilot.log", nice=nice)
         children.append(autopilot)
         onboard_cmd = [py, "-m", "flightstack.cli", "run", "--config", str(work / "onboard.toml")]
@@ -668,6 +726,9 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
         while onboard.proc.poll() is None and time.monotonic() < deadline:
             if autopilot.proc.poll() is not None:
                 logger.error("the mock autopilot exited early (rc %s)", autopilot.proc.returncode)
+                break
+            if perception.proc.poll() is not None:
+                logger.error("the perception process exited early (rc %s)", perception.proc.returncode)
                 break
             now = time.monotonic()
             if pilot_start and not pilot_started and onboard.matched2_at is not None:
@@ -699,7 +760,7 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
                     elif f.kind == "pilot-mode":
                         send_pilot_mode(ap_port, f.arg)
                     elif f.kind == "obstacle-loss":
-                        obstacles.proc.send_signal(signal.SIGSTOP)
+                        perception.proc.send_signal(signal.SIGSTOP)
                         resume_obstacles_at = now + f.duration_s
                     elif relay is not None:
                         dirs = {"link-loss": ("up", "down"), "setpoint-loss": ("up",),
@@ -709,9 +770,9 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
                             setattr(relay, d, mode)
                             restore.append((now + f.duration_s, d, "pass"))
             if resume_obstacles_at is not None and now >= resume_obstacles_at:
-                obstacles.proc.send_signal(signal.SIGCONT)
+                perception.proc.send_signal(signal.SIGCONT)
                 resume_obstacles_at = None
-                fault_log.append({"kind": "restore", "arg": "obstacles", "t_after_track_s": now - (track_t0 or now)})
+                fault_log.append({"kind": "restore", "arg": "perception", "t_after_track_s": now - (track_t0 or now)})
             for item in list(restore):
                 if now >= item[0]:
                     setattr(relay, item[1], item[2])
@@ -725,12 +786,15 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
         time.sleep(0.5)  # the autopilot records a little more ground truth after the onboard exits
     finally:
         for c in children:
-            if c.name == "obstacles" and c.proc.poll() is None:
+            if c.name == "perception" and c.proc.poll() is None:
                 c.proc.send_signal(signal.SIGCONT)
         for c in reversed(children):
             c.terminate()
         for c in reversed(children):
             c.wait(20.0)
+        bus_seen = hub.counts() if hub is not None else None
+        if hub is not None:
+            hub.close()
         if relay is not None:
             relay.stop()
     ob_summary: dict[str, Any] = {}
@@ -747,12 +811,15 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
             traj = {k: z[k] for k in z.files}
     except (OSError, json.JSONDecodeError, ValueError) as exc:
         problems.append(f"autopilot record missing ({exc}); autopilot log tail:\n{autopilot.tail()}")
-    bus_seen = None
-    for line in obstacles.tail(5).splitlines():
-        if line.startswith("BUS "):
-            bus_seen = json.loads(line[4:])
+    perception_out: dict[str, Any] = {}
+    try:
+        perception_out = json.loads(perception_summary.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        problems.append(f"perception summary missing ({exc}); perception log tail:\n{perception.tail()}")
     result = analyse(work, scenario, ob_summary, ap_summary, traj)
     result["bus_received"] = bus_seen
+    result["perception"] = perception_out
+    result["zenoh_endpoint"] = endpoint
     result.update({"scenario": scenario.name, "seed": seed, "planner": planner, "onboard_rc": ob_rc,
                    "faults": fault_log, "problems": problems, "wall_s": time.monotonic() - wall0,
                    "work_dir": str(work), "relay": relay.counts if relay else None,
@@ -809,7 +876,8 @@ def run(args: argparse.Namespace) -> int:
         result = run_sitl(args.scenario, args.seed, planner=args.planner, planner_options=planner_options,
                           overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
                           autopilot_args=list(args.autopilot_arg), pilot_start=args.pilot_start,
-                          nice=args.nice)
+                          nice=args.nice, perception_args=list(args.perception_arg), vehicle=args.vehicle,
+                          zenoh_port=args.zenoh_port)
     except ValueError as exc:
         sys.stderr.write(f"flightstack sitl: error: {exc}\n")
         return EXIT_USAGE
@@ -845,8 +913,3 @@ def _json_default(o: Any) -> Any:
         return o.item()
     return str(o)
 
-
-if __name__ == "__main__":  # the obstacle-source child process
-    if len(sys.argv) >= 2 and sys.argv[1] == "obstacles":
-        sys.exit(_obstacle_source_main(sys.argv[2:]))
-    sys.exit(EXIT_USAGE)
