@@ -441,6 +441,10 @@ class OnboardProcess:
             self._track_wall_t0 = time.time() - t
             self._track_mono_t0 = time.monotonic() - t
             self._event(f"resuming the mission at t = {t:.1f} s (nearest reference point)")
+            # the vehicle was held by a failsafe: the old plan and the planner's warm start describe a past state
+            self.plan = None
+            if callable(getattr(self.planner, "reset", None)):
+                self.planner.reset()
         if d.clock_running:
             self.clock.start()
         else:
