@@ -69,6 +69,12 @@ class MissionConfig:
     arm_timeout_s: float = _f(10.0, lo=0.0, lo_open=True)
     takeoff_timeout_s: float = _f(20.0, lo=0.0, lo_open=True)
     land_timeout_s: float = _f(30.0, lo=0.0, lo_open=True)
+    land_check_clear: bool = _f(True, doc="before LAND, check the descent below for obstacles; move to a clear spot")
+    land_clearance_m: float = _f(0.3, lo=0.0, hi=5.0, doc="room around the body kept by the descent and the move")
+    land_search_radius_m: float = _f(5.0, lo=0.0, lo_open=True, hi=50.0, doc="farthest landing spot considered")
+    land_relocate_tolerance_m: float = _f(0.3, lo=0.0, lo_open=True, doc="at the landing spot within this")
+    land_relocate_timeout_s: float = _f(20.0, lo=0.0, lo_open=True,
+                                        doc="land anyway (reported) when the spot is not reached in this time")
     time_limit_s: float = _f(0.0, lo=0.0, doc="0 = the mission file's limit")
 
 

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from flightstack.geometry import Polytope
+from flightstack.geometry.robot import quadrotor_body
 from flightstack.onboard.config import OnboardConfig
 from flightstack.onboard.mission import Mission, load_mission
 from flightstack.onboard.sdnotify import SdNotifier
@@ -38,6 +40,7 @@ from flightstack.onboard.state_machine import Decision, MissionStateMachine, Obs
 from flightstack.onboard.streamer import SetpointStreamer
 from flightstack.onboard.timing import LoopStats, MissionClock, PeriodicSchedule
 from flightstack.planners.base import Plan, PlanStatus, TrajectorySetpoint, VehicleState
+from flightstack.planners.landing import LandingSearch, LandingSpot, find_landing_spot
 
 logger = logging.getLogger(__name__)
 
@@ -243,7 +246,7 @@ class OnboardProcess:
         self.planner = planner if planner is not None else make_planner_from_config(cfg.planner.name,
                                                                                    dict(cfg.planner.options))
         self.notifier = SdNotifier(environ, enabled=cfg.systemd.notify)
-        self.sm = MissionStateMachine(cfg)
+        self.sm = MissionStateMachine(cfg, landing_spot=self.landing_spot)
         self.clock = MissionClock()
         self.stats = LoopStats(period_s=1.0 / cfg.timing.loop_hz)
         self.stop_requests = 0
@@ -409,6 +412,8 @@ class OnboardProcess:
         else:
             in_air = bool(tel.armed and pos is not None and pos[2] > (self._ground_z or 0.0) + 0.3)
         yaw = tel.yaw_rad if finite else 0.0
+        vel = np.asarray(tel.vel_enu_mps, float)
+        speed = float(np.linalg.norm(vel)) if finite and np.all(np.isfinite(vel)) else None
         goal_reached = mission_over = False
         if pos is not None and self.sm.phase == Phase.TRACK:
             goal_reached = float(np.linalg.norm(np.asarray(pos) - self.mission.goal_enu_m)) <= \
@@ -419,7 +424,7 @@ class OnboardProcess:
             now_s=now, link_ok=link_ok, telemetry_ok=telemetry_ok, armed=tel.armed, in_air=in_air,
             offboard=tel.mode == FlightMode.OFFBOARD, autopilot_hold=tel.mode in (FlightMode.HOLD, FlightMode.BRAKE),
             landing=tel.mode in (FlightMode.LAND, FlightMode.RTL) or tel.landed_state == LandedState.LANDING,
-            mode=tel.mode.name, landed_known=landed_known, pos_enu_m=pos,
+            mode=tel.mode.name, landed_known=landed_known, pos_enu_m=pos, speed_mps=speed,
             yaw_rad=float(yaw) if math.isfinite(yaw) else 0.0,
             obstacles_ok=self.obstacle_source.fresh(), plan_ok=self.plan_ok, goal_reached=goal_reached,
             mission_over=mission_over, stop_requests=self.stop_requests)
@@ -474,6 +479,24 @@ class OnboardProcess:
         logger.log(logging.WARNING if level in ("WARN", "ERROR") else logging.INFO, "%s", text)
         if self.recorder is not None:
             self.recorder.log_event(t, text, level)
+
+    # -- landing ---------------------------------------------------------------------------------------
+    def landing_spot(self, pos_enu_m: tuple[float, float, float]) -> LandingSpot:
+        """Where to land from ``pos_enu_m``: :func:`find_landing_spot` over the mission's obstacles and the latest
+        received ones (moving ones at their last reported pose), with the planner's body (default quadrotor body)."""
+        obstacles: list[Polytope] = [o for o in self.mission.obstacles if isinstance(o, Polytope)]
+        if self.obstacle_source is not None:
+            for o in self.obstacle_source.obstacles():
+                poly = o if isinstance(o, Polytope) else getattr(o, "polytope", None)
+                if isinstance(poly, Polytope):
+                    obstacles.append(poly)
+        parts = getattr(self.planner, "parts", None) or quadrotor_body()
+        mc = self.cfg.mission
+        search = LandingSearch(clearance_m=mc.land_clearance_m, ground_z_m=self._ground_z or 0.0,
+                               max_radius_m=mc.land_search_radius_m)
+        spot = find_landing_spot(parts, obstacles, pos_enu_m, search)
+        logger.info("landing spot from (%.2f, %.2f, %.2f): %s", *pos_enu_m, spot.message)
+        return spot
 
     # -- planning --------------------------------------------------------------------------------------
     def run_planner(self, tel: Any, *, send: bool = True) -> None:

@@ -13,16 +13,21 @@ Rules it enforces:
 - Transient faults (telemetry timeout, planner fallbacks, stale obstacles, link loss) hold position and,
   if configured, resume tracking once the fault has been clear for ``recover_after_s``.
 - A stop request (SIGTERM) in the air holds for ``sigterm_hold_s``, then lands or hands back.
+- Landing descends straight down: when a ``landing_spot`` function is given (the loop passes
+  :func:`flightstack.planners.landing.find_landing_spot` over the current obstacles) and the column below is
+  blocked, the vehicle first moves at its altitude to the clear spot it returns, then lands there.
 """
 
 from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from flightstack.onboard.config import OnboardConfig
 from flightstack.planners.base import TrajectorySetpoint
+from flightstack.planners.landing import LandingSpot
 
 
 class Phase(str, enum.Enum):
@@ -72,6 +77,7 @@ class Observation:
     mode: str = ""  # mode name, for reports
     landed_known: bool = True  # the autopilot reported its landed state (or long enough without one)
     pos_enu_m: tuple[float, float, float] | None = None
+    speed_mps: float | None = None  # horizontal+vertical speed from telemetry (None: unknown)
     yaw_rad: float = 0.0
     obstacles_ok: bool = True
     plan_ok: bool | None = None  # None: no new plan this tick
@@ -100,8 +106,11 @@ class Decision:
 class MissionStateMachine:
     """Pure mission logic; see the module docstring."""
 
-    def __init__(self, config: OnboardConfig) -> None:
+    def __init__(self, config: OnboardConfig,
+                 landing_spot: Callable[[tuple[float, float, float]], LandingSpot] | None = None) -> None:
         self.cfg = config
+        self._landing_spot = landing_spot
+        self._relocate_sp: TrajectorySetpoint | None = None  # moving to a clear landing spot first
         self.phase = Phase.WAIT_LINK
         self.fault = Fault.NONE
         self.entered_s: float | None = None
@@ -176,7 +185,42 @@ class MissionStateMachine:
         self._land_cmd_s = None
         self._landed_since = None
         self._saw_landing = False
+        self._relocate_sp = None
         self._go(d, obs, Phase.LAND, reason)
+        if not (self._landing_spot is not None and self.cfg.mission.land_check_clear and obs.in_air
+                and obs.pos_enu_m is not None):
+            return
+        try:
+            spot = self._landing_spot(tuple(obs.pos_enu_m))
+        except (ValueError, RuntimeError, FloatingPointError) as exc:  # never stop the landing on a check error
+            d.events.append(f"landing-spot check failed ({type(exc).__name__}: {exc}): landing here")
+            return
+        if spot.relocated:
+            self._relocate_sp = TrajectorySetpoint.hold(spot.pos_enu_m, obs.yaw_rad)
+            self._hold_sp = self._relocate_sp
+            d.events.append(f"landing: {spot.message}; moving there first")
+        elif not spot.clear:
+            d.events.append(f"landing: {spot.message}; landing here")
+
+    def _relocating(self, d: Decision, obs: Observation) -> bool:
+        """Moving to the landing spot: True while not there (hold setpoint = the spot), until the timeout."""
+        if self._relocate_sp is None or not (obs.link_ok and obs.in_air):
+            return False
+        mc = self.cfg.mission
+        dist = math.inf if obs.pos_enu_m is None else math.dist(obs.pos_enu_m, self._relocate_sp.pos_enu_m)
+        settled = dist <= mc.land_relocate_tolerance_m and (obs.speed_mps is None or obs.speed_mps < 0.3)
+        if not settled and self._elapsed(obs) < mc.land_relocate_timeout_s:
+            self._stream_hold(d)
+            return True
+        if settled:
+            d.events.append("landing: at the clear landing spot")
+        else:
+            d.events.append(f"landing: clear spot not reached in {mc.land_relocate_timeout_s:g} s "
+                            f"({dist:.2f} m away): landing where the vehicle is")
+        self._relocate_sp = None
+        self.entered_s = obs.now_s  # then the usual land_hold_s hold, at the spot
+        self._stream_hold(d)
+        return True
 
     # -- the step -------------------------------------------------------------------------------------
     def step(self, obs: Observation) -> Decision:
@@ -418,6 +462,8 @@ class MissionStateMachine:
             return
         if self._land_cmd_s is None:
             if self._pilot_check(d, obs):
+                return
+            if self._relocating(d, obs):
                 return
             if self._elapsed(obs) < self.cfg.mission.land_hold_s and obs.link_ok and obs.in_air:
                 self._stream_hold(d)
