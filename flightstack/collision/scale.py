@@ -108,6 +108,16 @@ def _check_poses(R: Any, p: Any) -> tuple[np.ndarray, np.ndarray]:
     return R, p
 
 
+def _pair_data(part: Any, R: Any, p: Any, obstacle: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated inputs of one (part, pose, obstacle) LP: ``(b_rel (nr,), R (3,3), rho (3,))`` with ``rho`` the
+    part's scale centre in the world."""
+    br = _check_part(part)
+    _check_obstacle(obstacle)
+    R = as_rotation(R, "R")
+    p = _check_position(p)
+    return br, R, p + R @ part.center
+
+
 # ------------------------------------------------------------------------- single-pair references
 def min_scale(part: Polytope, R: Any, p: Any, obstacle: Polytope) -> float:
     """Exact alpha* for ``part`` (body frame) at body pose ``(R (3,3), p (3,))`` vs ``obstacle`` (world).
@@ -115,11 +125,7 @@ def min_scale(part: Polytope, R: Any, p: Any, obstacle: Polytope) -> float:
     Primal LP over ``(x (3), alpha >= 0)`` solved with scipy HiGHS. Raises :class:`ScaleLPError` if
     the LP is not solved to optimality, :class:`GeometryError` on invalid inputs.
     """
-    br = _check_part(part)
-    _check_obstacle(obstacle)
-    R = as_rotation(R, "R")
-    p = _check_position(p)
-    rho = p + R @ part.center
+    br, R, rho = _pair_data(part, R, p, obstacle)
     A, C, d = part.A, obstacle.A, obstacle.b
     nr, no = A.shape[0], C.shape[0]
     A_ub = np.zeros((nr + no, 4))
@@ -144,11 +150,7 @@ def min_scale(part: Polytope, R: Any, p: Any, obstacle: Polytope) -> float:
 
 def min_scale_dual(part: Polytope, R: Any, p: Any, obstacle: Polytope) -> tuple[float, np.ndarray, np.ndarray]:
     """alpha* from the dual LP: ``(value, lam (nr,), mu (no,))`` (scipy HiGHS)."""
-    br = _check_part(part)
-    _check_obstacle(obstacle)
-    R = as_rotation(R, "R")
-    p = _check_position(p)
-    rho = p + R @ part.center
+    br, R, rho = _pair_data(part, R, p, obstacle)
     A, C, d = part.A, obstacle.A, obstacle.b
     nr, no = A.shape[0], C.shape[0]
     A_eq = np.zeros((4, nr + no))
