@@ -32,3 +32,29 @@ def free_udp_port() -> int:
 @pytest.fixture
 def free_tcp_port() -> int:
     return _free_port(socket.SOCK_STREAM)
+
+
+@pytest.fixture(params=["auto", "torch"])
+def cpu_path(request, monkeypatch):
+    """Runs a test on both CPU Lemke paths: 'auto' (the compiled kernel where available: LCP build, Lemke,
+    recovery, certificate) and the batched torch path (what CUDA runs), forced by marking the kernel unavailable.
+    Tests named test_kernel_* choose their backends themselves and run once. Used by test_lcp and test_dual_qp."""
+    if request.param == "torch":
+        if request.node.name.startswith("test_kernel"):
+            pytest.skip("compares the backends explicitly; runs once")
+        from flightstack.solvers import lcp as lcp_mod
+
+        monkeypatch.setattr(lcp_mod, "_kernel_state", {"error": "forced batched torch path (test)"})
+    return request.param
+
+
+@pytest.fixture
+def headless_cli_env(tmp_path):
+    """Environment for a CLI child process: a private HOME/XDG under tmp_path (as the SITL children get) and no
+    display (headless)."""
+    from flightstack.commands.sitl import child_env
+
+    env = child_env(tmp_path / "home")
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    return env

@@ -9,12 +9,20 @@ import pytest
 import torch
 
 from flightstack.collision.dual_qp import DualQPBatch, build_dual_qp, constraint_residuals
+from flightstack.solvers import dual_lcp
+from flightstack.solvers import lcp as lcp_mod
 from flightstack.solvers.dual_instances import random_dual_batch, random_scene, scene_to_batch
-from flightstack.solvers.dual_lcp import solve_dual_qps
-from flightstack.solvers.lcp import LCPStatus
+from flightstack.solvers.dual_lcp import dual_qp_to_lcp, solve_dual_qps
+from flightstack.solvers.lcp import LCPStatus, lemke_kernel_available
 from flightstack.solvers.qp_reference import PiqpDualQP, solve_clarabel
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+KERNEL = pytest.mark.skipif(not lemke_kernel_available(),
+                            reason="compiled CPU kernel unavailable (no C compiler, or FLIGHTSTACK_LEMKE_KERNEL=0)")
+
+
+# every test runs on both CPU paths (the compiled kernel and the batched torch path): tests/conftest.py
+pytestmark = pytest.mark.usefixtures("cpu_path")
 F64_REL = 1e-6  # |f - f_ref| <= F64_REL * max(f_ref, 1)   (objective floor 1: bb has the unit entry 1 + zeta)
 F32_REL = 1e-3  # float32, same metric (documented in dual_lcp.py)
 
@@ -226,3 +234,112 @@ def test_fallback_warnings_are_rate_limited(caplog):
     warnings = [r for r in caplog.records if r.levelname == "WARNING" and "re-solved by piqp" in r.message]
     debugs = [r for r in caplog.records if r.levelname == "DEBUG" and "re-solved by piqp" in r.getMessage()]
     assert len(warnings) == 1 and len(debugs) == 3
+
+
+@KERNEL
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_kernel_lcp_build_matches_torch(dtype):
+    """The kernel's QP -> LCP conversion equals the torch one up to rounding (same eliminated index)."""
+    batch, _ = random_dual_batch(21, 5, 8, 9, degenerate=0.5, dtype=dtype)
+    a = dual_qp_to_lcp(batch, backend="torch")
+    b = dual_qp_to_lcp(batch, backend="kernel")
+    assert torch.equal(a.e, b.e) and torch.equal(a.u_idx, b.u_idx)
+    rtol = 1e-13 if dtype == torch.float64 else 2e-6
+    for name in ("M", "M0", "q", "eps", "row_scale"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert y.dtype == dtype
+        err = float((x - y).abs().max() / x.abs().max())
+        assert err <= rtol, (name, err)
+    assert bool(b.finite.all())
+    K = batch.K.clone()
+    K[3, 2, 1] = float("inf")
+    bad = DualQPBatch(K, batch.bb, batch.kappa, batch.nr, batch.no, batch.shape)
+    fin = dual_qp_to_lcp(bad, backend="kernel").finite
+    assert fin.tolist() == [i != 3 for i in range(batch.B)]
+
+
+@KERNEL
+@pytest.mark.parametrize("no", [6, 10])
+def test_kernel_solutions_match_torch_path(no):
+    """solve_dual_qps on the kernel and on the torch path: the same statuses, objectives to 1e-12 (float64),
+    cold, polished and warm from perturbed data, and the same fallback counts (n = 13 and 17)."""
+    batch, scene = random_dual_batch(22, 5, 16, 9, degenerate=0.5, no=no)
+    rng = np.random.default_rng(5)
+    sc2 = dict(scene)
+    for k in ("zeta", "xi", "rho"):
+        sc2[k] = scene[k] + 1e-2 * rng.normal(size=scene[k].shape)
+    b2 = scene_to_batch(sc2)
+    for polish in (False, True):
+        a = solve_dual_qps(batch, polish=polish, backend="torch")
+        k = solve_dual_qps(batch, polish=polish, backend="kernel")
+        assert torch.equal(a.status, k.status) and a.n_fallback == k.n_fallback, (summary(a), summary(k))
+        rel = (a.objective - k.objective).abs() / a.objective.abs().clamp_min(1.0)
+        assert float(rel.max()) <= 1e-12, float(rel.max())
+        torch.testing.assert_close(k.nu, a.nu, rtol=1e-6, atol=1e-8)
+        kkt_check(batch, k, 1e-6)
+        aw = solve_dual_qps(b2, polish=polish, warm_basis=a.basis, backend="torch")
+        kw = solve_dual_qps(b2, polish=polish, warm_basis=k.basis, backend="kernel")
+        rel = (aw.objective - kw.objective).abs() / aw.objective.abs().clamp_min(1.0)
+        assert float(rel.max()) <= 1e-12, float(rel.max())
+        assert int(kw.pivots.sum()) < int(k.pivots.sum()) // 5
+        kkt_check(b2, kw, 1e-6)
+    with pytest.raises(ValueError, match="backend"):
+        solve_dual_qps(batch, backend="gpu")
+
+
+@KERNEL
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_kernel_certificate_matches_torch(dtype):
+    """The kernel's certificate (float64 arithmetic) accepts and rejects exactly what the torch one does, on
+    solutions and on damaged ones (negative entries, wrong scale, wrong support)."""
+    batch, _ = random_dual_batch(23, 3, 8, 9, degenerate=0.5, dtype=dtype)
+    sol = solve_dual_qps(batch, backend="kernel", polish=False)
+    lcp = dual_qp_to_lcp(batch, backend="kernel")
+    B, n = sol.y.shape
+    g = torch.Generator().manual_seed(0)
+    tol = 1e-6 if dtype == torch.float64 else 1e-3
+    ymax = sol.y.abs().amax(1, keepdim=True).clamp_min(1.0)
+    ys = [sol.y, sol.y * 1.01, sol.y - 10 * tol * ymax * (torch.rand(B, n, generator=g, dtype=dtype) < 0.2),
+          sol.y + 100 * tol * ymax * torch.rand(B, n, generator=g, dtype=dtype)]
+    lib = lcp_mod._load_kernel()
+    n_ok = []
+    for y in ys:
+        ys_ = y * lcp.row_scale
+        z = torch.zeros(B, n, dtype=dtype)
+        w = torch.zeros(B, n, dtype=dtype)
+        z[:, : n - 1] = ys_.gather(1, lcp.u_idx)
+        w[:, n - 1] = ys_.gather(1, lcp.e[:, None])[:, 0]
+        status = torch.zeros(B, dtype=torch.int64)
+        yk, ok, (obj, nu) = dual_lcp._kernel_post(lib, batch, lcp, z, w, status, tol)
+        yr = dual_lcp._recover_y(lcp, z, w)
+        torch.testing.assert_close(yk, yr, rtol=0, atol=0)
+        b64 = DualQPBatch(batch.K.double(), batch.bb.double(), batch.kappa.double(), batch.nr, batch.no,
+                          batch.shape, batch.eta)
+        ref, (r, _, nu_ref) = dual_lcp._certificate_ok(b64, yr.double(), tol, return_parts=True)
+        assert torch.equal(ok, ref), (int(ok.sum()), int(ref.sum()))
+        torch.testing.assert_close(obj.double(), 0.5 * (r * r).sum(1), rtol=1e-5, atol=1e-7)
+        torch.testing.assert_close(nu.double(), nu_ref, rtol=1e-5, atol=1e-7)
+        n_ok.append(int(ok.sum()))
+    print("certified per case", n_ok, "of", B)
+    assert n_ok[0] >= 0.99 * B and n_ok[1] == 0 and n_ok[2] < 0.5 * B and n_ok[3] < 0.5 * B, n_ok
+
+
+@KERNEL
+def test_kernel_partial_fallback_and_nonfinite_rows():
+    """Some problems fall back to piqp (pivot cap), one has NaN data: the kernel path recomputes objective and nu on
+    exactly those rows and agrees with the torch path everywhere (NaN where the data is NaN)."""
+    batch, _ = random_dual_batch(24, 2, 4, 5)
+    K = batch.K.clone()
+    K[5, 3, 2] = float("nan")
+    bad = DualQPBatch(K, batch.bb, batch.kappa, batch.nr, batch.no, batch.shape)
+    a = solve_dual_qps(bad, max_pivots=8, backend="torch")
+    k = solve_dual_qps(bad, max_pivots=8, backend="kernel")
+    assert 0 < k.n_fallback < batch.B - 1 and k.n_fallback == a.n_fallback, (summary(a), summary(k))
+    assert torch.equal(a.fallback, k.fallback) and torch.equal(a.status, k.status)
+    ok = torch.arange(batch.B) != 5
+    torch.testing.assert_close(k.objective[ok], a.objective[ok], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(k.nu[ok], a.nu[ok], rtol=1e-6, atol=1e-8)
+    assert bool(torch.isnan(k.objective[5])) and bool(torch.isnan(k.y[5]).all())
+    f_ref = piqp_objectives(DualQPBatch(batch.K[ok], batch.bb[ok], batch.kappa[ok], batch.nr, batch.no,
+                                        (1, 1, int(ok.sum()))))
+    np.testing.assert_allclose(k.objective[ok].numpy(), f_ref, rtol=1e-6, atol=1e-8)

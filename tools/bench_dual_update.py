@@ -1,11 +1,13 @@
 """Time one full ADMM dual update (N parts x M obstacles x (T+1) steps dual QPs) with several methods.
 
 Methods, side by side in one run:
-  lemke_cpu_cold / lemke_cpu_warm   batched Lemke (flightstack.solvers.dual_lcp.solve_dual_qps), float64, CPU;
+  lemke_cpu_cold / lemke_cpu_warm   batched Lemke (flightstack.solvers.dual_lcp.solve_dual_qps), float64, CPU
+                                    (the compiled CPU kernel when available: metadata field lemke_kernel);
                                     warm = bases of the previous call, data slightly perturbed (ADMM-like)
+  stages (1 thread)                 the LCP build and lemke() alone, cold and warm (what the kernel costs)
   ref_cpu (--ref COMMIT)            the same two with the solver files of an older commit (``git show``), for a
-                                    before/after measured in the same run (default: the first commit of the
-                                    batched Lemke, 185377e)
+                                    before/after measured in the same run (default: 3dceea5, the last batched
+                                    torch-only version)
   lemke_cuda_cold / _warm           the same on CUDA when present
   piqp_loop                         one piqp dense solve per problem (solver reused via update()), float64
   rda_socp_pool                     RDA/OBCA-style per-(part, obstacle, step) dual SOCP, cvxpy parametrised once
@@ -16,6 +18,7 @@ output says so). Results: JSON (+ metadata from tools/_benchmeta.py) and a markd
 
     python tools/bench_dual_update.py            # default grid, ~2-3 min on a 2-core CPU
     python tools/bench_dual_update.py --quick --out /tmp/x
+    python tools/bench_dual_update.py --grid 5x32x16 --body octagon   # the default quadrotor body (n = 17)
 """
 
 from __future__ import annotations
@@ -37,30 +40,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _benchmeta import bench_metadata  # noqa: E402
 
 from flightstack.solvers.dual_instances import random_scene, scene_to_batch  # noqa: E402
-from flightstack.solvers.dual_lcp import solve_dual_qps  # noqa: E402
+from flightstack.solvers.dual_lcp import dual_qp_to_lcp, solve_dual_qps  # noqa: E402
+from flightstack.solvers.lcp import lemke, lemke_kernel_available  # noqa: E402
 from flightstack.solvers.qp_reference import PiqpDualQP  # noqa: E402
 
-OPS_PER_PIVOT = 50  # torch kernel launches per pivot iteration of lcp._pivot_batch (ratio test, pivot, bookkeeping)
 NOTE = (
     "On a loaded machine torch's 2-thread OpenMP/MKL regions degrade badly (every parallel region waits for "
-    "a descheduled thread; in a separate measurement at load ~5 the LCP build alone took 131 ms on 2 threads "
-    "vs 4.5 ms on 1); the "
-    "1-thread rows are the robust numbers there, and torch.set_num_threads(1) is the recommendation for the "
-    "planner process on a shared CPU (measure both on a dedicated one: the batch is small). "
-    "What limits the measured time (cold): (1) dispatch: "
-    "every pivot iteration issues ~{ops} torch ops (min-ratio test, first-candidate pick, pivot row/column, "
-    "rank-1 update, bookkeeping) plus ~{lex} us per lexicographic tie-break call (~12 per cold solve, most "
-    "ties come from padded duplicate obstacle faces), and a small op costs "
-    "{op_us:.0f} us on this machine at this load (measured in this run), so ~{iters} iterations cost "
-    "~{disp:.1f} ms before any arithmetic; (2) tableau traffic: every iteration reads and writes the (n, B, 2n+1) "
-    "float64 tableau of the not-yet-compacted problems (bytes column: {bw:.1f} ms at 10 GB/s; the rank-1 "
-    "update reaches ~40 GB/s here, ~{upd:.0f} us per full-batch pivot at B = 2720, i.e. ~{bw4:.1f} ms); the "
-    "arithmetic itself (MFLOP column) is negligible. Together with the ~12 tie-break calls, the compaction "
-    "copies and the LCP build + certificate (~5 ms) this accounts for the measured cold time; going much "
-    "lower needs fused kernels (torch.compile or a C++/CUDA kernel), not fewer bytes. "
-    "Warm starts replace the pivots by one batched basis solve (torch.linalg.solve_ex: LU of B "
-    "13x13 matrices, ~1 us each in LAPACK) plus the dual-QP -> LCP build and the certificate (~5 ms together "
-    "at B = 2720 here); polish=True adds a second warm-started stage and roughly doubles the warm cost."
+    "a descheduled thread); the 1-thread rows are the robust numbers there, and torch.set_num_threads(1) is the "
+    "recommendation for the planner process on a shared CPU (the compiled kernel itself is single-threaded). "
+    "What the time is (CPU, compiled kernel): solve_dual_qps makes one kernel call that does, per problem, the "
+    "LCP build, Lemke, polishing (polish=True) and the recovery of y with its certificate (nothing but the "
+    "outputs goes through memory), plus ~20 small torch ops of glue; the 'stages' columns time the public "
+    "dual_qp_to_lcp ({build:.2f} ms) and lemke() cold ({lc:.2f} ms) / warm ({lw:.2f} ms) alone (1 thread). "
+    "Cold Lemke runs each problem's pivots on its own condensed n x (n+1) tableau in L1 cache: {piv} pivots at "
+    "~{ns_piv:.0f} ns each (the rank-1 update, 2n(n+2) flops per pivot, is SSE2 code; ~{gflops:.1f} GFLOP/s "
+    "achieved including the ratio tests and lexicographic tie-breaks); the arithmetic floor at 20 GFLOP/s would "
+    "be {fl_ms:.2f} ms, the memory floor of the data read and written once ({mb:.1f} MB) {bw_ms:.2f} ms at "
+    "10 GB/s, so the measured time is bound by the latency of the per-pivot scalar work (ratio test, pivot "
+    "choice, bookkeeping), not by flops or bytes. Warm solves are one reduced basis solve per problem "
+    "(M[Z,Z] z_Z = -q_Z for the z variables Z of the basis, median 8 of n = 13 here) plus its acceptance "
+    "check; problems whose basis is rejected pivot from it. polish=True re-solves (almost) every problem's "
+    "final basis once more with the proximal term shrunk 1e4x, in the same kernel call."
 )
 
 
@@ -221,16 +221,49 @@ def time_rda(batch, scene: dict, sample: np.ndarray, threads: int) -> dict:
             "extrapolated": len(sample) < batch.B}
 
 
-def floor(B: int, n: int, pivots_total: int, pivots_max: int, op_us: float) -> dict:
-    """Arithmetic / memory floor of the pivots actually done (each active problem: one rank-1 update of its
-    n x (2n+1) tableau + rhs) and the dispatch floor (iterations x ops per iteration x one small op)."""
-    W = 2 * n + 2
-    flops = 2 * n * W * pivots_total + 6 * n * pivots_total
-    bytes_ = 8 * (2 * n * W + 4 * n) * pivots_total
+def floor(B: int, n: int, pivots_total: int) -> dict:
+    """Arithmetic floor of the pivots actually done (each: one rank-1 update of a condensed n x (n+1) tableau
+    and rhs, 2 n (n+2) flops, plus ~3 n for the ratio test) and the memory floor of one dual update with every
+    array read / written once: K, bb, kappa in (5n+4), M, q, row norms out of the build and into Lemke
+    (2 (n^2 + 2n)), z, w, basis, y, objective, nu out (4n + 2), 8 bytes each."""
+    flops = (2 * n * (n + 2) + 3 * n) * pivots_total
+    bytes_ = 8 * B * ((5 * n + 4) + 2 * (n * n + 2 * n) + (4 * n + 2))
     return {"pivots_total": pivots_total, "flops": flops, "bytes": bytes_,
-            "floor_ms_at_20gflops": flops / 20e9 * 1e3, "floor_ms_at_10GBps": bytes_ / 10e9 * 1e3,
-            "iterations": pivots_max, "ops_per_iteration": OPS_PER_PIVOT, "small_op_us": op_us,
-            "floor_ms_dispatch": pivots_max * OPS_PER_PIVOT * op_us / 1e3}
+            "floor_ms_at_20gflops": flops / 20e9 * 1e3, "floor_ms_at_10GBps": bytes_ / 10e9 * 1e3}
+
+
+def time_stages(batch, repeats: int, rng: np.random.Generator, scene: dict) -> dict:
+    """1 thread: the LCP build, lemke() cold and lemke() warm (bases of the cold solve, perturbed data) alone."""
+    lcp = dual_qp_to_lcp(batch, with_M0=False)
+    lcp2 = dual_qp_to_lcp(scene_to_batch(perturbed(scene, rng)), with_M0=False)
+    basis = lemke(lcp.M, lcp.q).basis
+    out = {}
+    for name, f in (("build", lambda: dual_qp_to_lcp(batch, with_M0=False)),
+                    ("lemke_cold", lambda: lemke(lcp.M, lcp.q)),
+                    ("lemke_warm", lambda: lemke(lcp2.M, lcp2.q, warm_basis=basis))):
+        f()
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            f()
+            ts.append(time.perf_counter() - t0)
+        out[name] = stats(ts)
+    return out
+
+
+def body_scene(scene: dict, guard_shape: str) -> dict:
+    """The scene with its robot parts replaced by :func:`quadrotor_body` (guard_shape 'octagon' / 'box'; 5 parts,
+    faces padded to the largest part: n = nr + no + 1), the same body poses (part 0 of the random scene sits at
+    the body origin)."""
+    from flightstack.geometry.robot import quadrotor_body, stack_polytopes
+
+    parts = [p.as_robot_part() for p in quadrotor_body(guard_shape=guard_shape)]
+    A, b_rel, centres = stack_polytopes(parts, relative=True)
+    if scene["A"].shape[0] != len(parts):
+        raise SystemExit(f"--body needs N = {len(parts)} parts in the grid, got N = {scene['A'].shape[0]}")
+    p = scene["rho"][:, 0, :]
+    rho = p[:, None, :] + np.einsum("tfg,ng->tnf", scene["R"], centres)
+    return {**scene, "A": A, "b": b_rel, "rho": rho}
 
 
 def main(argv=None) -> int:
@@ -243,7 +276,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-polish", action="store_true",
                     help="solve_dual_qps(polish=False): one Lemke stage only (what the ADMM planner uses)")
     ap.add_argument("--grid", default=None, help="comma-separated NxMxT points, e.g. 5x32x16,5x64x16")
-    ap.add_argument("--ref", default="185377e",
+    ap.add_argument("--body", choices=("random", "octagon", "box"), default="random",
+                    help="robot parts: random boxes (n = 13) or quadrotor_body(guard_shape=...) (octagon: n = 17)")
+    ap.add_argument("--ref", default="3dceea5",
                     help="git commit whose solver files are timed side by side ('' to skip)")
     args = ap.parse_args(argv)
     import os
@@ -264,6 +299,8 @@ def main(argv=None) -> int:
     rows = []
     for N, M, T in grid:
         scene = random_scene(rng, N, M, T + 1, degenerate=0.5, zeta_scale=1.0)
+        if args.body != "random":
+            scene = body_scene(scene, args.body)
         batch = scene_to_batch(scene)
         B = batch.B
         sample = rng.choice(B, size=min(B, n_piqp), replace=False)
@@ -282,11 +319,15 @@ def main(argv=None) -> int:
             row["small_op_us_1thread"] = small_op_us(B, batch.n)
             torch.set_num_threads(n_threads)
         row["small_op_us"] = small_op_us(B, batch.n)
+        torch.set_num_threads(1)
+        row["stages_1thread"] = time_stages(batch, repeats, rng, scene)
+        # the other polish setting, current code only (the planner runs polish=False)
+        row["lemke_cpu_1thread_otherpolish"] = time_lemke(scene, "cpu", repeats, warmup, rng, not pol)
+        torch.set_num_threads(n_threads)
         row["piqp_loop"] = time_piqp(batch, sample, max(3, repeats // 5))
         row["rda_socp_pool"] = time_rda(batch, scene, rng.choice(B, size=min(B, n_rda), replace=False), 2)
         lc, lw = row["lemke_cpu"]["cold"], row["lemke_cpu"]["warm"]
-        row["floor_cold"] = floor(B, batch.n, lc["pivots_total"], lc["pivots_max"],
-                                  row.get("small_op_us_1thread", row["small_op_us"]))
+        row["floor_cold"] = floor(B, batch.n, lc["pivots_total"])
         row["loadavg_end"] = list(os.getloadavg())
         row["ratios"] = {
             "piqp_over_lemke_cold": row["piqp_loop"]["median_ms"] / lc["median_ms"],
@@ -303,6 +344,8 @@ def main(argv=None) -> int:
               f"{row['rda_socp_pool']['median_ms']:.0f} ms (extrapolated from {row['rda_socp_pool']['sampled']})",
               flush=True)
     meta = bench_metadata()
+    meta["lemke_kernel"] = lemke_kernel_available()
+    meta["body"] = args.body
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {"benchmark": "dual_update", "metadata": meta, "quick": args.quick, "repeats": repeats,
@@ -316,9 +359,9 @@ def main(argv=None) -> int:
         f"device {meta['device']}, commit {meta['git_commit']} (dirty={meta['git_dirty']}), load avg "
         f"{meta['loadavg']}. Shared machine (others ran tests concurrently; load average per row below). "
         f"Times: median [IQR] ms over {repeats} repeats; piqp / RDA extrapolated linearly from a sample. "
-        f"polish={not args.no_polish} (polish adds a second, warm-started Lemke stage at eps*1e-4; the ADMM "
-        f"planner uses polish=False). 'ref' = the solver files of commit {args.ref or '-'} timed in the same "
-        "run on the same data (before/after).", "",
+        f"polish={not args.no_polish} except the rows marked otherwise (polish adds a second, warm-started Lemke "
+        f"stage at eps*1e-4; the ADMM planner uses polish=False). 'ref' = the solver files of commit "
+        f"{args.ref or '-'} timed in the same run on the same data (before/after).", "",
         "| N | M | T | B | threads | Lemke cold | Lemke warm | ref cold | ref warm | speed-up cold/warm "
         "| piqp loop | RDA SOCP (2 thr) | piqp/cold | piqp/warm | RDA/cold | RDA/warm | pivots (med/max) "
         "| warm 0-pivot share | fallbacks | load avg (start, end) |",
@@ -330,7 +373,8 @@ def main(argv=None) -> int:
 
     for r in rows:
         pq, rd = r["piqp_loop"], r["rda_socp_pool"]
-        for key, thr in (("", meta["torch_threads"]), ("_1thread", 1)):
+        for key, thr in (("", meta["torch_threads"]), ("_1thread", 1),
+                         ("_1thread_otherpolish", f"1, polish={args.no_polish}")):
             if f"lemke_cpu{key}" not in r:
                 continue
             lc, lw = r[f"lemke_cpu{key}"]["cold"], r[f"lemke_cpu{key}"]["warm"]
@@ -352,19 +396,23 @@ def main(argv=None) -> int:
         if "lemke_cuda" in r:
             gc, gw = r["lemke_cuda"]["cold"], r["lemke_cuda"]["warm"]
             md.append(f"|  |  |  | CUDA | | {gc['median_ms']:.1f} | {gw['median_ms']:.1f} | | | | | | | | | | | | | |")
-    md += ["", "Floors of the cold solve (pivots actually done):", "",
-           "| N | M | T | pivots total | MFLOP | MB moved | ms at 10 GB/s | iterations x ops x small op "
-           "| dispatch floor ms |", "|---|---|---|---|---|---|---|---|---|"]
+    md += ["", f"Stages alone (1 thread; compiled kernel: {meta['lemke_kernel']}; robot parts: {args.body}) and "
+           "floors of the cold solve (pivots actually done):", "",
+           "| N | M | T | n | LCP build ms | lemke cold ms | lemke warm ms | pivots total | MFLOP "
+           "| ms at 20 GFLOP/s | MB read+written | ms at 10 GB/s |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        fl = r["floor_cold"]
-        md.append(f"| {r['N']} | {r['M']} | {r['T']} | {fl['pivots_total']} | {fl['flops'] / 1e6:.1f} "
-                  f"| {fl['bytes'] / 1e6:.1f} | {fl['floor_ms_at_10GBps']:.2f} | {fl['iterations']} x "
-                  f"{fl['ops_per_iteration']} x {fl['small_op_us']:.0f} us | {fl['floor_ms_dispatch']:.1f} |")
+        fl, sg = r["floor_cold"], r["stages_1thread"]
+        md.append(f"| {r['N']} | {r['M']} | {r['T']} | {r['n']} | {cell(sg['build'])} | {cell(sg['lemke_cold'])} "
+                  f"| {cell(sg['lemke_warm'])} | {fl['pivots_total']} | {fl['flops'] / 1e6:.1f} "
+                  f"| {fl['floor_ms_at_20gflops']:.2f} | {fl['bytes'] / 1e6:.1f} | {fl['floor_ms_at_10GBps']:.2f} |")
     head = next((r for r in rows if (r["N"], r["M"], r["T"]) == (5, 32, 16)), rows[0])
-    fl = head["floor_cold"]
-    note = NOTE.format(ops=OPS_PER_PIVOT, lex=300, op_us=fl["small_op_us"], iters=fl["iterations"],
-                       disp=fl["floor_ms_dispatch"], bw=fl["floor_ms_at_10GBps"], upd=350,
-                       bw4=fl["floor_ms_at_10GBps"] / 4)
+    fl, sg = head["floor_cold"], head["stages_1thread"]
+    lc_ms = sg["lemke_cold"]["median_ms"]
+    note = NOTE.format(build=sg["build"]["median_ms"], lc=lc_ms, lw=sg["lemke_warm"]["median_ms"],
+                       piv=fl["pivots_total"], ns_piv=lc_ms * 1e6 / max(fl["pivots_total"], 1),
+                       gflops=fl["flops"] / (lc_ms * 1e-3) / 1e9, fl_ms=fl["floor_ms_at_20gflops"],
+                       mb=fl["bytes"] / 1e6, bw_ms=fl["floor_ms_at_10GBps"])
     md += ["", note]
     (out / "bench_dual_update.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

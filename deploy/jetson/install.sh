@@ -71,6 +71,11 @@ systemctl daemon-reload
 if [[ $ENABLE -eq 1 ]]; then
     systemctl enable flightstack.service
 fi
+echo "== building the compiled CPU Lemke kernel for the service user (gcc, about 2 s; cached in its home):"
+install -d -o flightstack -g flightstack -m 0755 /var/lib/flightstack
+sudo -u flightstack env HOME=/var/lib/flightstack "$PREFIX/venv/bin/python" -c \
+    "from flightstack.solvers.lcp import lemke_kernel_available as k; print('kernel ok' if k() else 'no kernel: torch path')" \
+    || echo "   (failed: the planner falls back to the batched torch Lemke path)"
 echo "== doctor (config + torch/CUDA; the link check needs the autopilot connected):"
 "$PREFIX/venv/bin/flightstack" doctor --config /etc/flightstack/flightstack.toml --skip-link --skip-zenoh || true
 echo "== done. Start with: sudo systemctl start flightstack; logs: journalctl -u flightstack -f"

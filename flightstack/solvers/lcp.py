@@ -2,6 +2,25 @@
 
 LCP(M, q): find ``z >= 0`` with ``w = M z + q >= 0`` and ``w^T z = 0``.
 
+Two implementations of the same algorithm (same pivoting rules, tolerances and acceptance tests), chosen by
+``lemke(..., backend=)``:
+
+* **compiled CPU kernel** (``backend="auto"`` on CPU tensors, the default there): C source in
+  ``lemke_kernel.c.in`` (package data), built once with the system C compiler (``gcc``/``cc``/``$CC``, ~2 s,
+  cached by source hash under ``$FLIGHTSTACK_CACHE_DIR``,
+  ``~/.cache/flightstack`` or a private temp dir; directories others can write to are refused) and called
+  through ctypes (which releases the GIL). It solves one problem at a time on a
+  condensed ``n x (n+1)`` tableau (only the nonbasic columns; the basic ones are unit vectors), which stays in
+  L1 cache; warm bases are checked by the reduced basis system ``M[Z,Z] z_Z = -q_Z`` (Z: the z variables of
+  the basis). The pivot loop is compiled separately for n = 13, 17, 19 (fully unrolled; box parts, and the
+  default quadrotor body with 6- / 8-face obstacles) and generically for other n. Measured
+  (tools/results/bench_dual_update.md, 1 thread, B = 2720, n = 13): cold 3.3 ms, warm 1.6 ms for lemke()
+  alone, vs ~23 / ~10 ms for the batched torch path on the same machine. Without a
+  compiler (or with ``FLIGHTSTACK_LEMKE_KERNEL=0``) ``"auto"`` uses the torch path and logs why once at INFO.
+  The same C source also holds the dual-QP side of :mod:`flightstack.solvers.dual_lcp` (LCP build, polishing,
+  recovery of y and its certificate), so a whole dual update is one call per batch.
+* **batched torch** (CUDA, ``backend="torch"``, or no compiler), described next.
+
 All problems of a batch pivot in lockstep on one contiguous tableau with columns ``[w (n) | z (n) | z0]``
 plus a separate rhs, each problem with its own alive mask; finished problems are frozen (their rank-1
 update is multiplied by 0) and the tableau is compacted when fewer than 60% of its problems are still
@@ -39,6 +58,10 @@ result is ``>= -tol`` the problem is SOLVED with 0 pivots; the others run Lemke 
 basis (tableau ``B^-1 [I, -M, q]`` with the covering vector ``B 1``, Drake's warm start) and, where that
 does not end SOLVED, from scratch. ``pivots`` counts the pivots of the last run.
 
+The two backends agree on statuses and pivot counts (float64, tested; float32: statuses, >= 90% of the pivot
+counts); final bases differ only where a degenerate tie is decided by rounding (<1% of the benchmark's dual-QP
+LCPs, ~6% with obstacles padded by many copies of a face), and z agrees to the tableau's accuracy.
+
 Returned ``z, w`` are in the dtype/device of the inputs; ``status`` / ``pivots`` / ``basis`` are int64.
 Nothing raises inside the batch: non-finite data or inconsistent shapes give status INVALID (NaN
 z, w). Only inputs whose batch size cannot be determined raise ``ValueError``.
@@ -46,13 +69,24 @@ z, w). Only inputs whose batch size cannot be determined raise ``ValueError``.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import hashlib
 import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
 from dataclasses import dataclass
 from enum import IntEnum
+from importlib import resources
+from pathlib import Path
 
 import torch
 
-__all__ = ["LCPStatus", "LemkeResult", "lemke", "basis_solve", "lcp_residuals"]
+__all__ = ["LCPStatus", "LemkeResult", "lemke", "basis_solve", "lcp_residuals", "lemke_kernel_available"]
 
 log = logging.getLogger(__name__)
 
@@ -168,6 +202,7 @@ def lemke(
     reg: float | torch.Tensor | None = None,
     warm_basis: torch.Tensor | None = None,
     refine: bool = False,
+    backend: str = "auto",
 ) -> LemkeResult:
     """Solve ``B`` LCPs ``w = M z + q`` by Lemke's method, batched.
 
@@ -178,14 +213,24 @@ def lemke(
         warm_basis: (B, n) int64 complementary bases from an earlier :func:`lemke` (rows of -1 ignored).
         refine: recompute z, w of pivoted problems from their final basis by a batched solve (slower;
             worth it in float32).
+        backend: ``"auto"`` (the compiled CPU kernel for CPU tensors when it is available, else batched torch),
+            ``"torch"`` (always the batched torch path) or ``"kernel"`` (RuntimeError when unavailable).
 
     Returns:
         LemkeResult; status SOLVED / RAY (secondary ray: no blocking row) / MAX_PIVOTS / INVALID.
     """
     if not isinstance(M, torch.Tensor) or not isinstance(q, torch.Tensor) or M.dim() < 1:
         raise ValueError(f"lemke: M and q must be torch tensors with a batch dim, got {type(M)}, {type(q)}")
+    if backend not in ("auto", "torch", "kernel"):
+        raise ValueError(f"lemke: backend must be 'auto', 'torch' or 'kernel', got {backend!r}")
     B = int(M.shape[0])
     dev = M.device
+    lib = None
+    if backend != "torch" and dev.type == "cpu":
+        lib = _load_kernel()
+    if backend == "kernel" and lib is None:
+        raise RuntimeError(f"lemke: backend='kernel' but the compiled CPU kernel is unavailable on {dev} "
+                           f"({_kernel_state.get('error', 'not a CPU tensor')})")
     dt = M.dtype if M.dtype in (torch.float32, torch.float64) else torch.float64
     ok_shape = (
         M.dim() == 3
@@ -200,6 +245,17 @@ def lemke(
         not isinstance(warm_basis, torch.Tensor) or tuple(warm_basis.shape) != (B, n)
     ):
         ok_shape = False
+    if max_pivots is None:
+        max_pivots = max(50, 10 * n)
+    if lib is not None and ok_shape and B > 0:
+        Mk, qk = M.to(dt), q.to(dt)
+        if reg is not None:
+            r = torch.as_tensor(reg, dtype=dt, device=dev)
+            Mk = Mk + r.reshape(-1, 1, 1) * torch.eye(n, dtype=dt, device=dev)
+        out = _kernel_lemke(lib, Mk, qk, warm_basis, max_pivots, refine)
+        if out is not None:
+            return out
+        log.warning("lemke: CPU kernel out of memory; using the batched torch path")
     z_out = torch.full((B, n), torch.nan, dtype=dt, device=dev)
     w_out = torch.full((B, n), torch.nan, dtype=dt, device=dev)
     status = torch.full((B,), int(LCPStatus.INVALID), dtype=torch.int64, device=dev)
@@ -217,8 +273,6 @@ def lemke(
     if reg is not None:
         r = torch.as_tensor(reg, dtype=dt, device=dev)
         M = M + r.reshape(-1, 1, 1) * torch.eye(n, dtype=dt, device=dev)
-    if max_pivots is None:
-        max_pivots = max(50, 10 * n)
     piv_tol, tie_tol, acc_tol = _tols(dt)
 
     # one pass over M: non-finite entries propagate into the per-problem max (NaN / inf)
@@ -454,3 +508,147 @@ def _pivot_batch(Mn, qn, idx, n, max_pivots, piv_tol, tie_tol, z_out, w_out, sta
     nbad = int((stat != SOLVED).sum())
     if nbad:
         log.info("lemke: %d of %d pivoted problems not solved (RAY/MAX_PIVOTS)", nbad, Ba)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Compiled CPU kernel: the same algorithm, one problem at a time in C (the tableau of one problem, n x (2n+1),
+# stays in L1 cache; the batched torch path is bound by per-op dispatch and by streaming the whole batch's
+# tableau through memory on every pivot). Built once with the system C compiler (about 0.3 s, cached by
+# source hash), loaded by ctypes; when no compiler is available (or FLIGHTSTACK_LEMKE_KERNEL=0) lemke() uses
+# the batched torch path.
+
+# the C source: a template instantiated per REAL type (package data next to this module)
+_KERNEL_TEMPLATE_FILE = "lemke_kernel.c.in"
+
+_KERNEL_HEADER = "#include <float.h>\n#include <math.h>\n#include <stdint.h>\n#include <stdlib.h>\n"
+_KERNEL_CFLAGS = ("-O3", "-shared", "-fPIC", "-std=c99", "-fno-fast-math", "-ffp-contract=off")
+_KERNEL_ENV = "FLIGHTSTACK_LEMKE_KERNEL"  # "0" / "off": never build or use the compiled kernel
+_kernel_lock = threading.Lock()
+_kernel_state: dict[str, object] = {}
+
+
+def _kernel_source() -> str:
+    template = resources.files("flightstack.solvers").joinpath(_KERNEL_TEMPLATE_FILE).read_text()
+    out = [_KERNEL_HEADER]
+    for real, sfx, vmax, tiny, fabs in (("double", "f64", "DBL_MAX", "DBL_MIN", "fabs"),
+                                         ("float", "f32", "FLT_MAX", "FLT_MIN", "fabsf")):
+        out.append(template.replace("REAL_MAXV", vmax).replace("REAL_TINY", tiny).replace("REAL", real)
+                   .replace("SFX", sfx).replace("FABS", fabs))
+    return "\n".join(out)
+
+
+def _kernel_cache_dirs() -> list[Path]:
+    env = os.environ.get("FLIGHTSTACK_CACHE_DIR")
+    dirs = [Path(env)] if env else []
+    with contextlib.suppress(RuntimeError):  # no home directory
+        dirs.append(Path.home() / ".cache" / "flightstack")
+    dirs.append(Path(tempfile.gettempdir()) / f"flightstack-{os.getuid() if hasattr(os, 'getuid') else 'u'}")
+    return dirs
+
+
+def _check_private(d: Path) -> None:
+    """Refuse a cache directory that another user owns or may write to (a shared temp dir could otherwise
+    hand us someone else's shared library)."""
+    if not hasattr(os, "getuid"):
+        return
+    st = d.stat()
+    if st.st_uid != os.getuid() or st.st_mode & 0o022:
+        raise RuntimeError(f"cache dir {d} is not private (owner uid {st.st_uid}, mode {oct(st.st_mode & 0o777)})")
+
+
+class _KernelOffError(RuntimeError):
+    """The kernel is switched off or no compiler exists (expected on some machines: logged at INFO)."""
+
+
+def _build_kernel() -> ctypes.CDLL:
+    if os.environ.get(_KERNEL_ENV, "1").strip().lower() in ("0", "off", "false", "no"):
+        raise _KernelOffError(f"disabled by {_KERNEL_ENV}")
+    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if not cc:
+        raise _KernelOffError("no C compiler (gcc / cc) on PATH")
+    src = _kernel_source()
+    key = hashlib.sha256("\0".join([src, cc, platform.machine(), *_KERNEL_CFLAGS]).encode()).hexdigest()[:16]
+    errors = []
+    for d in _kernel_cache_dirs():
+        so = d / f"lemke_kernel_{key}.so"
+        try:
+            d.mkdir(mode=0o700, parents=True, exist_ok=True)
+            _check_private(d)
+            if not so.exists():
+                with tempfile.TemporaryDirectory(dir=d) as td:  # concurrent builders: atomic rename
+                    c_file, tmp_so = Path(td) / "lemke_kernel.c", Path(td) / "lemke_kernel.so"
+                    c_file.write_text(src)
+                    p = subprocess.run([cc, *_KERNEL_CFLAGS, str(c_file), "-o", str(tmp_so), "-lm"],
+                                       capture_output=True, text=True, timeout=120)
+                    if p.returncode != 0:
+                        raise RuntimeError(f"{cc} exited {p.returncode}: {p.stderr.strip()[-800:]}")
+                    os.replace(tmp_so, so)
+                log.debug("lemke: built CPU kernel %s", so)
+            lib = ctypes.CDLL(str(so))
+        except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+            errors.append(f"{d}: {e}")
+            continue
+        for sfx, real in (("f64", ctypes.c_double), ("f32", ctypes.c_float)):
+            fn = getattr(lib, f"lemke_{sfx}")
+            vp = ctypes.c_void_p
+            fn.argtypes = [ctypes.c_int64, ctypes.c_int, vp, vp, vp, ctypes.c_int, real, real, real, ctypes.c_int,
+                           vp, vp, vp, vp, vp]
+            fn.restype = ctypes.c_int64
+            fn = getattr(lib, f"dual_lcp_{sfx}")
+            fn.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_int, vp, vp, vp, ctypes.c_double, ctypes.c_double,
+                           vp, vp, vp, vp, vp, vp, vp, vp]
+            fn.restype = None
+            fn = getattr(lib, f"dual_post_{sfx}")
+            fn.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_int, vp, vp, vp, ctypes.c_double, vp, vp, vp, vp,
+                           vp, ctypes.c_double, vp, vp, vp, vp]
+            fn.restype = None
+            fn = getattr(lib, f"dual_solve_{sfx}")
+            fn.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_int, vp, vp, vp, ctypes.c_double, ctypes.c_double,
+                           vp, ctypes.c_int, real, real, real, ctypes.c_int, ctypes.c_int, ctypes.c_double,
+                           ctypes.c_double, ctypes.c_double, vp, vp, vp, vp, vp, vp, vp, vp, vp, vp]
+            fn.restype = ctypes.c_int64
+        return lib
+    raise RuntimeError("; ".join(errors))
+
+
+def _load_kernel() -> ctypes.CDLL | None:
+    with _kernel_lock:
+        if "lib" not in _kernel_state and "error" not in _kernel_state:
+            try:
+                _kernel_state["lib"] = _build_kernel()
+            except RuntimeError as e:
+                _kernel_state["error"] = str(e)
+                (log.info if isinstance(e, _KernelOffError) else log.warning)(
+                    "lemke: compiled CPU kernel unavailable (%s); using the batched torch path (several times "
+                    "slower on CPU)", e)
+        return _kernel_state.get("lib")  # type: ignore[return-value]
+
+
+def lemke_kernel_available() -> bool:
+    """True when the compiled CPU kernel is built (or could be built now) and loaded; ``lemke(backend="auto")``
+    then uses it for CPU tensors."""
+    return _load_kernel() is not None
+
+
+def _kernel_lemke(lib: ctypes.CDLL, M: torch.Tensor, q: torch.Tensor, warm: torch.Tensor | None, max_pivots: int,
+                  refine: bool) -> LemkeResult | None:
+    """The whole of :func:`lemke` for CPU float32/float64 ``M (B, n, n)``, ``q (B, n)`` in the kernel (scaling,
+    non-finite and trivial problems included). None when the kernel ran out of memory."""
+    B, n = q.shape
+    M, q = M.contiguous(), q.contiguous()
+    if warm is not None:
+        warm = warm.to(device="cpu", dtype=torch.int64).contiguous()
+    z = torch.empty((B, n), dtype=M.dtype)
+    w = torch.empty((B, n), dtype=M.dtype)
+    status = torch.empty((B,), dtype=torch.int64)
+    pivots = torch.empty((B,), dtype=torch.int64)
+    basis = torch.empty((B, n), dtype=torch.int64)
+    fn = lib.lemke_f64 if M.dtype == torch.float64 else lib.lemke_f32
+    nwp = int(fn(B, n, M.data_ptr(), q.data_ptr(), None if warm is None else warm.data_ptr(), int(max_pivots),
+                 *_tols(M.dtype), int(bool(refine)), z.data_ptr(), w.data_ptr(), status.data_ptr(),
+                 pivots.data_ptr(), basis.data_ptr()))
+    if nwp < 0:
+        return None
+    if nwp:
+        log.debug("lemke: %d problems pivoted from their warm basis", nwp)
+    return LemkeResult(z, w, status, pivots, basis)
