@@ -28,6 +28,8 @@ What it implements (PX4 semantics, simplified where noted):
   written by :meth:`MockAutopilot.save` (``trajectory.npz`` + ``autopilot.json``).
 - Faults (:class:`sim.autopilot_faults.FaultConfig`): seeded drops, latency, telemetry freeze, pilot mode
   change at time T, deny-arm.
+- ``AutopilotConfig(personality="ardupilot")`` swaps the PX4 logic for the ArduCopter personality
+  (:mod:`sim.autopilot_ardupilot`: modes, commands, GUIDED targets, streams) on the same plant, link and record.
 """
 
 from __future__ import annotations
@@ -78,9 +80,9 @@ MAV_SEVERITY_INFO = 6
 FORCE_DISARM_MAGIC = 21196
 EARTH_RADIUS_M = 6_378_137.0
 
-# capabilities: MISSION_FLOAT | PARAM_FLOAT | COMMAND_INT | SET_ATTITUDE_TARGET | SET_POSITION_TARGET_LOCAL_NED
-# | MAVLINK2
-CAPABILITIES = 1 | 2 | 8 | 128 | 256 | 8192
+# capabilities (MAV_PROTOCOL_CAPABILITY_*): MISSION_FLOAT 1 | PARAM_FLOAT 2 | COMMAND_INT 8 | SET_ATTITUDE_TARGET 64
+# | SET_POSITION_TARGET_LOCAL_NED 128 | MAVLINK2 8192 (the global-int target, 256, is not implemented)
+CAPABILITIES = 1 | 2 | 8 | 64 | 128 | 8192
 PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255  # 1.14.0 official
 
 DEFAULT_RATES_HZ = {
@@ -94,6 +96,9 @@ DEFAULT_RATES_HZ = {
     "ATTITUDE": 0.0,
     "POSITION_TARGET_LOCAL_NED": 0.0,
 }
+
+
+PERSONALITIES = ("px4", "ardupilot")
 
 
 class AutopilotConfigError(ValueError):
@@ -127,7 +132,8 @@ class AutopilotConfig:
     disarm_after_land_s: float = 2.0  # COM_DISARM_LAND
     disarm_preflight_s: float = 10.0  # COM_DISARM_PRFLT
     hover_thrust: float = 0.5  # MPC_THR_HOVER: SET_ATTITUDE_TARGET thrust that hovers
-    initial_mode: str = "HOLD"
+    initial_mode: str | None = None  # None: the personality's boot mode (PX4 AUTO.LOITER, ArduCopter STABILIZE)
+    personality: str = "px4"  # "px4" or "ardupilot" (sim.autopilot_ardupilot)
     record: bool = True
     rates_hz: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_RATES_HZ))
 
@@ -147,10 +153,13 @@ class AutopilotConfig:
                 raise AutopilotConfigError(f"{name}: {v}, expected a finite number >= 0")
         if not 0.05 <= self.hover_thrust <= 0.95:
             raise AutopilotConfigError(f"hover_thrust: {self.hover_thrust}, expected 0.05..0.95")
-        try:
-            FM[self.initial_mode.upper()]
-        except KeyError:
-            raise AutopilotConfigError(f"initial_mode: {self.initial_mode!r} is not a flight mode") from None
+        if self.personality not in PERSONALITIES:
+            raise AutopilotConfigError(f"personality: {self.personality!r}, expected one of {PERSONALITIES}")
+        if self.initial_mode is not None and self.personality == "px4":
+            try:
+                FM[self.initial_mode.upper()]
+            except KeyError:
+                raise AutopilotConfigError(f"initial_mode: {self.initial_mode!r} is not a flight mode") from None
         for k, v in self.rates_hz.items():
             if k not in DEFAULT_RATES_HZ or not (math.isfinite(v) and 0.0 <= v <= 500.0):
                 raise AutopilotConfigError(f"rates_hz[{k!r}] = {v}: unknown stream or rate outside 0..500 Hz")
@@ -203,7 +212,8 @@ class MockAutopilot:
             "COM_RCL_EXCEPT": 4.0,
         }
         # vehicle state
-        self.mode = FM[self.cfg.initial_mode.upper()]
+        self.mode = FM[(self.cfg.initial_mode if self.cfg.personality == "px4" and self.cfg.initial_mode
+                        else "HOLD").upper()]  # another personality sets its own boot mode below
         self.armed = False
         self.landed_state = LS.ON_GROUND
         self.t_s = 0.0  # simulated time since start == wall time since start when keeping up
@@ -239,6 +249,14 @@ class MockAutopilot:
         self.max_lag_s = 0.0
         self._wall0 = 0.0
         self._set_plant_hold()
+        self.personality: Any = None  # a non-PX4 personality's hooks: handle / update / emit / summary
+        if self.cfg.personality == "ardupilot":
+            from sim.autopilot_ardupilot import ArduCopterPersonality
+
+            try:
+                self.personality = ArduCopterPersonality(self)
+            except ValueError as exc:
+                raise AutopilotConfigError(str(exc)) from None
 
     # ------------------------------------------------------------------ public
     def stop(self) -> None:
@@ -329,6 +347,7 @@ class MockAutopilot:
             "rejected": dict(self.decoder.rejected) | self.rejected,
             "overruns": self.n_overruns,
             "max_lag_s": self.max_lag_s,
+            **(self.personality.summary() if self.personality is not None else {"personality": "px4"}),
         }
 
     def save(self, directory: str | Path) -> Path:
@@ -371,6 +390,8 @@ class MockAutopilot:
         return ts in (0, self.cfg.system_id) and tc in (0, self.cfg.component_id)
 
     def _handle(self, m: Any) -> None:
+        if self.personality is not None and self.personality.handle(m):
+            return
         mtype = m.get_type()
         if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"):
             if not self._for_us(m):
@@ -736,7 +757,7 @@ class MockAutopilot:
         return False
 
     def _tick(self) -> None:
-        self._update_state_machine()
+        (self._update_state_machine if self.personality is None else self.personality.update)()
         self.plant.step(self.dt_s)
         self._k += 1
         self.t_s = self._k * self.dt_s
@@ -868,6 +889,9 @@ class MockAutopilot:
                    0x0011, 0x4D4F434B50583431, [0] * 18)
 
     def _emit_streams(self) -> None:
+        if self.personality is not None:
+            self.personality.emit()
+            return
         t = self.t_s
         if t >= self._next_heartbeat - 1e-9:
             self._send_heartbeat()

@@ -101,6 +101,7 @@ def test_handshake_commands_and_refusals(link):
                  "version + home")
     ver = cmd.last_message("AUTOPILOT_VERSION")[1]
     assert ver.capabilities & 8192 and ver.capabilities & 128  # MAVLink 2, SET_POSITION_TARGET_LOCAL_NED
+    assert ver.capabilities & 64 and not ver.capabilities & 256  # SET_ATTITUDE_TARGET; no GLOBAL_INT target
     assert cmd.telemetry().home_altitude_amsl_m == pytest.approx(488.0)
     assert cmd.request_message(9999).result == MavResult.UNSUPPORTED
 

@@ -232,3 +232,26 @@ def test_solver_failure_is_reported_and_replaced() -> None:
     assert "solver failure" in plan.message and "state QP status" in plan.message
     assert np.all(np.isfinite(plan.states)) and plan.min_alpha >= 1.0
     assert math.isfinite(plan.timings_s["total"])
+
+
+def test_scale_lower_bound_with_need_below_matches_the_full_grid_below_it_and_stays_a_bound():
+    """The sphere prefilter (need_below) leaves every entry a valid lower bound (<= the exact SAT alpha*) and gives
+    the full face bound wherever that is below need_below; static and moving obstacles."""
+    rng = np.random.default_rng(3)
+    obstacles = [Polytope.box(rng.uniform(0.1, 0.6, 3), rng.uniform(-2, 2, 3), name=f"o{k}") for k in range(12)]
+    obs = ObstaclePack.from_obstacles(obstacles, 6)
+    T = 9
+    yaw = rng.uniform(-np.pi, np.pi, T)
+    R = np.stack([[[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]] for a in yaw])
+    p = rng.uniform(-2, 2, (T, 3))
+    for pack in (obs, obs.with_translations(rng.uniform(-0.5, 0.5, (T, obs.m, 3)))):
+        full = scale_lower_bound(PACK, pack, R, p)
+        for need in (1.2, 3.0):
+            fast = scale_lower_bound(PACK, pack, R, p, need_below=need)
+            below = full < need
+            assert below.any() and (~below).any()
+            np.testing.assert_allclose(fast[below], full[below], atol=1e-12)
+            trip = np.argwhere(np.ones_like(full, bool))
+            sat = sat_min_scale_triples(PACK, pack, R, p, trip).reshape(full.shape)
+            assert np.all(fast <= sat + 1e-9)  # a lower bound everywhere
+            assert np.all((fast < need) == below)  # the same triples are flagged below need_below

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import logging
+import re
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -285,7 +289,8 @@ def test_cuda_matches_cpu() -> None:
 def test_obstacle_inflation_grows_the_planning_obstacles_only() -> None:
     pl = ScaleADMMPlanner(ScaleADMMConfig(obstacle_inflation_m=0.05, budget_s=30.0))
     geom = pl._geometry(BOX_AHEAD)
-    np.testing.assert_allclose(geom.d.numpy(), geom.obs_pack.d + 0.05)  # unit normals: faces 5 cm out
+    assert geom.d.shape == (pl.horizon, 1, geom.no)  # per-step offsets (T, M, no); static: the same every step
+    np.testing.assert_allclose(geom.d.numpy(), np.broadcast_to(geom.obs_pack.d + 0.05, geom.d.shape))  # 5 cm out
     np.testing.assert_allclose(geom.obs_pack.d[0, :6], BOX_AHEAD[0].b)  # the safety check sees the true box
     plan = pl.plan(START, REF, BOX_AHEAD)
     assert not plan.status.is_fallback, plan.message
@@ -326,3 +331,58 @@ def test_escape_leaves_the_local_minimum_in_front_of_a_wall() -> None:
     assert esc.info["tracking_cost"] < stuck[k].info["tracking_cost"]
     with pytest.raises(ValueError, match="escape_after"):
         ScaleADMMConfig(escape_after=0)
+
+
+def _escape_call(pl: ScaleADMMPlanner, deadline_s: float):
+    """One direct escape attempt from the blocked hover of :func:`_plans_in_front_of_wall` (own cost 1e9)."""
+    st = VehicleState(4.0, np.array([0.0, 4.3, 1.0]), np.zeros(3), np.zeros(3))
+    s0_np = np.asarray(st.as_vector(), float)
+    s0 = torch.as_tensor(s0_np, dtype=pl.dtype)
+    geom = pl._geometry(WALL)
+    s_ref = pl._reference(_straight((0, 0, 1), (0, 10, 1), 5.0), st.t_s, s0_np)
+    labels = [g[0] for g in pl._escape_guides(s0_np, s_ref, WALL[0])]
+    out = pl._escape(s0, s0_np, s_ref, geom, WALL, ("wall",), None, _Stats(), 1e9, deadline_s)
+    return out, labels
+
+
+def test_escape_shares_the_budget_and_rotates_the_candidates_it_had_no_time_for(caplog) -> None:
+    """The escape never runs past the plan's deadline: with no time left it tries nothing, says so, and
+    reserves time on the next tick (``_escape_pending``); the guides are tried in rotating order."""
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape_after=3))
+    with caplog.at_level(logging.INFO, logger="flightstack.planners.scale_admm"):
+        out, labels = _escape_call(pl, time.perf_counter() - 1.0)  # deadline already passed
+    assert out is None and pl._escape_pending and pl._escape_next == 0
+    assert len(labels) >= 3 and f"{', '.join(labels)}: no time left" in caplog.text, caplog.text
+    pl._escape_next = 2  # rotation: the third guide goes first
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="flightstack.planners.scale_admm"):
+        out, _ = _escape_call(pl, time.perf_counter() + 60.0)
+    assert out is not None and not pl._escape_pending and pl._escape_next == 0  # accepted: rotation restarts
+    tried = caplog.text.split("(own plan cost 1000000000.0): ")[1]
+    assert tried.startswith(labels[2] + " ("), tried
+    for label in labels:  # all tried with the time it had
+        assert f"{label} (" in tried or f"{label}: guide QP failed" in tried, tried
+    with pytest.raises(ValueError, match="escape_share"):
+        ScaleADMMConfig(escape_share=1.0)
+
+
+def test_blocked_tick_reserves_the_escape_share_for_the_escape() -> None:
+    """On the tick where the vehicle becomes blocked, the plain ADMM only gets (1 - escape_share) of budget_s."""
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape_after=3))
+    s0 = np.array([0.0, 4.3, 1.0, 0, 0, 0, 0, 0, 0])
+    assert not pl._may_block(s0)
+    pl._stall_pos.extend([s0[0:3].copy(), s0[0:3].copy()])
+    assert pl._may_block(s0) and not pl._may_block(s0 + np.array([0, 0.5, 0, 0, 0, 0, 0, 0, 0]))
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "expect"),
+    [("horizon", 0, "an int >= 1"), ("horizon", 2.5, "an int >= 1"), ("max_iterations", True, "an int >= 1"),
+     ("max_obstacles", -1, "an int >= 0"), ("budget_s", 0.0, "> 0"), ("sigma", float("nan"), "> 0"),
+     ("escape_gain", -1.0, "> 0"), ("alpha_margin", -0.1, ">= 0"), ("obstacle_inflation_m", float("inf"), ">= 0"),
+     ("min_iterations", 30, "max_iterations"), ("escape_share", 0.0, "(0, 1)"), ("dtype", "float16", "one of")],
+)
+def test_config_rejects_out_of_range_fields_naming_them(field, value, expect) -> None:
+    with pytest.raises(ValueError, match=rf"ScaleADMMConfig\.{field}: .*expected .*{re.escape(expect)}"):
+        ScaleADMMConfig(**{field: value})
+    assert ScaleADMMConfig(budget_s=30).budget_s == 30  # ints are fine where floats are expected

@@ -8,7 +8,6 @@ Each test is one short real-time flight of the `wall` scenario (about 20-45 s wa
 from __future__ import annotations
 
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -25,17 +24,6 @@ pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(240)]
 PLANNER = "scale_admm"
 PLANNER_OPTIONS = {"budget_s": 0.06}  # leaves room for the rest of the 100 ms loop on a loaded 2-core machine
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _env(tmp_path: Path) -> dict[str, str]:
-    env = dict(os.environ)
-    home = tmp_path / "home"
-    for key, sub in (("HOME", ""), ("XDG_CONFIG_HOME", ".config"), ("XDG_DATA_HOME", ".local/share")):
-        (home / sub).mkdir(parents=True, exist_ok=True)
-        env[key] = str(home / sub)
-    env.pop("DISPLAY", None)
-    env.pop("WAYLAND_DISPLAY", None)
-    return env
 
 
 def fly(tmp_path: Path, *faults: str, overrides: dict | None = None, autopilot_args: list[str] | None = None,
@@ -77,7 +65,7 @@ def _onboard_log(r: dict, name: str = "onboard.log") -> str:
     return (Path(r["work_dir"]) / name).read_text()
 
 
-def test_sitl_cli_wall_takeoff_track_avoid_land(tmp_path):
+def test_sitl_cli_wall_takeoff_track_avoid_land(tmp_path, headless_cli_env):
     """`flightstack sitl` (the README's main job): reaches the goal around the wall, lands, no collision."""
     save = tmp_path / "out"
     res = tmp_path / "result.json"
@@ -88,7 +76,7 @@ def test_sitl_cli_wall_takeoff_track_avoid_land(tmp_path):
         cmd += ["--planner-option", f"{k}={v}"]
     out_path, err_path = tmp_path / "sitl.out", tmp_path / "sitl.err"
     with open(out_path, "w") as fo, open(err_path, "w") as fe:  # files, not pipes: nothing can block the run
-        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, text=True, env=_env(tmp_path), cwd=REPO)
+        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, text=True, env=headless_cli_env, cwd=REPO)
         try:
             outside = _listen_as_outside_tool(f"tcp/127.0.0.1:{port}", proc)
             proc.wait(timeout=200)

@@ -75,11 +75,21 @@ def _validate(A, b, C, d, R, rho) -> tuple[int, int, int, int, int]:
     _check("b", b, (N, nr))
     _check("C", C, (None, None, 3))
     M, no = int(C.shape[0]), int(C.shape[1])
-    _check("d", d, (M, no))
     _check("R", R, (None, 3, 3))
     T = int(R.shape[0])
+    if isinstance(d, torch.Tensor) and d.dim() == 3:
+        _check("d", d, (T, M, no))
+    else:
+        _check("d", d, (M, no))
     _check("rho", rho, (T, N, 3))
     return N, nr, M, no, T
+
+
+def _d_nmto(d: torch.Tensor) -> torch.Tensor:
+    """Obstacle offsets broadcastable to (N, M, T, no): static ``(M, no)`` or per step ``(T, M, no)``."""
+    if d.dim() == 3:
+        return d.permute(1, 0, 2)[None]
+    return d[None, :, None, :]
 
 
 def build_dual_qp(
@@ -97,7 +107,8 @@ def build_dual_qp(
     Args:
         A: (N, nr, 3) robot-part face normals (body frame), relative to the part centres.
         b: (N, nr) robot-part offsets, ``b > 0`` (centre strictly inside).
-        C: (M, no, 3) obstacle face normals (world), d: (M, no) offsets.
+        C: (M, no, 3) obstacle face normals (world), d: (M, no) offsets, or (T, M, no) per step for moving
+            obstacles (``d_j(t) = d_j + C_j tau_j(t)`` for a translation ``tau_j(t)``).
         R: (T, 3, 3) body-to-world rotations, rho: (T, N, 3) part centres in the world.
         zeta: (N, M, T) and xi: (N, M, T, 3) scaled ADMM multipliers.
 
@@ -120,7 +131,7 @@ def build_dual_qp(
     K[:, :, :, :nr, 1:] = A[:, None, None, :, :]
     # mu rows: d_j - C_j rho_ti  and  C_j R_t
     Crho = torch.einsum("mof,tnf->nmto", C, rho)  # (N, M, T, no)
-    K[:, :, :, nr : nr + no, 0] = d[None, :, None, :] - Crho
+    K[:, :, :, nr : nr + no, 0] = _d_nmto(d) - Crho
     CR = torch.einsum("mof,tfg->mtog", C, R)  # (M, T, no, 3)
     K[:, :, :, nr : nr + no, 1:] = CR[None]
     K[:, :, :, nr + no, 0] = 1.0
@@ -145,13 +156,14 @@ def constraint_residuals(
 
     ``T_res[i,j,t] = (d_j - C_j rho_ti)^T mu + gamma + 1`` (N, M, T) and
     ``R_res[i,j,t] = A_i^T lambda + R_t^T C_j^T mu`` (N, M, T, 3), for ``lam (N,M,T,nr)``,
-    ``mu (N,M,T,no)``, ``gamma (N,M,T)`` and the geometry of :func:`build_dual_qp`.
+    ``mu (N,M,T,no)``, ``gamma (N,M,T)`` and the geometry of :func:`build_dual_qp` (``d`` (M, no) or
+    (T, M, no)).
     """
     N, nr, M, no, T = _validate(A, b, C, d, R, rho)
     _check("lam", lam, (N, M, T, nr))
     _check("mu", mu, (N, M, T, no))
     _check("gamma", gamma, (N, M, T))
-    gap = d[None, :, None, :] - torch.einsum("mof,tnf->nmto", C, rho)  # (N, M, T, no)
+    gap = _d_nmto(d) - torch.einsum("mof,tnf->nmto", C, rho)  # (N, M, T, no)
     T_res = (gap * mu).sum(-1) + gamma + 1.0
     R_res = torch.einsum("nrf,nmtr->nmtf", A, lam) + torch.einsum("mof,tfg,nmto->nmtg", C, R, mu)
     return T_res, R_res

@@ -1,4 +1,5 @@
-"""`flightstack sim-autopilot`: the mock PX4 autopilot (MAVLink 2 over UDP on 127.0.0.1) flying a RotorpyPlant.
+"""`flightstack sim-autopilot`: the mock PX4 (or, ``--personality ardupilot``, ArduCopter) autopilot (MAVLink 2
+over UDP on 127.0.0.1) flying a RotorpyPlant.
 
 Runs until SIGTERM / SIGINT (or ``--duration``); with ``--save DIR`` it writes ``DIR/trajectory.npz``
 (ground truth at plant rate: ``t``, ``pos_enu``, ``quat_wxyz``, ``vel_enu``; setpoint arrival times
@@ -16,6 +17,8 @@ logger = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--personality", choices=("px4", "ardupilot"), default="px4",
+                        help="autopilot semantics: PX4 (default) or ArduCopter (sim.autopilot_ardupilot)")
     parser.add_argument("--listen-port", type=int, default=14580, help="UDP port to listen on (127.0.0.1)")
     parser.add_argument("--send-port", type=int, default=14540, help="UDP port to send to (127.0.0.1); 0 = "
                         "only answer senders")
@@ -81,11 +84,16 @@ def run(args: argparse.Namespace) -> int:
                               start_yaw_rad=args.start_yaw, wind_enu_mps=_vec3("wind", args.wind),
                               gust_std_mps=args.gust_std, offboard_loss_timeout_s=args.offboard_loss_timeout,
                               failsafe_hold_s=args.failsafe_hold, takeoff_alt_m=args.takeoff_alt,
-                              disarm_after_land_s=args.disarm_after_land, disarm_preflight_s=args.disarm_preflight)
+                              disarm_after_land_s=args.disarm_after_land, disarm_preflight_s=args.disarm_preflight,
+                              personality=args.personality)
     except (AutopilotConfigError, FaultConfigError, ValueError) as exc:
         sys.stderr.write(f"sim-autopilot: {exc}\n")
         return 2
-    ap = MockAutopilot(cfg, faults)
+    try:
+        ap = MockAutopilot(cfg, faults)
+    except AutopilotConfigError as exc:
+        sys.stderr.write(f"sim-autopilot: {exc}\n")
+        return 2
 
     def _stop(signum: int, frame: object) -> None:
         ap.stop()

@@ -91,6 +91,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"inject a fault T s after tracking starts; KIND in {', '.join(FAULT_KINDS)}")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="wall-clock limit for the whole flight (default: scenario limit + 60 s)")
+    parser.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                        help="mock autopilot personality (sim-autopilot --personality) and the onboard link profile "
+                        "(link.autopilot)")
     parser.add_argument("--autopilot-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for `flightstack sim-autopilot`, one token per use "
                         "(e.g. --autopilot-arg=--gust-std=0.5)")
@@ -107,6 +110,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nice", type=int, default=0, metavar="N",
                         help="run the SITL processes at this nice value (e.g. -5 on a busy machine; < 0 needs root): "
                         "on the vehicle the autopilot and the onboard computer do not share CPUs with other work")
+    parser.add_argument("--fleet", default=None, metavar="NAME",
+                        help="two-vehicle flight instead (flightstack.commands.sitl_fleet): 'crossing' = uav1 and uav2 "
+                        "on routes that cross at the same time, each avoiding the other's published plan "
+                        "(--set fleet.avoid_vehicles=false to fly blind to each other)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("--result-json", default=None, metavar="FILE", help="write the full result as JSON")
 
@@ -268,11 +275,12 @@ def send_pilot_command(autopilot_port: int, command: int, params: tuple[float, .
             time.sleep(0.05)
 
 
-def send_pilot_mode(autopilot_port: int, mode_name: str) -> None:
-    """A ground station (system 255) asks the autopilot for ``mode_name`` with MAV_CMD_DO_SET_MODE."""
-    from flightstack.link.profiles import FlightMode, PX4Profile
+def send_pilot_mode(autopilot_port: int, mode_name: str, autopilot: str = "px4") -> None:
+    """A ground station (system 255) asks the autopilot for ``mode_name`` with MAV_CMD_DO_SET_MODE, encoded for
+    ``autopilot`` ("px4": main/sub mode, "ardupilot": copter mode number)."""
+    from flightstack.link.profiles import FlightMode, profile_for
 
-    cmd = PX4Profile().set_mode_command(FlightMode[mode_name.upper()])
+    cmd = profile_for(autopilot).set_mode_command(FlightMode[mode_name.upper()])
     send_pilot_command(autopilot_port, cmd.command, cmd.params)
 
 
@@ -406,6 +414,24 @@ def child_env(home: Path) -> dict[str, str]:
     repo = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = repo + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
+
+
+def write_checked_onboard_config(path: Path, sections: dict[str, dict[str, Any]], overrides: dict[str, Any],
+                                 label: str = "") -> None:
+    """Apply ``--set SECTION.KEY=VALUE`` overrides to ``sections``, validate them as an onboard config (relative
+    paths against ``path``'s folder) and write the TOML file; a bad key or value is a ``ValueError`` naming it."""
+    from flightstack.onboard.config import ConfigError, config_from_dict
+
+    for key, val in overrides.items():
+        sec, dot, name = key.partition(".")
+        if not dot:
+            raise ValueError(f"--set {key}: expected SECTION.KEY")
+        sections.setdefault(sec, {})[name] = val
+    try:
+        config_from_dict(sections, base_dir=path.parent)
+    except ConfigError as exc:
+        raise ValueError(f"onboard config{f' ({label})' if label else ''}: {exc}") from None
+    write_onboard_config(path, sections)
 
 
 def _toml_value(v: Any) -> str:
@@ -630,7 +656,7 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
              overrides: dict[str, Any], faults: list[Fault], work: Path, timeout_s: float | None,
              autopilot_args: list[str], pilot_start: bool = False, nice: int = 0,
              perception_args: list[str] | None = None, vehicle: str = DEFAULT_VEHICLE,
-             zenoh_port: int = DEFAULT_ZENOH_PORT) -> dict[str, Any]:
+             zenoh_port: int = DEFAULT_ZENOH_PORT, autopilot: str = "px4") -> dict[str, Any]:
     """Fly one SITL mission in ``work``; returns the result dict (see :func:`analyse`) plus bookkeeping.
 
     ``zenoh_port``: the hub listens on ``tcp/127.0.0.1:<zenoh_port>`` (0 = a free port). ``result["bus_received"]``
@@ -639,7 +665,6 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
     Raises:
         ValueError: bad overrides / onboard config, a port outside 0..65535 or one the hub cannot listen on.
     """
-    from flightstack.onboard.config import ConfigError, config_from_dict
     from flightstack.onboard.mission import mission_from_scenario, save_mission
     from sim.world import make_scenario
 
@@ -649,6 +674,9 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
     # the mission file keeps the static map: with obstacles.source = "zenoh" the onboard plans only around what
     # arrives over Zenoh and uses the file's map just for the planner warm-up and the recording's world view
     save_mission(mission_from_scenario(scenario), work / "mission.json")
+    personality = autopilot  # the name `autopilot` is the autopilot Child below
+    if personality not in ("px4", "ardupilot"):
+        raise ValueError(f"autopilot: {personality!r}, expected 'px4' or 'ardupilot'")
     if isinstance(zenoh_port, bool) or not isinstance(zenoh_port, int) or not 0 <= zenoh_port <= 65535:
         raise ValueError(f"--zenoh-port: got {zenoh_port!r}, expected a port 0..65535 (0 = a free port)")
     ap_port, ob_port = free_port(), free_port()
@@ -657,7 +685,7 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
     start = np.asarray(scenario.start_enu_m, float)
     sections: dict[str, dict[str, Any]] = {
         "vehicle": {"name": vehicle},
-        "link": {"url": f"udpin://127.0.0.1:{ob_port}", "autopilot": "px4"},
+        "link": {"url": f"udpin://127.0.0.1:{ob_port}", "autopilot": personality},
         "mission": {"file": "mission.json", "start": "pilot" if pilot_start else "auto",
                     "takeoff_alt_m": float(max(start[2], 0.5)),
                     "goal_tolerance_m": float(scenario.goal_tolerance_m)},
@@ -667,16 +695,7 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
         "record": {"rrd_path": "flight.rrd", "summary_path": "onboard_summary.json"},
         "systemd": {"notify": False},
     }
-    for key, val in overrides.items():
-        sec, dot, name = key.partition(".")
-        if not dot:
-            raise ValueError(f"--set {key}: expected SECTION.KEY")
-        sections.setdefault(sec, {})[name] = val
-    try:
-        config_from_dict(sections, base_dir=work)
-    except ConfigError as exc:
-        raise ValueError(f"onboard config: {exc}") from None
-    write_onboard_config(work / "onboard.toml", sections)
+    write_checked_onboard_config(work / "onboard.toml", sections, overrides)
     env = child_env(work / "home")
     py = sys.executable
     link_faults = [f for f in faults if f.kind in ("link-loss", "setpoint-loss", "telemetry-freeze", "telemetry-stale")]
@@ -698,7 +717,8 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
                                           "--rate-hz", str(PERCEPTION_RATE_HZ), "--summary", str(perception_summary),
                                           *(perception_args or [])], env, work / "perception.log", nice=nice)
         children.append(perception)
-        autopilot = Child("autopilot", [py, "-m", "flightstack.cli", "sim-autopilot", "--listen-port", str(ap_port),
+        autopilot = Child("autopilot", [py, "-m", "flightstack.cli", "sim-autopilot", "--personality", personality,
+                                        "--listen-port", str(ap_port),
                                         "--send-port", str(send_port), "--seed", str(seed), "--start",
                                         str(start[0]), str(start[1]), "0.0", "--save", str(ap_dir),
                                         "--zenoh-connect", endpoint, "--zenoh-connect", perception_ep,
@@ -734,7 +754,7 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
             if pilot_start and not pilot_started and onboard.matched2_at is not None:
                 pilot_started = True  # the pilot selects OFFBOARD, then arms (what a person does with the RC)
                 fault_log.append({"kind": "pilot-start", "arg": "OFFBOARD+arm", "t_after_track_s": None})
-                send_pilot_mode(ap_port, "OFFBOARD")
+                send_pilot_mode(ap_port, "OFFBOARD", personality)
                 time.sleep(0.3)
                 send_pilot_command(ap_port, 400, (1.0,))
             if track_t0 is None and onboard.matched_at is not None:
@@ -758,7 +778,7 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
                         track_t0 = None
                         break
                     elif f.kind == "pilot-mode":
-                        send_pilot_mode(ap_port, f.arg)
+                        send_pilot_mode(ap_port, f.arg, personality)
                     elif f.kind == "obstacle-loss":
                         perception.proc.send_signal(signal.SIGSTOP)
                         resume_obstacles_at = now + f.duration_s
@@ -866,6 +886,8 @@ def run(args: argparse.Namespace) -> int:
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _interrupt)  # children are stopped by run_sitl's cleanup
+    if args.fleet is not None:
+        return _run_fleet(args, planner_options, overrides)
     tmp = None
     if args.save:
         work = Path(args.save) / "sitl"
@@ -877,7 +899,7 @@ def run(args: argparse.Namespace) -> int:
                           overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
                           autopilot_args=list(args.autopilot_arg), pilot_start=args.pilot_start,
                           nice=args.nice, perception_args=list(args.perception_arg), vehicle=args.vehicle,
-                          zenoh_port=args.zenoh_port)
+                          zenoh_port=args.zenoh_port, autopilot=args.autopilot)
     except ValueError as exc:
         sys.stderr.write(f"flightstack sitl: error: {exc}\n")
         return EXIT_USAGE
@@ -899,6 +921,39 @@ def run(args: argparse.Namespace) -> int:
             print(f"  saved: {args.save} (flight.json, trajectory.npz, world.json; logs in {work})")
     if not args.headless and (work / "flight.rrd").exists():
         _open_viewer(work / "flight.rrd")
+    if tmp is not None and result["success"]:
+        shutil.rmtree(tmp, ignore_errors=True)
+    elif tmp is not None:
+        print(f"  logs kept in {tmp}")
+    return EXIT_SUCCESS if result["success"] else EXIT_FAILURE
+
+
+def _run_fleet(args: argparse.Namespace, planner_options: dict[str, Any], overrides: dict[str, Any]) -> int:
+    """``--fleet NAME``: the two-vehicle SITL (flightstack.commands.sitl_fleet)."""
+    from flightstack.commands.sitl_fleet import fleet_summary_text, run_sitl_fleet
+
+    avoid = bool(overrides.pop("fleet.avoid_vehicles", True))
+    tmp = None
+    if args.save:
+        work = Path(args.save) / "sitl-fleet"
+    else:
+        tmp = tempfile.mkdtemp(prefix="flightstack-sitl-fleet-")
+        work = Path(tmp)
+    try:
+        result = run_sitl_fleet(args.fleet, work=work, planner=args.planner, planner_options=planner_options,
+                                avoid_vehicles=avoid, overrides=overrides, timeout_s=args.timeout, nice=args.nice,
+                                zenoh_port=args.zenoh_port, seed=args.seed)
+    except ValueError as exc:
+        sys.stderr.write(f"flightstack sitl: error: {exc}\n")
+        return EXIT_USAGE
+    if args.result_json:
+        Path(args.result_json).write_text(json.dumps(result, indent=1, default=_json_default))
+    if args.json:
+        print(json.dumps(result, default=_json_default))
+    else:
+        print(fleet_summary_text(result))
+        for p in result["problems"]:
+            print(f"  problem: {p}")
     if tmp is not None and result["success"]:
         shutil.rmtree(tmp, ignore_errors=True)
     elif tmp is not None:

@@ -15,6 +15,11 @@ Typical use::
             cmd.send_trajectory_setpoint(TrajectorySetpoint.hold(p, yaw)); time.sleep(0.05)
         cmd.set_mode(FlightMode.OFFBOARD).check()
         cmd.arm().check()
+
+With ArduPilot (``ArduCopterProfile``) ``OFFBOARD`` is GUIDED, ``takeoff()`` sends MAV_CMD_NAV_TAKEOFF with the
+relative altitude and holds outgoing setpoints back until the autopilot reports the takeoff complete
+(``setpoints_held()``, counted in ``n_setpoints_held``), and the ticker asks for LOCAL_POSITION_NED, ATTITUDE
+(decoded like ATTITUDE_QUATERNION), EXTENDED_SYS_STATE and SYS_STATUS at the profile's rates.
 """
 
 from __future__ import annotations
@@ -50,6 +55,9 @@ MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
 MAV_COMP_ID_AUTOPILOT1 = 1
 FORCE_DISARM_MAGIC = 21196
+TAKEOFF_HOLD_MAX_S = 60.0  # setpoints held back at most this long after an accepted ArduCopter takeoff
+STREAM_REQUEST_RETRY_S = 2.0  # check each requested stream's rate this often; ask again if it is < 60 % of the request
+STREAM_REQUEST_MAX_TRIES = 5  # then accept a slower stream (the autopilot may cap the rate)
 
 
 class LinkTimeoutError(TimeoutError):
@@ -181,6 +189,13 @@ class Commander:
         self._cmd_lock = threading.Lock()
         self.n_setpoints_sent = 0
         self.n_setpoints_rejected = 0
+        self.n_setpoints_held = 0  # not sent while an ArduCopter takeoff runs (profile.setpoints_end_takeoff)
+        self.n_stream_requests = 0
+        self._takeoff_gate: tuple[float, float] | None = None  # (monotonic start, target z ENU) of a takeoff
+        self._stream_req_s: dict[str, float] = {}
+        self._stream_rx_mark: dict[str, tuple[int, float]] = {}
+        self._stream_tries: dict[str, int] = {}
+        self._rx_counts: dict[str, int] = {}
         self._t0 = time.monotonic()
 
     # ------------------------------------------------------------------ lifecycle
@@ -302,9 +317,53 @@ class Commander:
         if not (math.isfinite(altitude_rel_m) and 0.1 <= altitude_rel_m <= 500.0):
             raise ValueError(f"takeoff: altitude_rel_m {altitude_rel_m}, expected 0.1..500")
         profile = self._require_profile()
-        home = self.telemetry().home_altitude_amsl_m
+        tel = self.telemetry()
+        home = tel.home_altitude_amsl_m
         params = profile.takeoff_params(altitude_rel_m, home if math.isfinite(home) else None)
-        return self.command_long(MAV_CMD_NAV_TAKEOFF, params, timeout_s=timeout_s)
+        if profile.setpoints_end_takeoff:
+            # hold setpoints from before the command goes out: one sent between the command and its ack would
+            # already end the takeoff on the autopilot
+            z0 = float(tel.pos_enu_m[2]) if math.isfinite(float(tel.pos_enu_m[2])) else 0.0
+            with self._lock:
+                self._takeoff_gate = (time.monotonic(), z0 + float(altitude_rel_m))
+        result = None
+        try:
+            result = self.command_long(MAV_CMD_NAV_TAKEOFF, params, timeout_s=timeout_s)
+        finally:
+            if profile.setpoints_end_takeoff:
+                with self._lock:
+                    if result is None or not result.accepted:
+                        self._takeoff_gate = None
+                    else:
+                        self._takeoff_gate = (time.monotonic(), self._takeoff_gate[1]) if self._takeoff_gate else None
+                if result is not None and result.accepted:
+                    logger.info("%s takeoff accepted: setpoints held until the autopilot reports the takeoff "
+                                "complete", profile.name)
+        return result
+
+    def setpoints_held(self) -> bool:
+        """True while setpoints are held back so they cannot end a running takeoff (ArduCopter profile).
+
+        The hold ends when the autopilot reports IN_AIR (takeoff complete), or, without EXTENDED_SYS_STATE, at
+        the takeoff altitude; or when the vehicle disarms or leaves the offboard mode, at the latest after
+        ``TAKEOFF_HOLD_MAX_S``."""
+        with self._lock:
+            gate = self._takeoff_gate
+            if gate is None:
+                return False
+            tel = self._tel
+            t0, z_target = gate
+            age = time.monotonic() - t0
+            profile = self.profile
+            done = (tel.landed_state == pf.LandedState.IN_AIR
+                    or (tel.landed_state == pf.LandedState.UNDEFINED and float(tel.pos_enu_m[2]) >= z_target - 0.15)
+                    or age > TAKEOFF_HOLD_MAX_S
+                    or (age > 1.0 and (not tel.armed or (profile is not None and tel.mode != profile.offboard_mode))))
+            if done:
+                self._takeoff_gate = None
+                logger.info("takeoff hold over after %.1f s (landed state %s, mode %s, armed %s): sending setpoints",
+                            age, tel.landed_state.name, tel.mode.name, tel.armed)
+            return not done
 
     def land(self, *, timeout_s: float = 1.0) -> CommandResult:
         """MAV_CMD_NAV_LAND at the current position."""
@@ -336,6 +395,9 @@ class Commander:
         except msgs.MessageRejectedError:
             self.n_setpoints_rejected += 1
             raise
+        if self.setpoints_held():
+            self.n_setpoints_held += 1
+            return t
         self.conn.send("set_position_target_local_ned", self._time_boot_ms(), self.target_system,
                        self.target_component, t.coordinate_frame, t.type_mask, t.x, t.y, t.z, t.vx, t.vy, t.vz,
                        t.afx, t.afy, t.afz, t.yaw, t.yaw_rate)
@@ -346,6 +408,9 @@ class Commander:
         """SET_ATTITUDE_TARGET: ENU/FLU attitude, normalised thrust 0..1 (PX4), optional body rates. Never blocks."""
         self._require_target(wait_s=0.0)
         f = msgs.attitude_target_fields(quat_wxyz, thrust, omega_flu_radps)
+        if self.setpoints_held():
+            self.n_setpoints_held += 1
+            return
         self.conn.send("set_attitude_target", self._time_boot_ms(), self.target_system, self.target_component,
                        f["type_mask"], f["q"], f["body_roll_rate"], f["body_pitch_rate"], f["body_yaw_rate"],
                        f["thrust"])
@@ -408,6 +473,7 @@ class Commander:
         now = time.monotonic()
         with self._lock:
             self._received[mtype] = (now, typed)
+            self._rx_counts[mtype] = self._rx_counts.get(mtype, 0) + 1
             tel = self._tel
             if isinstance(typed, msgs.Heartbeat):
                 if self.target_system is None:
@@ -464,6 +530,35 @@ class Commander:
         else:
             self.timesync.handle_response(ts.tc1_ns, ts.ts1_ns)
 
+    def _keep_streams(self, now: float) -> None:
+        """Ask (MAV_CMD_SET_MESSAGE_INTERVAL, not waiting for the ack) for each of the profile's
+        ``stream_requests`` once the autopilot has been heard, and again every ``STREAM_REQUEST_RETRY_S`` while
+        one arrives at less than 60 % of the requested rate (a lost request, an autopilot reboot)."""
+        profile = self.profile
+        if profile is None or not profile.stream_requests or self.target_system is None:
+            return
+        if now - self._hb_time > 2.0:  # nothing heard yet (a udpin link has no peer to send to) or link lost
+            return
+        for name, rate_hz in profile.stream_requests:
+            last_req = self._stream_req_s.get(name, -math.inf)
+            if now - last_req < STREAM_REQUEST_RETRY_S:
+                continue
+            with self._lock:
+                n_rx = self._rx_counts.get(name, 0)
+            n0, t0 = self._stream_rx_mark.get(name, (0, -math.inf))
+            self._stream_rx_mark[name] = (n_rx, now)
+            if math.isfinite(t0) and (n_rx - n0) / (now - t0) >= 0.6 * rate_hz:
+                self._stream_tries[name] = 0
+                continue  # arriving at (about) the requested rate
+            if self._stream_tries.get(name, 0) >= STREAM_REQUEST_MAX_TRIES and math.isfinite(t0) and n_rx > n0:
+                continue  # arriving, slower than asked: the autopilot caps it; stop asking
+            self._stream_tries[name] = self._stream_tries.get(name, 0) + 1
+            self._stream_req_s[name] = now
+            self.n_stream_requests += 1
+            logger.info("requesting %s at %g Hz (MAV_CMD_SET_MESSAGE_INTERVAL)", name, rate_hz)
+            self.conn.send("command_long", self.target_system, self.target_component, MAV_CMD_SET_MESSAGE_INTERVAL,
+                           0, float(self._message_id(name)), 1e6 / rate_hz, 0.0, 0.0, 0.0, 0.0, 0.0)
+
     def _ticker(self) -> None:
         next_hb = next_ts = time.monotonic()
         while not self._stop.is_set():
@@ -476,6 +571,7 @@ class Commander:
                 if self.timesync_hz > 0 and now >= next_ts and self.target_system is not None:
                     self.conn.send("timesync", 0, self.timesync.request_ts1())
                     next_ts = now + 1.0 / self.timesync_hz
+                self._keep_streams(now)
             except Exception:  # noqa: BLE001
                 if self.conn.closed:
                     return

@@ -209,6 +209,14 @@ def _attitude_quaternion(m: Any) -> Attitude:
     return Attitude(m.time_boot_ms * 1e-3, frames.quat_ned_frd_to_enu_flu(q), frames.frd_to_flu(w))
 
 
+def _attitude(m: Any) -> Attitude:
+    """ATTITUDE (what ArduPilot streams by default): NED/FRD Euler angles -> ENU/FLU quaternion."""
+    rpy = _finite_vec("ATTITUDE.roll/pitch/yaw", [m.roll, m.pitch, m.yaw], 4.0 * math.pi)
+    w = _finite_vec("ATTITUDE.rates", [m.rollspeed, m.pitchspeed, m.yawspeed], MAX_RATE_RADPS)
+    q_ned = frames.quat_from_euler_zyx(float(rpy[0]), float(rpy[1]), float(rpy[2]))
+    return Attitude(m.time_boot_ms * 1e-3, frames.quat_ned_frd_to_enu_flu(q_ned), frames.frd_to_flu(w))
+
+
 def _odometry(m: Any) -> Odometry:
     if int(m.frame_id) not in (MAV_FRAME_LOCAL_NED,):
         raise MessageRejectedError(f"ODOMETRY.frame_id: {m.frame_id}, expected MAV_FRAME_LOCAL_NED (1)")
@@ -282,6 +290,7 @@ _DECODERS = {
     "HEARTBEAT": _heartbeat,
     "LOCAL_POSITION_NED": _local_position,
     "ATTITUDE_QUATERNION": _attitude_quaternion,
+    "ATTITUDE": _attitude,
     "ODOMETRY": _odometry,
     "EXTENDED_SYS_STATE": _extended_sys_state,
     "SYS_STATUS": _sys_status,

@@ -3,6 +3,11 @@
 PX4 packs ``custom_mode`` as ``main_mode << 16 | sub_mode << 24`` (``px4_custom_mode`` union: two
 reserved bytes, then main mode, then sub mode). ArduPilot uses the copter mode number directly.
 Offboard control is ``OFFBOARD`` on PX4 (main mode 6) and ``GUIDED`` (4) on ArduPilot.
+
+Protocol differences the commander acts on: ``setpoints_end_takeoff`` (ArduCopter: a position/attitude target
+sent during a MAV_CMD_NAV_TAKEOFF ends it, and before lift-off leaves the vehicle on the ground) and
+``stream_requests`` (ArduPilot streams groups at its SRx_ rates, EXTENDED_SYS_STATE in none of them: the
+commander asks for the messages it needs with MAV_CMD_SET_MESSAGE_INTERVAL).
 """
 
 from __future__ import annotations
@@ -136,6 +141,11 @@ class AutopilotProfile:
     mav_autopilot = MAV_AUTOPILOT_GENERIC
     offboard_mode = FlightMode.OFFBOARD
     needs_setpoint_stream_before_offboard = True
+    # True: a position/attitude target sent while a commanded takeoff is still running ends that takeoff
+    # (ArduCopter leaves GUIDED's TakeOff sub mode; before lift-off the vehicle then stays on the ground)
+    setpoints_end_takeoff = False
+    # (message name, rate Hz) the commander asks for with MAV_CMD_SET_MESSAGE_INTERVAL while they do not arrive
+    stream_requests: tuple[tuple[str, float], ...] = ()
 
     def custom_mode(self, mode: FlightMode) -> int:
         raise NotImplementedError
@@ -205,6 +215,11 @@ class ArduCopterProfile(AutopilotProfile):
     mav_autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
     offboard_mode = FlightMode.OFFBOARD  # maps to GUIDED
     needs_setpoint_stream_before_offboard = False
+    setpoints_end_takeoff = True  # ModeGuided::set_destination* switch the sub mode away from TakeOff
+    # ArduPilot streams message groups at its SRx_ rates (set on the vehicle, often 0 on companion ports):
+    # ask for what the onboard process needs; EXTENDED_SYS_STATE (landed state) is in no group at all.
+    stream_requests = (("LOCAL_POSITION_NED", 30.0), ("ATTITUDE", 30.0), ("EXTENDED_SYS_STATE", 5.0),
+                       ("SYS_STATUS", 2.0))
 
     MODES: dict[FlightMode, int] = {
         FlightMode.STABILIZED: APM_STABILIZE,
@@ -227,6 +242,8 @@ class ArduCopterProfile(AutopilotProfile):
             raise ModeError(f"ardupilot: flight mode {mode.name} has no copter mode number") from None
 
     def decode_mode(self, custom_mode: int, base_mode: int = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
+        if not base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:  # ArduPilot always sets it
+            return FlightMode.UNKNOWN
         return self._BY_CODE.get(int(custom_mode), FlightMode.UNKNOWN)
 
     def set_mode_command(self, mode: FlightMode) -> SetModeCommand:

@@ -305,6 +305,41 @@ class QuadrotorModel:
             out.append(self.step(out[-1], inputs[..., t, :]))
         return torch.stack(out, -2)
 
+    def _f_np(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`continuous_dynamics` for one state in plain numpy/math."""
+        r, p, y = x[6], x[7], x[8]
+        cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+        a = u[3]
+        k = self.drag_per_s
+        inv_tau = 1.0 / self.tau_att_s
+        return np.array([
+            x[3], x[4], x[5],
+            (cy * sp * cr + sy * sr) * a - k * x[3],
+            (sy * sp * cr - cy * sr) * a - k * x[4],
+            cp * cr * a - k * x[5] - self.gravity_mps2,
+            (u[0] - x[6]) * inv_tau, (u[1] - x[7]) * inv_tau, u[2],
+        ])
+
+    def rollout_np(self, s0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """:meth:`rollout` for one trajectory in plain numpy (the same RK4 scheme; about 30x faster than the batched
+        torch path for T ~ 16 on a CPU, where the planner's rollouts and safety checks use it). ``s0 (9,)``,
+        ``inputs (T, 4)`` -> ``(T+1, 9)``. Tested equal to :meth:`rollout`."""
+        U = np.asarray(inputs, dtype=float)
+        out = np.empty((U.shape[0] + 1, STATE_DIM))
+        out[0] = np.asarray(s0, dtype=float)
+        h = self.dt_s / self.substeps
+        for t in range(U.shape[0]):
+            x = out[t]
+            u = U[t]
+            for _ in range(self.substeps):
+                k1 = self._f_np(x, u)
+                k2 = self._f_np(x + 0.5 * h * k1, u)
+                k3 = self._f_np(x + 0.5 * h * k2, u)
+                k4 = self._f_np(x + h * k3, u)
+                x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            out[t + 1] = x
+        return out
+
     def step_and_jacobians(self, s: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(step(s, u) (..., 9), d step/ds (..., 9, 9), d step/du (..., 9, 4))`` (exact RK4 derivatives)."""
         _check_last("s", s, STATE_DIM)

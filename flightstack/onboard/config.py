@@ -103,6 +103,19 @@ class ObstaclesConfig:
 
 
 @dataclass(frozen=True)
+class FleetConfig:
+    enabled: bool = _f(False, doc="fleet: publish our state and plan and watch the other vehicles' (flightstack/*/plan,"
+                       " state) on the [obstacles] Zenoh session")
+    avoid_vehicles: bool = _f(True, doc="plan around every other vehicle as a box moving along its published plan")
+    vehicle_half_width_m: float = _f(0.4, lo=0.0, lo_open=True, hi=10.0,
+                                     doc="half size (east, north) of the box around another vehicle's centre")
+    vehicle_half_height_m: float = _f(0.2, lo=0.0, lo_open=True, hi=10.0,
+                                      doc="half height of the box around another vehicle's centre")
+    max_plan_age_s: float = _f(0.5, lo=0.0, lo_open=True,
+                               doc="another vehicle's plan (or state) received longer ago than this is dropped")
+
+
+@dataclass(frozen=True)
 class FailsafeConfig:
     action: str = _f("hold", choices=("hold", "land"), doc="what FAILSAFE does in the air")
     recover: bool = _f(True, doc="return to TRACK once a transient fault clears")
@@ -134,6 +147,7 @@ class OnboardConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     timing: TimingConfig = field(default_factory=TimingConfig)
     obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
+    fleet: FleetConfig = field(default_factory=FleetConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     systemd: SystemdConfig = field(default_factory=SystemdConfig)
@@ -211,10 +225,10 @@ def _validate_cross(cfg: OnboardConfig) -> None:
     if cfg.link.telemetry_timeout_s <= 1.0 / cfg.timing.loop_hz:
         raise ConfigError(f"link.telemetry_timeout_s: {cfg.link.telemetry_timeout_s} must exceed one loop period "
                           f"({1.0 / cfg.timing.loop_hz:.3f} s)")
-    if (cfg.obstacles.source == "zenoh" or cfg.obstacles.publish) and not (cfg.obstacles.connect or
-                                                                           cfg.obstacles.listen):
-        raise ConfigError("obstacles.connect: source is 'zenoh' (or publish = true) but no endpoints are given "
-                          "(connect or listen)")
+    if (cfg.obstacles.source == "zenoh" or cfg.obstacles.publish or cfg.fleet.enabled) and not (
+            cfg.obstacles.connect or cfg.obstacles.listen):
+        raise ConfigError("obstacles.connect: source is 'zenoh' (or publish = true, or fleet.enabled = true) but no "
+                          "endpoints are given (connect or listen)")
     for ep in [*cfg.obstacles.connect, *cfg.obstacles.listen]:
         if not ep.startswith(("tcp/", "udp/", "unixsock-stream/")):
             raise ConfigError(f"obstacles endpoints: {ep!r} is not a Zenoh endpoint (expected e.g. tcp/127.0.0.1:7447)")

@@ -39,7 +39,7 @@ from flightstack.onboard.sdnotify import SdNotifier
 from flightstack.onboard.state_machine import Decision, MissionStateMachine, Observation, Phase
 from flightstack.onboard.streamer import SetpointStreamer
 from flightstack.onboard.timing import LoopStats, MissionClock, PeriodicSchedule
-from flightstack.planners.base import Plan, PlanStatus, TrajectorySetpoint, VehicleState
+from flightstack.planners.base import Plan, PlanStatus, TrajectorySetpoint, VehicleState, obstacle_snapshot
 from flightstack.planners.landing import LandingSearch, LandingSpot, find_landing_spot
 
 logger = logging.getLogger(__name__)
@@ -192,8 +192,9 @@ class BusPublishers:
         if np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz)):
             self._do(self.state.publish, tel.pos_enu_m, np.nan_to_num(tel.vel_enu_mps), tel.quat_wxyz, time.time())
 
-    def publish_plan(self, plan: Plan) -> None:
-        self._do(self.plan.publish, plan, time.time())
+    def publish_plan(self, plan: Plan, stamp_s: float | None = None) -> None:
+        """``stamp_s``: bus (wall) time of ``plan.states[0]`` (default now); fleet peers place the plan by it."""
+        self._do(self.plan.publish, plan, time.time() if stamp_s is None else stamp_s)
 
     def publish_status(self, phase: str, armed: bool, fault: str, text: str) -> None:
         self._do(self.status.publish, phase, time.time(), armed=armed, failsafe="" if fault == "none" else fault,
@@ -218,6 +219,24 @@ class ZenohObstacles:
 
     def obstacles(self) -> list:
         return self.map.polytopes()
+
+    def planner_obstacles(self, t_state_s: float, wall_state_s: float) -> list:
+        """The latest snapshot for the planner: obstacles without a velocity as Polytopes, moving ones (a velocity
+        in the snapshot) as MovingObstacles on the planner's time axis (our state at planner time ``t_state_s``
+        was measured at bus time ``wall_state_s``; the snapshot's stamp is on the bus clock)."""
+        from flightstack.planners.base import MovingObstacle
+
+        snap = self.map.snapshot
+        if snap is None:
+            return []
+        out: list = []
+        for j, o in enumerate(self.map.obstacles(wall_state_s)):
+            if o.is_moving:
+                out.append(MovingObstacle.from_velocity(o.polytope, t_state_s + (snap.stamp_s - wall_state_s),
+                                                        o.velocity_enu_mps, o.id or f"obstacle-{j}"))
+            else:
+                out.append(o.polytope)
+        return out
 
     def fresh(self) -> bool:
         return not self.map.is_stale(self.timeout_s)
@@ -256,6 +275,7 @@ class OnboardProcess:
         self.streamer: SetpointStreamer | None = None
         self.worker: CommandWorker | None = None
         self.obstacle_source: Any = None
+        self.fleet: Any = None  # FleetObstacles (fleet.enabled): the other vehicles' plans as moving obstacles
         self.bus_session: Any = None
         self.bus: BusPublishers | None = None
         self.recorder: Any = None
@@ -321,10 +341,19 @@ class OnboardProcess:
         self.streamer.start()
         self.worker = CommandWorker(self._execute)
         self.worker.start()
-        if self.cfg.obstacles.source == "zenoh" or self.cfg.obstacles.publish:
+        fleet = self.cfg.fleet
+        if self.cfg.obstacles.source == "zenoh" or self.cfg.obstacles.publish or fleet.enabled:
             self.bus_session = open_bus_session(self.cfg)
-        if self.cfg.obstacles.publish:
+        if self.cfg.obstacles.publish or fleet.enabled:
             self.bus = BusPublishers(self.bus_session, self.cfg.vehicle.name)
+        if fleet.enabled:
+            from flightstack.bus import FleetView
+            from flightstack.onboard.fleet_obstacles import FleetObstacles
+
+            self.fleet = FleetObstacles(FleetView(self.bus_session, topics=("state", "plan"),
+                                                  exclude=self.cfg.vehicle.name),
+                                        half_width_m=fleet.vehicle_half_width_m,
+                                        half_height_m=fleet.vehicle_half_height_m, max_age_s=fleet.max_plan_age_s)
         if self.cfg.obstacles.source == "zenoh":
             self.obstacle_source = ZenohObstacles(self.cfg, self.bus_session)
         else:
@@ -337,7 +366,8 @@ class OnboardProcess:
                 from flightstack.geometry.robot import quadrotor_body
 
                 self.recorder.log_robot_parts(getattr(self.planner, "parts", None) or quadrotor_body())
-                self.recorder.log_obstacles(self.mission.obstacles)
+                if self._obstacles_static():  # else: what the planner gets, logged per plan (run_planner)
+                    self.recorder.log_obstacles(self.mission.obstacles)
                 self.recorder.log_reference(self.mission.reference.pos_enu_m)
             except Exception as exc:  # noqa: BLE001 - recording is never worth a flight
                 logger.warning("recording disabled: %s", exc)
@@ -348,6 +378,7 @@ class OnboardProcess:
                          ("worker", lambda: self.worker and self.worker.stop()),
                          ("commander", lambda: self.commander and self.commander.close()),
                          ("obstacles", lambda: self.obstacle_source and self.obstacle_source.close()),
+                         ("fleet", lambda: self.fleet and self.fleet.close()),
                          ("bus", lambda: self.bus and self.bus.close()),
                          ("bus session", lambda: self.bus_session and self.bus_session.close()),
                          ("recorder", lambda: self.recorder and self.recorder.close())):
@@ -507,7 +538,9 @@ class OnboardProcess:
         state = VehicleState(t_s=t_state, pos_enu_m=np.array(tel.pos_enu_m, float),
                              vel_enu_mps=np.nan_to_num(np.array(tel.vel_enu_mps, float)),
                              rpy_rad=rpy_from_quat_wxyz(tel.quat_wxyz))
-        obstacles = self.obstacle_source.obstacles()
+        # bus (wall) time of the state: other vehicles' plans are placed on our planner time axis by it
+        wall_state = time.time() - (time.monotonic() - tel.stamp_s) if math.isfinite(tel.stamp_s) else time.time()
+        obstacles = self.planner_obstacles(t_state, wall_state)
         w0 = time.perf_counter()
         plan, err = None, ""
         try:
@@ -532,7 +565,7 @@ class OnboardProcess:
             if send:
                 self.streamer.set_plan(plan, self.clock.at)
                 if self.bus is not None:
-                    self.bus.publish_plan(plan)
+                    self.bus.publish_plan(plan, wall_state)
             fallback = PlanStatus(plan.status).is_fallback
             self.n_plan_fallback += int(fallback)
             self.plan_ok = not fallback
@@ -551,12 +584,34 @@ class OnboardProcess:
         })
         if self.recorder is not None:
             t_rec = time.monotonic() - self._t_start
+            if not self._obstacles_static():  # the obstacles the planner got (moving ones where they were then)
+                self.recorder.log_obstacles([obstacle_snapshot(o, t_state) for o in obstacles], t_rec)
             if problem is None:
                 self.recorder.log_plan(t_rec, plan)
             self.recorder.log_metrics(t_rec, plan if isinstance(plan, Plan) else None,
                                       deadline_misses=self.stats.n_deadline_misses,
                                       setpoint_gap_s=self.streamer.max_gap_s,
                                       extra={"solve_time_s/loop": solve_s, "mission_time_s": t_state})
+
+    def _obstacles_static(self) -> bool:
+        """The planner gets exactly the mission file's obstacles (recorded once, static)."""
+        return self.cfg.obstacles.source == "mission" and self.fleet is None
+
+    def planner_obstacles(self, t_state_s: float, wall_state_s: float) -> list:
+        """What the planner gets: the obstacle source's obstacles (Zenoh: those with a velocity as MovingObstacles),
+        plus (fleet.avoid_vehicles) every other vehicle as a box moving along its latest plan, on our planner time
+        axis (``t_state_s`` at bus time ``wall_state_s``)."""
+        src = self.obstacle_source
+        if callable(getattr(src, "planner_obstacles", None)):  # Zenoh: moving obstacles keep their velocity
+            obstacles = list(src.planner_obstacles(t_state_s, wall_state_s))
+        else:
+            obstacles = list(src.obstacles())
+        if self.fleet is not None and self.cfg.fleet.avoid_vehicles:
+            try:
+                obstacles += self.fleet.obstacles(t_state_s, wall_state_s)
+            except Exception as exc:  # noqa: BLE001 - fleet data never ends the flight loop
+                logger.warning("fleet obstacles unavailable: %s: %s", type(exc).__name__, exc)
+        return obstacles
 
     # -- main loop -------------------------------------------------------------------------------------
     def run(self) -> int:
@@ -666,6 +721,7 @@ class OnboardProcess:
                      "rejected": getattr(getattr(self.commander, "decoder", None), "n_rejected", 0)},
             "sd_notify": {"sent": self.notifier.n_sent, "errors": self.notifier.n_errors},
             "bus": {"sent": self.bus.n_sent, "errors": self.bus.n_errors} if self.bus else None,
+            "fleet": self.fleet.counts() if self.fleet else None,
         }
 
     def write_summary(self) -> None:

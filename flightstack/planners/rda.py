@@ -54,7 +54,8 @@ import torch
 from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorModel
-from flightstack.planners.base import STATE_DIM, YAW, Plan, PlanStatus, Reference, VehicleState
+from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, PlanStatus, Reference, VehicleState
+from flightstack.planners.moving import snapshot_obstacles
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
 from flightstack.planners.safety import ObstaclePack, PartsPack, brake_trajectory, check_trajectory, shifted_inputs
 from flightstack.solvers.state_qp import tracking_cost
@@ -275,14 +276,18 @@ class RDAPlanner:
         with contextlib.suppress(Exception):
             self.close()
 
-    def plan(self, state: VehicleState, reference: Reference, obstacles: list[Polytope]) -> Plan:
-        """Plan from ``state`` along ``reference`` around ``obstacles``; never raises on solver trouble."""
+    def plan(self, state: VehicleState, reference: Reference, obstacles: list[Polytope | MovingObstacle]) -> Plan:
+        """Plan from ``state`` along ``reference`` around ``obstacles``; never raises on solver trouble.
+
+        Moving obstacles are NOT modelled over the horizon: each is frozen where it is at ``state.t_s`` (a
+        snapshot; logged once at INFO, :func:`~flightstack.planners.moving.snapshot_obstacles`)."""
         t_start = time.perf_counter()
         cfg = self.config
         T = self.horizon
         s0 = np.asarray(state.as_vector(), dtype=float)
         if s0.shape != (STATE_DIM,) or not np.all(np.isfinite(s0)):
             raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
+        obstacles = snapshot_obstacles(obstacles, state.t_s, self.name)  # moving ones frozen at t_s (see moving.py)
         sel = select_obstacles(obstacles, s0[0:3], cfg.sensing_box_m, cfg.max_obstacles)
         chosen = [obstacles[j] for j in sel.indices]
         M = len(chosen)

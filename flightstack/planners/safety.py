@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -40,6 +40,7 @@ __all__ = [
     "ObstaclePack",
     "SafetyReport",
     "scale_lower_bound",
+    "sphere_lower_bound",
     "exact_min_scale_triples",
     "sat_min_scale_triples",
     "edge_directions",
@@ -141,6 +142,26 @@ class ObstaclePack:
     d: np.ndarray
     verts: np.ndarray
     edges: np.ndarray
+    # moving obstacles: obstacle j at time sample s is translated by trans[s, j] (S, M, 3), where the S samples are
+    # the leading axis of the poses (R (S, 3, 3), p (S, 3)) given to the functions below; None = static
+    trans: np.ndarray | None = None
+
+    def with_translations(self, trans: np.ndarray | None) -> ObstaclePack:
+        """The same obstacles translated per time sample by ``trans (S, M, 3)`` (None: static)."""
+        if trans is not None:
+            trans = np.asarray(trans, dtype=float)
+            if trans.ndim != 3 or trans.shape[1:] != (self.m, 3):
+                raise ValueError(f"trans: expected shape (S, {self.m}, 3), got {trans.shape}")
+            if not np.all(np.isfinite(trans)):
+                raise ValueError("trans: expected finite translations (m)")
+        return replace(self, trans=trans)
+
+    def _trans_for(self, n_t: int) -> np.ndarray | None:
+        if self.trans is None:
+            return None
+        if self.trans.shape[0] != n_t:
+            raise ValueError(f"ObstaclePack.trans: {self.trans.shape[0]} time samples, but {n_t} poses were given")
+        return self.trans
 
     @staticmethod
     def from_obstacles(obstacles: Sequence[Polytope], n_faces: int | None = None) -> ObstaclePack:
@@ -162,14 +183,65 @@ class ObstaclePack:
         return int(self.C.shape[0])
 
 
-def scale_lower_bound(parts: PartsPack, obs: ObstaclePack, R: np.ndarray, p: np.ndarray) -> np.ndarray:
+def sphere_lower_bound(parts: PartsPack, obs: ObstaclePack, R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Cheap lower bound on alpha* for every (part, obstacle, step), ``(N, M, T)``: the part scaled by alpha lies in
+    the ball of radius ``alpha r_i`` about its centre (``r_i`` its farthest vertex), the obstacle in the ball of
+    radius ``r_j`` about its vertex mean ``c_j``; disjoint balls separate, so ``alpha* >= (|rho - c_j| - r_j) / r_i``.
+    """
+    T = R.shape[0]
+    rho = p[:, None, :] + np.einsum("tab,nb->tna", R, parts.centers)  # (T, N, 3)
+    r_part = np.linalg.norm(parts.verts, axis=-1).max(-1)  # (N,)
+    c = obs.verts.mean(1)  # (M, 3): padding repeats vertices, the mean stays inside the hull
+    r_obs = np.linalg.norm(obs.verts - c[:, None], axis=-1).max(-1)  # (M,)
+    tr = obs._trans_for(T)
+    cw = c[None] if tr is None else c[None] + tr  # (1 or T, M, 3)
+    dist = np.linalg.norm(rho[:, :, None, :] - cw[:, None], axis=-1)  # (T, N, M)
+    lb = np.maximum(dist - r_obs[None, None], 0.0) / np.maximum(r_part, 1e-12)[None, :, None]
+    return lb.transpose(1, 2, 0)
+
+
+def _face_bound_triples(parts: PartsPack, obs: ObstaclePack, R: np.ndarray, p: np.ndarray, i: np.ndarray,
+                        j: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The face-plane bound of :func:`scale_lower_bound` for the triples ``(i, j, t)`` only, ``(k,)``."""
+    Rt = R[t]  # (k, 3, 3)
+    rho = p[t] + np.einsum("kab,kb->ka", Rt, parts.centers[i])  # (k, 3)
+    C, d, W = obs.C[j], obs.d[j], obs.verts[j]  # (k, no, 3), (k, no), (k, nw, 3)
+    tr = obs._trans_for(R.shape[0])
+    if tr is not None:
+        shift = tr[t, j]  # (k, 3)
+        d = d + np.einsum("kfa,ka->kf", C, shift)
+        W = W + shift[:, None]
+    Vw = np.einsum("kab,kvb->kva", Rt, parts.verts[i])  # (k, nv, 3)
+    h = -np.einsum("kva,kfa->kfv", Vw, C).min(-1)  # (k, no)
+    gap = np.einsum("kfa,ka->kf", C, rho) - d
+    lb_obs = (gap / np.maximum(h, 1e-12)).max(-1)
+    Aw = np.einsum("kab,kfb->kfa", Rt, parts.A[i])  # (k, nr, 3)
+    AW = np.einsum("kwa,kfa->kfw", W, Aw).min(-1)  # (k, nr)
+    proj = (AW - np.einsum("kfa,ka->kf", Aw, rho)) / parts.b[i]
+    return np.maximum(np.maximum(lb_obs, proj.max(-1)), 0.0)
+
+
+def scale_lower_bound(parts: PartsPack, obs: ObstaclePack, R: np.ndarray, p: np.ndarray,
+                      need_below: float | None = None) -> np.ndarray:
     """Lower bound on alpha* for every (part, obstacle, step): ``(N, M, T)`` for ``R (T,3,3)``, ``p (T,3)``.
 
     Obstacle face k separates the part scaled by alpha iff ``c_k^T rho - alpha h_k >= d_k`` with
     ``h_k = max_v -c_k^T R v`` (v the part's vertices about its centre); part face a separates iff
     ``min_w a^T R^T (w - rho) >= alpha b_a`` (w the obstacle's vertices). Either gives alpha* >= ratio.
     Two matrix products over all (face, vertex) pairs, no Python loop.
+
+    ``need_below``: the caller only needs to know which triples are below this value. The cheap
+    :func:`sphere_lower_bound` settles the others (measured: 98.6 % of the triples at M = 32 in a corridor,
+    0.2 ms instead of 4.4 ms for the full grid) and the face bound is computed for the rest only; every entry is
+    still a valid lower bound, and the entries below ``need_below`` are the face bound's.
     """
+    if need_below is not None:
+        lb = sphere_lower_bound(parts, obs, R, p)
+        cand = np.argwhere(lb < need_below)
+        if cand.shape[0]:
+            i, j, t = cand[:, 0], cand[:, 1], cand[:, 2]
+            lb[i, j, t] = np.maximum(lb[i, j, t], _face_bound_triples(parts, obs, R, p, i, j, t))
+        return lb
     T, N, M = R.shape[0], parts.n, obs.m
     no, nv = obs.C.shape[1], parts.verts.shape[1]
     rho = p[:, None, :] + np.einsum("tab,nb->tna", R, parts.centers)  # (T, N, 3)
@@ -178,11 +250,16 @@ def scale_lower_bound(parts: PartsPack, obs: ObstaclePack, R: np.ndarray, p: np.
     CV = (Vw @ obs.C.reshape(-1, 3).T).reshape(nv, T, N, M, no)
     h = -CV.min(0)  # (T, N, M, no)
     gap = (rho.reshape(-1, 3) @ obs.C.reshape(-1, 3).T).reshape(T, N, M, no) - obs.d[None, None]
+    tr = obs._trans_for(T)
+    if tr is not None:  # moving: d_j(t) = d_j + C_j tau_jt
+        gap = gap - np.einsum("mfa,tma->tmf", obs.C, tr)[:, None]
     lb_obs = (gap / np.maximum(h, 1e-12)).max(-1).transpose(1, 2, 0)  # (N, M, T)
     # part faces: a_world . (w - rho) for all obstacle vertices w (leading axis)
     Aw = np.einsum("tab,nkb->tnka", R, parts.A)  # (T, N, nr, 3)
     Wt = obs.verts.transpose(1, 0, 2)  # (nw, M, 3)
     AW = np.einsum("wma,tnka->wtnkm", Wt, Aw, optimize=True).min(0)  # (T, N, nr, M)
+    if tr is not None:  # vertices w + tau_jt
+        AW = AW + np.einsum("tnka,tma->tnkm", Aw, tr)
     Ar = np.einsum("tnka,tna->tnk", Aw, rho)  # (T, N, nr)
     proj = (AW - Ar[..., None]) / parts.b[None, :, :, None]
     lb_part = proj.max(2).transpose(1, 2, 0)  # (N, M, T)
@@ -213,6 +290,9 @@ def sat_min_scale_triples(
     rho = p[t] + np.einsum("kab,kb->ka", Rt, parts.centers[i])  # (k, 3)
     Vw = np.einsum("kab,kvb->kva", Rt, parts.verts[i])  # (k, nv, 3) part vertices about rho, world dirs
     W = obs.verts[j]  # (k, nw, 3)
+    tr = obs._trans_for(R.shape[0])
+    if tr is not None:
+        W = W + tr[t, j][:, None, :]
     ep = np.einsum("kab,keb->kea", Rt, parts.edges[i])  # (k, Ep, 3)
     eo = obs.edges[j]  # (k, Eo, 3)
     cross = np.cross(ep[:, :, None, :], eo[:, None, :, :]).reshape(k, -1, 3)
@@ -260,7 +340,11 @@ def exact_min_scale_triples(
     CR = np.einsum("kfa,kab->kfb", obs.C[j], R[t])  # (k, no, 3)
     bot = np.concatenate([CR, np.zeros((k, no, 1))], axis=2)
     blocks = np.concatenate([top, bot], axis=1)  # (k, nr+no, 4)
-    rhs = np.concatenate([np.zeros((k, nr)), obs.d[j] - np.einsum("kfa,ka->kf", obs.C[j], rho)], axis=1)
+    dj = obs.d[j]
+    tr = obs._trans_for(R.shape[0])
+    if tr is not None:
+        dj = dj + np.einsum("kfa,ka->kf", obs.C[j], tr[t, j])
+    rhs = np.concatenate([np.zeros((k, nr)), dj - np.einsum("kfa,ka->kf", obs.C[j], rho)], axis=1)
     nrow = nr + no
     rows = (np.arange(k)[:, None, None] * nrow + np.arange(nrow)[None, :, None]).repeat(4, 2)
     cols = (np.arange(k)[:, None, None] * 4 + np.arange(4)[None, None, :]).repeat(nrow, 1)
@@ -312,8 +396,14 @@ def check_trajectory(
     exact_lp: bool = True,
     refine_below: float = 1.0,
     substeps: int = 1,
+    translations: np.ndarray | None = None,
 ) -> SafetyReport:
     """alpha* along ``states (T+1, 9)`` for all parts and obstacles.
+
+    Moving obstacles: ``translations`` gives obstacle j's translation at each pose, ``(T+1, M, 3)`` at the samples
+    (linearly interpolated for the sub-step poses) or ``(T*substeps + 1, M, 3)`` at every checked pose (sample 0,
+    then the ``substeps`` poses of each interval, ending at the next sample); each pose is checked against the
+    obstacles where they are at that time. None (default): static obstacles (or ``obs.trans`` when set).
 
     ``substeps > 1`` also checks ``substeps - 1`` poses between consecutive samples, linearly interpolated (position,
     velocity and roll/pitch/yaw, as :meth:`Plan.setpoint_at` interpolates the setpoint the autopilot tracks), so a
@@ -335,12 +425,24 @@ def check_trajectory(
         return SafetyReport(True, math.inf, np.full(n_t, math.inf), 0, None, "no obstacles")
     if not (isinstance(substeps, int | np.integer) and substeps >= 1):
         raise ValueError(f"substeps: {substeps!r}, expected an int >= 1")
+    n_fine = (n_t - 1) * substeps + 1
+    if translations is not None:
+        translations = np.asarray(translations, dtype=float)
+        if translations.ndim != 3 or translations.shape[1:] != (obs.m, 3) or translations.shape[0] not in (n_t, n_fine):
+            raise ValueError(
+                f"translations: expected shape ({n_t}, {obs.m}, 3) or ({n_fine}, {obs.m}, 3), got {translations.shape}"
+            )
     if substeps > 1 and n_t > 1:
         w = np.arange(1, substeps + 1, dtype=float) / substeps  # (S,) fractions of each interval, ending at 1
         fine = states[:-1, None, :] + w[None, :, None] * (states[1:, None, :] - states[:-1, None, :])
         fine_states = np.concatenate([states[:1], fine.reshape(-1, 9)], axis=0)
+        fine_tr = translations
+        if translations is not None and translations.shape[0] == n_t and n_t != n_fine:
+            tr = translations
+            ft = tr[:-1, None] + w[None, :, None, None] * (tr[1:, None] - tr[:-1, None])  # (T, S, M, 3)
+            fine_tr = np.concatenate([tr[:1], ft.reshape(-1, obs.m, 3)], axis=0)
         rep = check_trajectory(parts, obs, model, fine_states, margin, prefilter_slack, lp_band, exact_lp,
-                               refine_below, 1)
+                               refine_below, 1, translations=fine_tr)
         a = rep.alpha_steps
         steps = np.concatenate([a[:1], a[1:].reshape(n_t - 1, substeps).min(axis=1)])
         worst = None
@@ -352,11 +454,14 @@ def check_trajectory(
             msg = msg.replace(f"step {rep.worst[2]} ", f"step {worst[2]} ")
         msg += f" [{substeps} poses per step]"
         return SafetyReport(rep.safe, rep.min_alpha, steps, rep.n_exact, worst, msg)
+    if translations is not None:
+        obs = obs.with_translations(translations)
     st = torch.as_tensor(states, dtype=torch.float64)
     R = model.rotation(st).numpy()
     p = states[:, 0:3]
     thr = 1.0 + margin
-    alpha = scale_lower_bound(parts, obs, R, p)  # (N, M, T+1)
+    # only the triples below thr + refine_below can decide the verdict or the reported minimum
+    alpha = scale_lower_bound(parts, obs, R, p, need_below=thr + max(prefilter_slack, refine_below))  # (N,M,T+1)
     trip = np.argwhere(alpha < thr + prefilter_slack)
     n_lp = 0
     if trip.shape[0]:
@@ -398,46 +503,10 @@ def check_trajectory(
 
 
 # ---------------------------------------------------------------------------------------------- rollouts
-def _fc_np(model: QuadrotorModel, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    r, p, y = x[6], x[7], x[8]
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    a = u[3]
-    k = model.drag_per_s
-    inv_tau = 1.0 / model.tau_att_s
-    return np.array(
-        [
-            x[3],
-            x[4],
-            x[5],
-            (cy * sp * cr + sy * sr) * a - k * x[3],
-            (sy * sp * cr - cy * sr) * a - k * x[4],
-            cp * cr * a - k * x[5] - model.gravity_mps2,
-            (u[0] - x[6]) * inv_tau,
-            (u[1] - x[7]) * inv_tau,
-            u[2],
-        ]
-    )
-
-
 def rollout_np(model: QuadrotorModel, s0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-    """``model.rollout`` for one trajectory in plain numpy/math (several times faster for T ~ 16 than batched
-    torch on a CPU); same RK4 scheme and parameters. ``s0 (9,)``, ``inputs (T, 4)`` -> ``(T+1, 9)``.
-    Tested equal to :meth:`QuadrotorModel.rollout` (tests/test_planner_safety.py)."""
-    U = np.asarray(inputs, dtype=float)
-    out = np.empty((U.shape[0] + 1, 9))
-    out[0] = np.asarray(s0, dtype=float)
-    h = model.dt_s / model.substeps
-    for t in range(U.shape[0]):
-        x = out[t]
-        u = U[t]
-        for _ in range(model.substeps):
-            k1 = _fc_np(model, x, u)
-            k2 = _fc_np(model, x + 0.5 * h * k1, u)
-            k3 = _fc_np(model, x + 0.5 * h * k2, u)
-            k4 = _fc_np(model, x + h * k3, u)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        out[t + 1] = x
-    return out
+    """:meth:`QuadrotorModel.rollout_np`: one trajectory in plain numpy, ``s0 (9,)``, ``inputs (T, 4)`` ->
+    ``(T+1, 9)``."""
+    return model.rollout_np(s0, inputs)
 
 
 # ---------------------------------------------------------------------------------------------- fallbacks

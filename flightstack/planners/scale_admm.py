@@ -53,6 +53,9 @@ stays selectable; measured on closed-loop lockstep flights with the rotorpy plan
   smallest offset that clears its vertices, then forward past it; each a dynamically consistent QP rollout, then
   ``escape_iterations`` ADMM iterations with the true reference) and flies the cheapest safe one when its tracking
   cost beats ``escape_gain`` times the plan's own. The next steps warm-start from it, so the detour is kept.
+  The escape shares ``budget_s``: on a tick where it can fire the plain ADMM stops at ``1 - escape_share`` of the
+  budget and the candidates split the rest (rotating order across ticks when time runs out), so plan() never
+  overruns its budget because of it (measured before: up to 211 ms for 4 candidates of 50 ms each).
 - the prediction model's attitude time constant / drag are config fields (``model_tau_att_s``,
   ``model_drag_per_s``, defaults = QuadrotorModel's 0.15 s and 0.1 /s). One-step prediction errors against the
   rotorpy plant (paper world seed 2, 250 plans): tau 0.15 s / drag 0.1: velocity median 0.11 m/s (p95 0.18), roll
@@ -81,7 +84,16 @@ from flightstack.collision.dual_qp import DualQPBatch, build_dual_qp
 from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorLimits, QuadrotorModel
-from flightstack.planners.base import STATE_DIM, YAW, Plan, PlanStatus, Reference, VehicleState
+from flightstack.planners.base import (
+    STATE_DIM,
+    YAW,
+    MovingObstacle,
+    Plan,
+    PlanStatus,
+    Reference,
+    VehicleState,
+    obstacle_snapshot,
+)
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
 from flightstack.planners.safety import (
     ObstaclePack,
@@ -95,6 +107,7 @@ from flightstack.planners.safety import (
     shifted_inputs,
 )
 from flightstack.solvers.dual_lcp import solve_dual_qps
+from flightstack.solvers.lcp import lemke_kernel_available
 from flightstack.solvers.state_qp import StateInputQP, tracking_cost
 
 logger = logging.getLogger(__name__)
@@ -102,6 +115,19 @@ logger = logging.getLogger(__name__)
 __all__ = ["ScaleADMMConfig", "ScaleADMMPlanner", "ADMMState"]
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+# (field names, integer?, lower bound, bound excluded?, what is expected) checked by ScaleADMMConfig.__post_init__
+_CONFIG_RANGES: tuple[tuple[tuple[str, ...], bool, float, bool, str], ...] = (
+    (("horizon", "escape_after", "escape_iterations", "safety_substeps", "max_iterations"), True, 1, False,
+     "an int >= 1"),
+    (("max_obstacles",), True, 0, False, "an int >= 0"),
+    (("dt_s", "sigma", "budget_s", "model_tau_att_s", "model_max_tilt_rad", "escape_lag_m", "escape_progress_m",
+      "escape_motion_m", "escape_clearance_m", "escape_max_offset_m", "escape_budget_s", "escape_gain"),
+     False, 0.0, True, "a finite number > 0"),
+    (("eps_pri", "eps_dual", "alpha_margin", "safety_margin", "safety_lp_band", "obstacle_inflation_m",
+      "model_drag_per_s", "state_prox", "safety_inflation_m"), False, 0.0, False, "a finite number >= 0"),
+)
 
 
 @dataclass(frozen=True)
@@ -166,7 +192,10 @@ class ScaleADMMConfig:
     escape_max_offset_m: float = 3.0
     escape_min_z_m: float = 0.5
     escape_iterations: int = 10
-    escape_budget_s: float = 0.05  # per candidate
+    escape_budget_s: float = 0.05  # at most this per candidate, inside budget_s
+    # share of budget_s kept for the escape on a tick where it can fire (the plain ADMM gets the rest); the
+    # candidates share what is left of budget_s, tried in rotating order across ticks when it runs out
+    escape_share: float = 0.5
     escape_gain: float = 0.9  # a candidate must cost less than this times the plan's own tracking cost
     # proximal weight on the state change per ADMM state update (a damped SQP step; 0 = the plain SQP step)
     state_prox: float = 0.0
@@ -180,35 +209,18 @@ class ScaleADMMConfig:
         def bad(name: str, expect: str) -> None:
             raise ValueError(f"ScaleADMMConfig.{name}: {getattr(self, name)!r}, expected {expect}")
 
-        if not (isinstance(self.horizon, int) and self.horizon >= 1):
-            bad("horizon", "an int >= 1")
-        for name in ("dt_s", "sigma", "budget_s", "model_tau_att_s", "model_max_tilt_rad"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                bad(name, "a finite number > 0")
-        for name in ("eps_pri", "eps_dual", "alpha_margin", "safety_margin", "safety_lp_band", "obstacle_inflation_m",
-                     "model_drag_per_s", "state_prox", "safety_inflation_m"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                bad(name, "a finite number >= 0")
-        for name in ("escape_after", "escape_iterations"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
-                bad(name, "an int >= 1")
-        for name in ("escape_lag_m", "escape_progress_m", "escape_motion_m", "escape_clearance_m",
-                     "escape_max_offset_m", "escape_budget_s", "escape_gain"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                bad(name, "a finite number > 0")
+        for names, integer, lo, lo_open, expect in _CONFIG_RANGES:
+            for name in names:
+                v = getattr(self, name)
+                typed = isinstance(v, int) if integer else isinstance(v, int | float) and math.isfinite(v)
+                if isinstance(v, bool) or not typed or v < lo or (lo_open and v == lo):
+                    bad(name, expect)
+        if not (isinstance(self.escape_share, int | float) and 0.0 < self.escape_share < 1.0):
+            bad("escape_share", "a number in (0, 1)")
         if not (isinstance(self.escape_min_z_m, int | float) and math.isfinite(self.escape_min_z_m)):
             bad("escape_min_z_m", "a finite number")
-        if not (isinstance(self.safety_substeps, int) and self.safety_substeps >= 1):
-            bad("safety_substeps", "an int >= 1")
-        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
-            bad("max_iterations", "an int >= 1")
         if not (isinstance(self.min_iterations, int) and 0 <= self.min_iterations <= self.max_iterations):
             bad("min_iterations", "an int in [0, max_iterations]")
-        if not (isinstance(self.max_obstacles, int) and self.max_obstacles >= 0):
-            bad("max_obstacles", "an int >= 0")
         for name, n in (("Q_s", 9), ("Q_u", 4), ("Q_terminal", 9), ("R_du", 4)):
             v = getattr(self, name)
             if v is None and name in ("Q_terminal", "R_du"):
@@ -277,9 +289,23 @@ class _Geometry:
     b: torch.Tensor  # (N, nr)
     c: torch.Tensor  # (N, 3)
     C: torch.Tensor  # (M, no, 3)
-    d: torch.Tensor  # (M, no)
-    obs_pack: ObstaclePack
+    d: torch.Tensor  # (T, M, no): offsets at the predicted steps t = 1..T (static obstacles: broadcast view)
+    obs_pack: ObstaclePack  # the obstacles at the state time; .trans (T, M, 3) their translations at t = 1..T
     check_pack: ObstaclePack | None = None  # the obstacles the safety check uses (grown by safety_inflation_m)
+    movers: tuple[MovingObstacle | None, ...] = ()  # per obstacle: its motion, None = static
+    t0_s: float = 0.0  # the state time (the obstacles in obs_pack are where they are then)
+
+    def translations(self, t_s: np.ndarray) -> np.ndarray | None:
+        """Translations ``(S, M, 3)`` of the obstacles at times ``t_s (S,)`` relative to the state time; None when
+        all are static."""
+        if not any(m is not None for m in self.movers):
+            return None
+        t_s = np.asarray(t_s, dtype=float)
+        out = np.zeros((t_s.shape[0], self.M, 3))
+        for j, m in enumerate(self.movers):
+            if m is not None:
+                out[:, j] = m.translation_at(t_s) - m.translation_at(self.t0_s)[None]
+        return out
 
     @property
     def N(self) -> int:
@@ -357,6 +383,8 @@ class ScaleADMMPlanner:
         self.parts_pack = PartsPack.from_parts(self.parts)
         self.dtype = _DTYPES[cfg.dtype]
         self.device = torch.device(cfg.device)
+        if self.device.type == "cpu":  # build/load the compiled CPU Lemke kernel now (~2 s once), never in plan()
+            lemke_kernel_available()
         tk = {"dtype": self.dtype, "device": self.device}
         self._A = torch.as_tensor(self.parts_pack.A, **tk)
         self._b = torch.as_tensor(self.parts_pack.b, **tk)
@@ -384,6 +412,8 @@ class ScaleADMMPlanner:
         self.last_iterate: ADMMState | None = None
         self._iter_times: deque[float] = deque(maxlen=32)
         self._stall_pos: deque[np.ndarray] = deque(maxlen=64)
+        self._escape_pending = False  # the escape wanted to run but had no time left: reserve it next tick
+        self._escape_next = 0  # rotation over the detour guides (those not tried for lack of time go first)
         self._grown_cache: dict[int, tuple[Polytope, float, Polytope]] = {}
         self._r_body = float(max(np.linalg.norm(p.vertices(), axis=1).max() for p in self.parts))
 
@@ -395,8 +425,10 @@ class ScaleADMMPlanner:
         self.last_safety = None
         self.last_iterate = None
         self._stall_pos.clear()
+        self._escape_pending = False
+        self._escape_next = 0
 
-    def plan(self, state: VehicleState, reference: Reference, obstacles: list[Polytope]) -> Plan:
+    def plan(self, state: VehicleState, reference: Reference, obstacles: list[Polytope | MovingObstacle]) -> Plan:
         """Plan from ``state`` along ``reference`` around ``obstacles`` (world polytopes); never raises on solver
         trouble (it is reported in the Plan's status and message); raises ``ValueError`` on a malformed state."""
         t_start = time.perf_counter()
@@ -404,9 +436,13 @@ class ScaleADMMPlanner:
         s0_np = np.asarray(state.as_vector(), dtype=float)
         if s0_np.shape != (STATE_DIM,) or not np.all(np.isfinite(s0_np)):
             raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0_np!r}")
-        sel = select_obstacles(obstacles, s0_np[0:3], cfg.sensing_box_m, cfg.max_obstacles)
-        chosen = [obstacles[j] for j in sel.indices]
-        geom = self._geometry(chosen)
+        # moving obstacles: selected (and named) by where they are at the state time; the ADMM and the safety check
+        # see them where they are at every predicted step (_Geometry.translations)
+        snaps = [obstacle_snapshot(o, state.t_s) for o in obstacles]
+        sel = select_obstacles(snaps, s0_np[0:3], cfg.sensing_box_m, cfg.max_obstacles)
+        chosen = [snaps[j] for j in sel.indices]
+        movers = [o if isinstance(o, MovingObstacle) and not o.is_static else None for o in obstacles]
+        geom = self._geometry(chosen, [movers[j] for j in sel.indices], state.t_s)
         s_ref = self._reference(reference, state.t_s, s0_np)
         tk = {"dtype": self.dtype, "device": self.device}
         s0 = torch.as_tensor(s0_np, **tk)
@@ -414,8 +450,13 @@ class ScaleADMMPlanner:
         stats = _Stats()
         t_setup = time.perf_counter() - t_start
 
+        # the whole call stays inside budget_s: on a tick where the escape can fire, the plain ADMM gets
+        # (1 - escape_share) of it and the detour candidates share the rest
+        deadline_s = t_start + cfg.budget_s
+        escape_armed = cfg.escape and geom.M > 0 and (self._escape_pending or self._may_block(s0_np))
+        main_deadline_s = t_start + cfg.budget_s * (1.0 - cfg.escape_share) if escape_armed else deadline_s
         t_loop0 = time.perf_counter()
-        status, k_done, r_pri, r_dual, failure = self._admm(it, geom, s0, s_ref, stats, t_start, cfg.budget_s)
+        status, k_done, r_pri, r_dual, failure = self._admm(it, geom, s0, s_ref, stats, main_deadline_s)
         t_loop = time.perf_counter() - t_loop0
         self.last_iterate = it
 
@@ -430,7 +471,7 @@ class ScaleADMMPlanner:
         if failure:
             message = f"solver failure: {failure}"
         else:
-            report = self._check(states, geom)
+            report = self._timed_check(states, geom)
             if not report.safe:
                 message = f"ADMM plan unsafe after {k_done} iterations ({status.name}): {report.message}"
         t_safety = time.perf_counter() - t_safe0
@@ -445,9 +486,11 @@ class ScaleADMMPlanner:
             blocked = len(self._stall_pos) >= cfg.escape_after and float(
                 np.linalg.norm(self._stall_pos[-1] - self._stall_pos[-cfg.escape_after])
             ) < cfg.escape_motion_m
+            if not stalled:
+                self._escape_pending = False
             if stalled and (blocked or message):
                 own_cost = self._tracking_cost(states, inputs, s_ref) if not message else math.inf
-                esc = self._escape(s0, s0_np, s_ref, geom, chosen, sel.keys, report, stats, own_cost)
+                esc = self._escape(s0, s0_np, s_ref, geom, chosen, sel.keys, report, stats, own_cost, deadline_s)
                 if esc is not None:
                     it, states, inputs, report, status, k_done, escape_note = esc
                     dyn_defect = float(np.max(np.abs(states - it.states.detach().cpu().numpy())))
@@ -518,12 +561,12 @@ class ScaleADMMPlanner:
         s0: torch.Tensor,
         s_ref: np.ndarray,
         stats: _Stats,
-        t_start: float,
-        budget_s: float,
+        deadline_s: float,
         max_iterations: int | None = None,
     ) -> tuple[PlanStatus, int, float, float, str]:
         """The ADMM iterations (dual update -> state update -> multiplier update) on ``it`` in place, until the
-        paper's stopping criteria, the iteration cap or the deadline ``t_start + budget_s`` (perf_counter).
+        paper's stopping criteria, the iteration cap or the deadline ``deadline_s`` (perf_counter; one more
+        iteration is started only when it and the safety check are expected to end before it).
         Returns ``(status, iterations, primal residual, dual residual, failure message or "")``."""
         cfg = self.config
         max_iterations = cfg.max_iterations if max_iterations is None else max_iterations
@@ -564,11 +607,10 @@ class ScaleADMMPlanner:
                 if k_done >= cfg.min_iterations and r_pri <= cfg.eps_pri and r_dual <= cfg.eps_dual:
                     status = PlanStatus.CONVERGED
                     break
-                elapsed = time.perf_counter() - t_start
                 # time for one more iteration (this one, or the recent median if that is larger) plus the check
                 recent = float(np.median(self._iter_times)) if self._iter_times else dt_it
                 reserve = max(recent, dt_it) + self._safety_time_est()
-                if k_done < max_iterations and elapsed + reserve > budget_s:
+                if k_done < max_iterations and time.perf_counter() + reserve > deadline_s:
                     status = PlanStatus.DEADLINE
                     break
         return status, k_done, r_pri, r_dual, failure
@@ -589,6 +631,17 @@ class ScaleADMMPlanner:
         end = states[-1, 0:3]
         progress = float(np.dot(end - s0[0:3], to_goal / dist))
         return float(np.linalg.norm(goal - end)) > cfg.escape_lag_m and progress < cfg.escape_progress_m
+
+    def _may_block(self, s0: np.ndarray) -> bool:
+        """This tick's plan would make the vehicle count as blocked if it stalls too: ``escape_after - 1`` stalled
+        plans in a row before it, with the vehicle within ``escape_motion_m`` of where the first of them began."""
+        cfg = self.config
+        k = cfg.escape_after - 1
+        if k == 0:
+            return True
+        if len(self._stall_pos) < k:
+            return False
+        return float(np.linalg.norm(s0[0:3] - self._stall_pos[-k])) < cfg.escape_motion_m
 
     def _escape_guides(self, s0: np.ndarray, s_ref: np.ndarray, obstacle: Polytope) -> list[tuple[str, np.ndarray]]:
         """Detour guides around the blocking ``obstacle``: for each of left, right, up (and down when there is
@@ -639,11 +692,18 @@ class ScaleADMMPlanner:
         report: SafetyReport | None,
         stats: _Stats,
         own_cost: float,
+        deadline_s: float,
     ):
         """Try the detour guides of :meth:`_escape_guides` around the obstacle that limits the plan as initial
         guesses: one obstacle-free QP toward the guide (a dynamically consistent guess), then up to
         ``escape_iterations`` ADMM iterations with the true reference and cold multipliers. Returns the safe
-        candidate with the lowest tracking cost if it beats ``escape_gain * own_cost``, else None."""
+        candidate with the lowest tracking cost if it beats ``escape_gain * own_cost``, else None.
+
+        All of it ends before ``deadline_s`` (the plan() call's budget, less a reserve for the fallback): each
+        candidate gets an equal share of the time left (at most ``escape_budget_s``); the guides are tried in
+        rotating order, so those skipped for lack of time come first on the next blocked tick. (Continuing an
+        unfinished candidate on the next tick from its shifted iterate was tried: in front of the wall the
+        continued candidates turned unsafe while fresh ones with 1-2 iterations were already safe.)"""
         cfg = self.config
         if report is not None and report.worst is not None and report.worst[1] < len(chosen):
             j = report.worst[1]
@@ -653,33 +713,49 @@ class ScaleADMMPlanner:
         best = None
         best_cost = cfg.escape_gain * own_cost
         tried = []
-        for label, guide in self._escape_guides(s0_np, s_ref, chosen[j]):
+        guides = self._escape_guides(s0_np, s_ref, chosen[j])
+        n = len(guides)
+        start = self._escape_next % n if n else 0
+        order = [guides[(start + m) % n] for m in range(n)]
+        check_s = self._safety_time_est()
+        iter_s = float(np.median(self._iter_times)) if self._iter_times else 0.005
+        # room for the fallback (shifted plan, then brake: two checks) when the plan itself is unsafe
+        end_s = deadline_s - (2.0 * check_s if not math.isfinite(own_cost) else 0.0)
+        n_tried = 0
+        for m, (label, guide) in enumerate(order):
             t_c = time.perf_counter()
+            left = end_s - t_c
+            if left < 2.0 * iter_s + check_s:  # not even two ADMM iterations and the check: next tick
+                tried.append(f"{', '.join(g[0] for g in order[m:])}: no time left")
+                break
+            cand_deadline = t_c + min(cfg.escape_budget_s, left / (n - m))
+            n_tried += 1
             it = self._cold_iterate(s0, geom, keys)
             ok, _ = self.state_update(it, geom, s0, guide, stats, with_collision=False)
             if not ok:
                 tried.append(f"{label}: guide QP failed")
                 continue
-            status, k, _, _, failure = self._admm(
-                it, geom, s0, s_ref, stats, t_c, cfg.escape_budget_s, cfg.escape_iterations
-            )
+            status, k, _, _, failure = self._admm(it, geom, s0, s_ref, stats, cand_deadline, cfg.escape_iterations)
             if failure:
                 tried.append(f"{label}: {failure}")
                 continue
             inputs = it.inputs.detach().cpu().numpy()
             states = rollout_np(self.model, s0_np, inputs)
-            rep = self._check(states, geom)
+            rep = self._timed_check(states, geom)
             cost = self._tracking_cost(states, inputs, s_ref)
-            tried.append(f"{label}: cost {cost:.1f} {'safe' if rep.safe else 'unsafe'}")
+            tried.append(f"{label} ({k} it): cost {cost:.1f} {'safe' if rep.safe else 'unsafe'}")
             if rep.safe and cost < best_cost:
                 best_cost = cost
                 best = (it, states, inputs, rep, status, k, label)
+        self._escape_next = start + n_tried
+        self._escape_pending = n_tried < n and best is None
         own = "unsafe/failed" if not math.isfinite(own_cost) else f"{own_cost:.1f}"
         summary = f"; escape around {chosen[j].name or j} (own plan cost {own}): " + ", ".join(tried)
         if best is None:
             logger.info("scale_admm: no escape candidate accepted%s", summary)
             return None
         it, states, inputs, rep, status, k, label = best
+        self._escape_next = 0
         logger.info("scale_admm: escape candidate %s accepted%s", label, summary)
         return it, states, inputs, rep, status, k, f"{summary}; took {label}"
 
@@ -701,7 +777,7 @@ class ScaleADMMPlanner:
             p = st[1:, 0:3]
             # alpha* of the true obstacles; inflating by delta lowers a part's alpha* by about delta / its inradius
             thr = 1.0 + cfg.alpha_margin + cfg.active_alpha + cfg.obstacle_inflation_m / self._r_part_min
-            alpha = scale_lower_bound(self.parts_pack, geom.obs_pack, R, p)
+            alpha = scale_lower_bound(self.parts_pack, geom.obs_pack, R, p, need_below=thr)
             cand = np.argwhere(alpha < thr)
             if cand.shape[0]:
                 alpha[cand[:, 0], cand[:, 1], cand[:, 2]] = sat_min_scale_triples(
@@ -783,7 +859,7 @@ class ScaleADMMPlanner:
         rho_k = rho[t, i]  # (B, 3)
         K = torch.zeros((B, n, 4), **tk)
         K[:, :nr, 1:] = geom.A[i]
-        K[:, nr : nr + no, 0] = geom.d[j] - torch.einsum("bof,bf->bo", Cj, rho_k)
+        K[:, nr : nr + no, 0] = geom.d[t, j] - torch.einsum("bof,bf->bo", Cj, rho_k)
         K[:, nr : nr + no, 1:] = torch.einsum("bof,bfg->bog", Cj, R[t])
         K[:, nr + no, 0] = 1.0
         zeta_f = it.zeta.reshape(-1)[idx]
@@ -804,7 +880,7 @@ class ScaleADMMPlanner:
         Cj = geom.C[j]
         a = torch.einsum("bof,bo->bf", Cj, mu)  # C_j^T mu (world)
         rho_k = rho[t, i]
-        T_res = 1.0 + self.config.alpha_margin + (geom.d[j] * mu).sum(-1) - (a * rho_k).sum(-1) + gamma
+        T_res = 1.0 + self.config.alpha_margin + (geom.d[t, j] * mu).sum(-1) - (a * rho_k).sum(-1) + gamma
         R_res = torch.einsum("brf,br->bf", geom.A[i], lam) + torch.einsum("bfg,bf->bg", R[t], a)
         return T_res, R_res, (i, t, a)
 
@@ -903,9 +979,14 @@ class ScaleADMMPlanner:
         """The exact safety check; an error inside it counts as unsafe (reported, never raised)."""
         cfg = self.config
         try:
+            n_t, sub = states.shape[0], cfg.safety_substeps
+            # moving obstacles: where they are at every checked pose (samples and sub-steps, as check_trajectory
+            # interpolates the poses)
+            tr = geom.translations(geom.t0_s + self.dt_s * np.arange((n_t - 1) * sub + 1) / sub)
+            pack = (geom.check_pack or geom.obs_pack).with_translations(None)
             return check_trajectory(
-                self.parts_pack, geom.check_pack or geom.obs_pack, self.model, states, cfg.safety_margin,
-                lp_band=cfg.safety_lp_band, exact_lp=cfg.safety_exact_lp, substeps=cfg.safety_substeps,
+                self.parts_pack, pack, self.model, states, cfg.safety_margin,
+                lp_band=cfg.safety_lp_band, exact_lp=cfg.safety_exact_lp, substeps=sub, translations=tr,
             )
         except (ValueError, RuntimeError, FloatingPointError) as exc:
             logger.exception("scale_admm: safety check failed")
@@ -917,10 +998,24 @@ class ScaleADMMPlanner:
         return tracking_cost(states, inputs, s_ref, q.Q_s, q.Q_u, q.Q_terminal, q.u_hover)
 
     def _safety_time_est(self) -> float:
-        return getattr(self, "_safety_time", 0.005)
+        """Expected duration of one exact safety check (running mean of the measured ones)."""
+        return getattr(self, "_check_s", 0.005)
 
-    def _geometry(self, chosen: list[Polytope]) -> _Geometry:
+    def _timed_check(self, states: np.ndarray, geom: _Geometry) -> SafetyReport:
+        """:meth:`_check`, timed for :meth:`_safety_time_est`."""
+        t0 = time.perf_counter()
+        rep = self._check(states, geom)
+        dt = time.perf_counter() - t0
+        self._check_s = dt if not hasattr(self, "_check_s") else 0.7 * self._check_s + 0.3 * dt
+        return rep
+
+    def _geometry(
+        self, chosen: list[Polytope], movers: list[MovingObstacle | None] | None = None, t0_s: float = 0.0
+    ) -> _Geometry:
+        """Tensors of the selected obstacles ``chosen`` (as they are at the state time ``t0_s``); ``movers[j]`` is
+        obstacle j's motion (None = static): per predicted step t = 1..T, ``d_j(t) = d_j + C_j tau_j(t)``."""
         tk = {"dtype": self.dtype, "device": self.device}
+        T = self.horizon
         pack = ObstaclePack.from_obstacles(chosen, self.config.obstacle_faces)
         d = torch.as_tensor(pack.d + self.config.obstacle_inflation_m, **tk)  # unit normals: offset in metres
         check_pack = None
@@ -928,7 +1023,15 @@ class ScaleADMMPlanner:
         if delta > 0 and chosen:
             grown = [self._grown(o, delta) for o in chosen]
             check_pack = ObstaclePack.from_obstacles(grown, self.config.obstacle_faces)
-        return _Geometry(self._A, self._b, self._c, torch.as_tensor(pack.C, **tk), d, pack, check_pack)
+        geom = _Geometry(self._A, self._b, self._c, torch.as_tensor(pack.C, **tk), d, pack, check_pack,
+                         tuple(movers) if movers is not None else (), float(t0_s))
+        tr = geom.translations(t0_s + self.dt_s * np.arange(1, T + 1))
+        if tr is None:
+            geom.d = d[None].expand(T, -1, -1)
+        else:
+            geom.obs_pack = pack.with_translations(tr)  # the active set tests the moved obstacles
+            geom.d = d[None] + torch.einsum("mfa,tma->tmf", geom.C, torch.as_tensor(tr, **tk))
+        return geom
 
     def _grown(self, obstacle: Polytope, delta_m: float) -> Polytope:
         """``obstacle`` with every face pushed out by ``delta_m`` (cached per obstacle object)."""
@@ -1026,7 +1129,7 @@ class ScaleADMMPlanner:
             if 0 <= k < T:
                 u = shifted_inputs(prev.inputs, k, tail=self.model.hover_input().numpy())
                 st = rollout_np(self.model, s0, u)
-                rep = self._check(st, geom)
+                rep = self._timed_check(st, geom)
                 if rep.safe:
                     msg = f"fallback: previous plan shifted by {k} ({rep.message})"
                     return st, u, PlanStatus.FALLBACK_SHIFTED, rep, msg
@@ -1037,7 +1140,7 @@ class ScaleADMMPlanner:
         else:
             shifted_msg = "no previous plan"
         st, u = brake_trajectory(self.model, s0, T)
-        rep = self._check(st, geom)
+        rep = self._timed_check(st, geom)
         if not rep.safe and shifted is not None:
 
             def score(r: SafetyReport) -> tuple[int, float]:

@@ -1,0 +1,78 @@
+"""SITL flight against the mock autopilot's ArduCopter personality: `flightstack sitl --autopilot ardupilot`.
+
+Real processes on 127.0.0.1 (mock ArduCopter over UDP MAVLink 2, perception and the onboard process over
+Zenoh), judged on the autopilot's ground truth like tests/test_sitl.py does for PX4: GUIDED (decoded by the
+onboard as its offboard mode), arm, MAV_CMD_NAV_TAKEOFF, track around the wall, NAV_LAND, disarmed by the land
+detector. One real-time flight of about 20-40 s wall clock.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flightstack.commands.sitl import free_port
+
+pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(240)]
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_sitl_cli_ardupilot_wall_guided_takeoff_track_land(tmp_path, headless_cli_env):
+    save = tmp_path / "out"
+    res = tmp_path / "result.json"
+    cmd = [sys.executable, "-m", "flightstack.cli", "sitl", "--scenario", "wall", "--autopilot", "ardupilot",
+           "--headless", "--save", str(save), "--result-json", str(res), "--planner", "scale_admm",
+           "--planner-option", "budget_s=0.06", "--zenoh-port", str(free_port(socket.SOCK_STREAM))]
+    out_path, err_path = tmp_path / "sitl.out", tmp_path / "sitl.err"
+    with open(out_path, "w") as fo, open(err_path, "w") as fe:  # files, not pipes: nothing can block the run
+        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, text=True, env=headless_cli_env, cwd=REPO)
+        try:
+            proc.wait(timeout=200)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+    out, err = out_path.read_text(), err_path.read_text()
+    r = json.loads(res.read_text())
+    work = save / "sitl"
+    # the onboard process ran with the ArduPilot link profile, the autopilot with the ArduCopter personality
+    assert 'autopilot = "ardupilot"' in (work / "onboard.toml").read_text()
+    ap = json.loads((work / "autopilot" / "autopilot.json").read_text())
+    assert ap["personality"] == "ardupilot", ap.get("personality")
+    events = ap["events"]
+    modes = [e["new"] for e in events if e["event"] == "mode"]
+    assert modes[:1] == ["GUIDED"], modes  # the onboard selected GUIDED (its offboard mode) first
+    kinds = [e["event"] for e in events]
+    assert kinds.count("armed") == 1 and "takeoff_complete" in kinds, kinds
+    assert ap["takeoffs_interrupted"] == 0  # the commander held its setpoints until the takeoff was complete
+    assert ap["stream_rates_hz"]["LOCAL_POSITION_NED"] == pytest.approx(30.0)  # the onboard's stream requests
+    assert ap["stream_rates_hz"]["ATTITUDE"] == pytest.approx(30.0)
+    onboard_log = (work / "onboard.log").read_text()
+    assert "TAKEOFF -> TRACK" in onboard_log and "command ('takeoff', " in onboard_log
+    assert r["max_setpoint_gap_s"] is not None and r["max_setpoint_gap_s"] < 0.5, r["max_setpoint_gap_s"]
+    if "FAILSAFE (planner)" in onboard_log and (r["collision"] or not r["reached_goal"]):
+        # the planner's known local minimum in front of the wall (tests/test_sitl.py reports the same for PX4 after
+        # a failsafe hold): every link/autopilot assertion above passed; measured 1 such run in 9 on 2 cores
+        pytest.xfail(f"known planner problem after a planner failsafe in front of the wall: collision "
+                     f"{r['collision_event']}, goal reached {r['reached_goal']}")
+    # judged like the PX4 flight: collision-free by the exact test, goal reached, NAV_LAND, disarmed on landing
+    assert r["collision"] is False, r["collision_event"]
+    from sim.flight_io import load_trajectory, recheck
+
+    rc = recheck(save)
+    assert not rc.collision, rc.to_dict()
+    pos = load_trajectory(save)["pos_enu"]
+    assert pos[:, 2].max() > 0.8 and pos[-1, 2] < 0.1 and r["landed"]
+    k = int(np.argmin(np.abs(pos[:, 1] - 5.0)))  # passed the wall (x -2.1..0.9, y 4.85..5.15, z 0..2) beside it
+    assert pos[k, 0] > 0.9 or pos[k, 0] < -2.1 or pos[k, 2] > 2.0, pos[k]
+    assert r["reached_goal"] and r["success"] and proc.returncode == 0, out + err[-3000:]
+    assert "SUCCESS" in out
+    assert modes[-1] == "LAND", modes  # MAV_CMD_NAV_LAND at the goal
+    assert [e["reason"] for e in events if e["event"] == "disarmed"] == ["landed"]  # LAND: the land detector
