@@ -81,7 +81,7 @@ DEFAULT_COST_WEIGHTS: dict[str, tuple[float, ...]] = {
 }
 #: Plan statuses that may reach the vehicle.
 _USABLE = {PlanStatus.CONVERGED, PlanStatus.MAX_ITERATIONS, PlanStatus.DEADLINE, PlanStatus.FALLBACK_SHIFTED,
-           PlanStatus.FALLBACK_BRAKE}
+           PlanStatus.FALLBACK_BRAKE, PlanStatus.TRUNCATED}
 
 
 class LockstepError(ValueError):

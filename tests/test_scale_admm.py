@@ -386,3 +386,29 @@ def test_config_rejects_out_of_range_fields_naming_them(field, value, expect) ->
     with pytest.raises(ValueError, match=rf"ScaleADMMConfig\.{field}: .*expected .*{re.escape(expect)}"):
         ScaleADMMConfig(**{field: value})
     assert ScaleADMMConfig(budget_s=30).budget_s == 30  # ints are fine where floats are expected
+
+
+def test_unsafe_plan_is_truncated_to_its_safe_part_with_a_braking_tail() -> None:
+    """A plan that flies into a wall late in the horizon: the fallback keeps its first steps (identical states)
+    and brakes from there; the result is collision-free by the HiGHS reference, and its status says so."""
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0))
+    wall = [Polytope.box((2.0, 0.15, 2.0), (0.0, 2.4, 1.0), name="wall")]  # across +y, face 2.25 m ahead
+    s0 = np.array([0.0, 0.0, 1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0])
+    u = np.tile(pl.model.hover_input().numpy(), (pl.horizon, 1))  # coast at 2 m/s: touches the wall after ~1 s
+    states = pl.model.rollout_np(s0, u)
+    geom = pl._geometry(wall)
+    report = pl._check(states, geom)
+    assert not report.safe
+    k_safe = int(np.flatnonzero(report.alpha_steps[1:] < 1.0)[0])
+    out = pl._truncated(states, u, report, geom)
+    assert out is not None
+    st, uu, rep, j = out
+    assert rep.safe and 1 <= j <= k_safe and st.shape == states.shape and uu.shape == u.shape
+    np.testing.assert_allclose(st[: j + 1], states[: j + 1])  # the plan itself up to step j
+    np.testing.assert_allclose(pl.model.rollout_np(s0, uu), st, atol=1e-9)  # dynamically consistent
+    assert _exact_alpha(pl, wall, st).min() >= 1.0
+    assert np.linalg.norm(st[-1, 3:6]) < 0.5  # braked
+    st2, _, status, rep2, msg = pl._fallback(s0, 0.0, geom, (states, u, report))
+    expected = PlanStatus.TRUNCATED if j >= (pl.horizon + 1) // 2 else PlanStatus.FALLBACK_BRAKE
+    assert status == expected and rep2.safe and "the new plan for" in msg, msg
+    assert not PlanStatus.TRUNCATED.is_fallback

@@ -41,14 +41,11 @@ def armed_events(r: dict) -> list[dict]:
     return [e for e in r["autopilot_events"] if e["event"] == "armed"]
 
 
-def assert_safe_end(r: dict, *, resume_collision_known: bool = False) -> None:
+def assert_safe_end(r: dict) -> None:
     """No collision (exact test on the ground truth), armed once, and the vehicle landed or holding.
 
-    ``resume_collision_known``: the flight resumes tracking from a hover in front of the wall (after a failsafe
-    hold or a restart in the air). There the planner's plans were measured to make the vehicle clip the wall in
-    about half of the runs on a 2-core machine (open planner problem, reported on the MPC/SITL issues). Such a
-    collision is reported as XFAIL naming the contact, after every other assertion of the test has passed;
-    call this last.
+    (Until the landing-spot check, a stop request while the vehicle crossed over the wall made it land on the
+    wall's top: that was the "collision after resuming in front of the wall" these fault tests used to report.)
     """
     assert r["problems"] == [], r["problems"]
     assert len(armed_events(r)) == 1, armed_events(r)
@@ -56,8 +53,6 @@ def assert_safe_end(r: dict, *, resume_collision_known: bool = False) -> None:
     if final["landed_state"] != "ON_GROUND":
         assert final["mode"] in ("HOLD", "POSCTL", "OFFBOARD", "LAND"), final
         assert final["pos_enu_m"][2] > 0.3, final
-    if r["collision"] and resume_collision_known:
-        pytest.xfail(f"known planner problem: collision after resuming in front of the wall: {r['collision_event']}")
     assert r["collision"] is False, r["collision_event"]
 
 
@@ -111,14 +106,10 @@ def test_sitl_cli_wall_takeoff_track_avoid_land(tmp_path, headless_cli_env):
     _check_bus_and_recording(r, save / "sitl" / "flight.rrd")
     assert r["reached_goal"] and r["nav_time_s"] is not None and np.isfinite(r["cost"])
     assert "SUCCESS" in out
-    # issue requirement: 10 Hz loop deadline misses < 1% on this machine. Measured 1.3-2.1% on the 2-core machine
-    # (the planner overruns budget_s while escaping the wall's local minimum; open planner problem). Checked last:
-    # everything above is a hard assertion; a miss rate over 1% is reported as XFAIL with the measured value, a
-    # rate over 5% fails.
+    # issue requirement: 10 Hz loop deadline misses < 1% on this machine (the escape now shares budget_s; measured
+    # 0 of ~180 ticks)
     miss = r["deadline_miss_fraction"]
-    assert miss < 0.05, (r["deadline_misses"], r["loop_iterations"])
-    if miss >= 0.01:
-        pytest.xfail(f"known: deadline misses {r['deadline_misses']}/{r['loop_iterations']} = {miss:.1%} >= 1%")
+    assert miss < 0.01, (r["deadline_misses"], r["loop_iterations"])
 
 
 def _listen_as_outside_tool(endpoint: str, proc: subprocess.Popen, max_s: float = 200.0) -> dict:
@@ -187,7 +178,7 @@ def test_sitl_telemetry_freeze_stale_obstacles_link_loss_and_return(tmp_path):
     assert r["relay"]["down_dropped"] > 0 and r["relay"]["up_dropped"] > 0
     assert r["landed"] and r["onboard_exit_code"] in (0, 1)
     assert "flightstack run: " in _onboard_log(r).splitlines()[-1]
-    assert_safe_end(r, resume_collision_known=True)
+    assert_safe_end(r)
 
 
 def test_sitl_pilot_start_then_pilot_mode_change_stops_commanding(tmp_path):
@@ -227,7 +218,7 @@ def test_sitl_crash_restart_in_air_resumes_without_rearming_then_sigterm_lands(t
     assert "FAILSAFE/stop_requested" in tr or "goal" in r["onboard_outcome"], tr
     assert r["onboard_exit_code"] == 0 and ("stop request" in r["onboard_outcome"] or "goal" in r["onboard_outcome"])
     assert r["landed"] and not r["autopilot_final"]["armed"]
-    assert_safe_end(r, resume_collision_known=True)
+    assert_safe_end(r)
 
 
 def test_sitl_unsafe_plans_hold_then_land(tmp_path):

@@ -35,6 +35,7 @@ class PlanStatus(enum.IntEnum):
     FALLBACK_SHIFTED = 3  # the new plan was unsafe or failed; previous plan shifted by one step
     FALLBACK_BRAKE = 4  # no safe plan: braking trajectory
     FAILED = 5  # nothing usable (should not reach the vehicle)
+    TRUNCATED = 6  # the new plan up to its last safe step (at least half the horizon), then a braking tail
 
     @property
     def is_fallback(self) -> bool:

@@ -122,7 +122,8 @@ _CONFIG_RANGES: tuple[tuple[tuple[str, ...], bool, float, bool, str], ...] = (
     (("horizon", "escape_after", "escape_iterations", "safety_substeps", "max_iterations"), True, 1, False,
      "an int >= 1"),
     (("max_obstacles",), True, 0, False, "an int >= 0"),
-    (("dt_s", "sigma", "budget_s", "model_tau_att_s", "model_max_tilt_rad", "escape_lag_m", "escape_progress_m",
+    (("dt_s", "sigma", "budget_s", "model_tau_att_s", "model_max_tilt_rad", "model_max_speed_xy_mps",
+      "model_max_speed_z_mps", "escape_lag_m", "escape_progress_m",
       "escape_motion_m", "escape_clearance_m", "escape_max_offset_m", "escape_budget_s", "escape_gain"),
      False, 0.0, True, "a finite number > 0"),
     (("eps_pri", "eps_dual", "alpha_margin", "safety_margin", "safety_lp_band", "obstacle_inflation_m",
@@ -169,6 +170,10 @@ class ScaleADMMConfig:
     obstacle_inflation_m: float = 0.1
     warm_start: bool = True
     state_bounds: bool = True
+    # soft speed/tilt bounds (l1 + l2 penalised slacks) keep the state QP feasible when the measured state is outside
+    # the box, but flew worse in the paper world (8 seeds, compute_scale 1: 1/8 successes against 5/8 with hard
+    # bounds: the plans then overshoot the speed limit), so hard is the default
+    soft_state_bounds: bool = False
     dtype: str = "float64"
     device: str = "cpu"
     lemke_fallback: bool = True  # piqp re-solve of uncertified dual QPs inside solve_dual_qps
@@ -204,6 +209,8 @@ class ScaleADMMConfig:
     model_tau_att_s: float = 0.15
     model_drag_per_s: float = 0.1
     model_max_tilt_rad: float = math.radians(35.0)
+    model_max_speed_xy_mps: float = 6.0  # per axis (east, north); soft bound, see soft_state_bounds
+    model_max_speed_z_mps: float = 3.0
 
     def __post_init__(self) -> None:
         def bad(name: str, expect: str) -> None:
@@ -373,7 +380,8 @@ class ScaleADMMPlanner:
             dt_s=cfg.dt_s,
             tau_att_s=cfg.model_tau_att_s,
             drag_per_s=cfg.model_drag_per_s,
-            limits=QuadrotorLimits(max_tilt_rad=cfg.model_max_tilt_rad),
+            limits=QuadrotorLimits(max_tilt_rad=cfg.model_max_tilt_rad, max_speed_xy_mps=cfg.model_max_speed_xy_mps,
+                                   max_speed_z_mps=cfg.model_max_speed_z_mps),
         )
         if abs(self.model.dt_s - cfg.dt_s) > 1e-12:
             raise ValueError(f"model.dt_s {self.model.dt_s} differs from ScaleADMMConfig.dt_s {cfg.dt_s}")
@@ -403,6 +411,7 @@ class ScaleADMMPlanner:
             u_max=u_max,
             u_hover=self.model.hover_input().numpy(),
             R_du=None if cfg.R_du is None else np.asarray(cfg.R_du, float),
+            soft_state_bounds=cfg.soft_state_bounds,
             eps_abs=cfg.qp_eps_abs,
             eps_rel=cfg.qp_eps_rel,
         )
@@ -497,9 +506,10 @@ class ScaleADMMPlanner:
                     plan_status, message, failure = status, "", ""
                     self.last_iterate = it
                     self._stall_pos.clear()
-        if message:  # fallback: previous plan shifted, else brake
+        if message:  # fallback: the new plan truncated to its safe part, else previous plan shifted, else brake
             t_fb0 = time.perf_counter()
-            states, inputs, plan_status, report, fb_msg = self._fallback(s0_np, state.t_s, geom)
+            new_plan = None if failure else (states, inputs, report)
+            states, inputs, plan_status, report, fb_msg = self._fallback(s0_np, state.t_s, geom, new_plan)
             message = f"{message}; {fb_msg}"
             t_safety += time.perf_counter() - t_fb0
             logger.warning("scale_admm: %s", message)
@@ -1112,16 +1122,50 @@ class ScaleADMMPlanner:
             it.active_mask = am.reshape(-1)
         return it
 
+    def _truncated(
+        self, states: np.ndarray, inputs: np.ndarray, report: SafetyReport, geom: _Geometry
+    ) -> tuple[np.ndarray, np.ndarray, SafetyReport, int] | None:
+        """The unsafe new plan followed up to step ``j`` and then braked (:func:`brake_trajectory` from its state
+        at ``j``), for the largest ``j`` (among the last safe step, half of it, and 1) that makes the whole
+        trajectory safe; ``(states, inputs, report, j)`` or None. An ADMM plan that has not converged by the
+        deadline is often unsafe only near the end of the horizon (an obstacle that has just come into it): its
+        first part is still the best motion there is, and the braking tail keeps a safe stop in reserve."""
+        T = self.horizon
+        bad = np.flatnonzero(report.alpha_steps[1:] < 1.0 + self.config.safety_margin)
+        if bad.size == 0 or not np.all(np.isfinite(states)):
+            return None
+        k_safe = int(bad[0])  # states[0..k_safe] and the intervals between them are safe
+        for j in sorted({k_safe, k_safe // 2, 1}, reverse=True):
+            if j < 1:
+                continue
+            xs_b, us_b = brake_trajectory(self.model, states[j], T - j)
+            st = np.concatenate([states[: j + 1], xs_b[1:]])
+            u = np.concatenate([inputs[:j], us_b])
+            rep = self._timed_check(st, geom)
+            if rep.safe:
+                return st, u, rep, j
+        return None
+
     def _fallback(
-        self, s0: np.ndarray, t_s: float, geom: _Geometry
+        self, s0: np.ndarray, t_s: float, geom: _Geometry,
+        new_plan: tuple[np.ndarray, np.ndarray, SafetyReport | None] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, PlanStatus, SafetyReport, str]:
-        """Previous plan shifted (if it is still safe from the current state), else a braking trajectory.
+        """The new (unsafe) plan truncated to its safe part with a braking tail (:meth:`_truncated`; status
+        TRUNCATED when it keeps at least half the horizon), else the previous plan shifted (if it is still safe
+        from the current state), else a braking trajectory (or the truncation, when it keeps less).
 
         When neither is safe, the one whose first unsafe step comes later (then: the larger min alpha*) is sent,
         and the message says NOT SAFE: it leaves the most time for the next plans.
         """
         T = self.horizon
         thr = 1.0 + self.config.safety_margin
+        trunc = None
+        if new_plan is not None and new_plan[2] is not None:
+            trunc = self._truncated(new_plan[0], new_plan[1], new_plan[2], geom)
+            if trunc is not None and trunc[3] >= (T + 1) // 2:
+                st, u, rep, j = trunc
+                msg = f"fallback: the new plan for {j} steps, then braking ({rep.message})"
+                return st, u, PlanStatus.TRUNCATED, rep, msg
         prev = self._last_plan
         shifted = None
         if prev is not None and prev.horizon == T:
@@ -1139,6 +1183,10 @@ class ScaleADMMPlanner:
                 shifted_msg = f"previous plan too old ({k} steps)"
         else:
             shifted_msg = "no previous plan"
+        if trunc is not None:  # the new plan's first steps, then braking: safe, and closer to the plan than braking now
+            st, u, rep, j = trunc
+            msg = f"{shifted_msg}; fallback: the new plan for {j} steps, then braking ({rep.message})"
+            return st, u, PlanStatus.FALLBACK_BRAKE, rep, msg
         st, u = brake_trajectory(self.model, s0, T)
         rep = self._timed_check(st, geom)
         if not rep.safe and shifted is not None:
