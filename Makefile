@@ -23,3 +23,4 @@ lint: $(STAMP)
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q
+	tools/check_rerun039.sh $(VENV)
