@@ -166,3 +166,17 @@ def test_cli_rejects_bad_options_and_handles_sigint(tmp_path):
     assert summary["config"]["start_enu_m"] == [1.0, 2.0, 0.0]
     assert summary["config"]["wind_enu_mps"] == [0.5, 0.0, 0.0]
     assert summary["final"]["pos_enu_m"][:2] == pytest.approx([1.0, 2.0], abs=1e-3)  # on the ground, disarmed
+
+
+def test_truth_close_is_bounded_so_a_hung_session_cannot_keep_the_autopilot_alive():
+    """The autopilot saves its record before closing the Zenoh truth feed, and gives that close a bounded time."""
+    import threading
+
+    from flightstack.commands.sim_autopilot import _close_within
+
+    release = threading.Event()
+    t0 = time.monotonic()
+    assert _close_within(lambda: release.wait(10.0), 0.2) is False  # hangs: reported after the bound
+    assert time.monotonic() - t0 < 2.0
+    release.set()
+    assert _close_within(lambda: None, 1.0) is True

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
+import threading
+from collections.abc import Callable
 
 logger = logging.getLogger(__name__)
 
@@ -119,10 +122,26 @@ def run(args: argparse.Namespace) -> int:
     try:
         ap.run(duration_s=args.duration)
     finally:
-        if truth is not None:
-            truth.close()
+        # the record first: a Zenoh session that hangs in close() (seen once: the process ignored SIGTERM for 20 s)
+        # must not lose the ground truth the tests judge the flight on
         if args.save:
             ap.save(args.save)
             sys.stdout.write(f"sim-autopilot: saved {args.save}\n")
             sys.stdout.flush()
+        if truth is not None and not _close_within(truth.close, CLOSE_TIMEOUT_S):
+            sys.stderr.write(f"sim-autopilot: the Zenoh truth feed did not close within {CLOSE_TIMEOUT_S:g} s; "
+                             "exiting without it\n")
+            sys.stderr.flush()
+            os._exit(0)  # the record is saved; do not wait for the session's threads
     return 0
+
+
+CLOSE_TIMEOUT_S = 5.0
+
+
+def _close_within(close: Callable[[], None], timeout_s: float) -> bool:
+    """Run ``close`` on a daemon thread; True when it returned within ``timeout_s``."""
+    t = threading.Thread(target=close, name="truth-close", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    return not t.is_alive()
