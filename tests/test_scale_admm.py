@@ -390,8 +390,9 @@ def test_config_rejects_out_of_range_fields_naming_them(field, value, expect) ->
 
 def test_unsafe_plan_is_truncated_to_its_safe_part_with_a_braking_tail() -> None:
     """A plan that flies into a wall late in the horizon: the fallback keeps its first steps (identical states)
-    and brakes from there; the result is collision-free by the HiGHS reference, and its status says so."""
-    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0))
+    and brakes from there; the result is collision-free by the HiGHS reference, and its status says so (opt-in:
+    ``truncate_unsafe_plans``; off, the fallback is the shifted plan or braking from now)."""
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, truncate_unsafe_plans=True))
     wall = [Polytope.box((2.0, 0.15, 2.0), (0.0, 2.4, 1.0), name="wall")]  # across +y, face 2.25 m ahead
     s0 = np.array([0.0, 0.0, 1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0])
     u = np.tile(pl.model.hover_input().numpy(), (pl.horizon, 1))  # coast at 2 m/s: touches the wall after ~1 s
@@ -412,3 +413,6 @@ def test_unsafe_plan_is_truncated_to_its_safe_part_with_a_braking_tail() -> None
     expected = PlanStatus.TRUNCATED if j >= (pl.horizon + 1) // 2 else PlanStatus.FALLBACK_BRAKE
     assert status == expected and rep2.safe and "the new plan for" in msg, msg
     assert not PlanStatus.TRUNCATED.is_fallback
+    off = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0))
+    _, _, status_off, _, msg_off = off._fallback(s0, 0.0, off._geometry(wall), (states, u, report))
+    assert status_off == PlanStatus.FALLBACK_BRAKE and "the new plan for" not in msg_off, msg_off

@@ -174,6 +174,10 @@ class ScaleADMMConfig:
     # the box, but flew worse in the paper world (8 seeds, compute_scale 1: 1/8 successes against 5/8 with hard
     # bounds: the plans then overshoot the speed limit), so hard is the default
     soft_state_bounds: bool = False
+    # fallback: the unsafe new plan cut to its last safe step plus a braking tail, tried before the shifted previous
+    # plan (PlanStatus.TRUNCATED). Off: with it the deterministic paper flight seed 2 (budget 30 s, no latency)
+    # collided, without it seeds 0-2 reach the goal; its effect with real latency is not measured separately
+    truncate_unsafe_plans: bool = False
     dtype: str = "float64"
     device: str = "cpu"
     lemke_fallback: bool = True  # piqp re-solve of uncertified dual QPs inside solve_dual_qps
@@ -1160,7 +1164,7 @@ class ScaleADMMPlanner:
         T = self.horizon
         thr = 1.0 + self.config.safety_margin
         trunc = None
-        if new_plan is not None and new_plan[2] is not None:
+        if self.config.truncate_unsafe_plans and new_plan is not None and new_plan[2] is not None:
             trunc = self._truncated(new_plan[0], new_plan[1], new_plan[2], geom)
             if trunc is not None and trunc[3] >= (T + 1) // 2:
                 st, u, rep, j = trunc
