@@ -403,16 +403,16 @@ def test_unsafe_plan_is_truncated_to_its_safe_part_with_a_braking_tail() -> None
     k_safe = int(np.flatnonzero(report.alpha_steps[1:] < 1.0)[0])
     out = pl._truncated(states, u, report, geom)
     assert out is not None
-    st, uu, rep, j = out
+    (st, uu), rep, j = out
     assert rep.safe and 1 <= j <= k_safe and st.shape == states.shape and uu.shape == u.shape
     np.testing.assert_allclose(st[: j + 1], states[: j + 1])  # the plan itself up to step j
     np.testing.assert_allclose(pl.model.rollout_np(s0, uu), st, atol=1e-9)  # dynamically consistent
     assert _exact_alpha(pl, wall, st).min() >= 1.0
     assert np.linalg.norm(st[-1, 3:6]) < 0.5  # braked
-    st2, _, status, rep2, msg = pl._fallback(s0, 0.0, geom, (states, u, report))
+    st2, _, status, rep2, msg, _ = pl._fallback(s0, 0.0, geom, (states, u, report))
     expected = PlanStatus.TRUNCATED if j >= (pl.horizon + 1) // 2 else PlanStatus.FALLBACK_BRAKE
     assert status == expected and rep2.safe and "the new plan for" in msg, msg
     assert not PlanStatus.TRUNCATED.is_fallback
     off = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0))
-    _, _, status_off, _, msg_off = off._fallback(s0, 0.0, off._geometry(wall), (states, u, report))
+    _, _, status_off, _, msg_off, _ = off._fallback(s0, 0.0, off._geometry(wall), (states, u, report))
     assert status_off == PlanStatus.FALLBACK_BRAKE and "the new plan for" not in msg_off, msg_off

@@ -259,6 +259,29 @@ def test_bad_data_raises_clear_errors():
     assert qp.solve(s0, A, B, c, ref).solved
 
 
+def _clarabel_box_qp(s0, A, B, c, ref, lo, hi, soft: bool = False):
+    """Independent reference: the tracking QP with per-step state bounds ``lo, hi (T, 9)`` (finite entries only;
+    ``soft``: l1 + l2 penalised slacks as StateInputQP's soft bounds) in cvxpy + clarabel; ``(s, u, slack, value)``."""
+    u_min, u_max = MODEL.input_bounds()
+    fin = np.isfinite(MODEL.state_bounds()[1])
+    s = cp.Variable((T + 1, 9))
+    u = cp.Variable((T, 4))
+    e = cp.Variable((T, int(fin.sum())), nonneg=True) if soft else None
+    slack = e if soft else 0.0
+    cons = [s[0] == s0, u <= u_max, u >= u_min, s[1:, fin] <= hi[:, fin] + slack, s[1:, fin] >= lo[:, fin] - slack]
+    cost = 1e3 * cp.sum(e) + 1e2 * cp.sum_squares(e) if soft else 0
+    for t in range(T):
+        cons.append(s[t + 1] == A[t] @ s[t] + B[t] @ u[t] + c[t])
+        cost += cp.sum(cp.multiply(Q_T if t == T - 1 else Q_S, cp.square(s[t + 1] - ref[t + 1])))
+        cost += cp.sum(cp.multiply(Q_U, cp.square(u[t] - UH)))
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    prob.solve(
+        solver=cp.CLARABEL, canon_backend=cp.SCIPY_CANON_BACKEND, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10
+    )
+    assert prob.status == cp.OPTIMAL
+    return s.value, u.value, None if e is None else e.value, prob.value
+
+
 def _soft_qp() -> StateInputQP:
     s_min, s_max = MODEL.state_bounds()
     u_min, u_max = MODEL.input_bounds()
@@ -293,21 +316,42 @@ def test_soft_bounds_recover_infeasible_start_and_match_clarabel():
     assert np.all(over <= res.state_slack + 1e-7)
     # independent: the same soft-constrained QP in cvxpy + clarabel
     fin = np.isfinite(s_max)
-    s = cp.Variable((T + 1, 9))
-    u = cp.Variable((T, 4))
-    e = cp.Variable((T, int(fin.sum())), nonneg=True)
-    cons = [s[0] == s0, u <= u_max, u >= u_min, s[1:, fin] <= s_max[fin] + e, s[1:, fin] >= s_min[fin] - e]
-    cost = 1e3 * cp.sum(e) + 1e2 * cp.sum_squares(e)
-    for t in range(T):
-        cons.append(s[t + 1] == A[t] @ s[t] + B[t] @ u[t] + c[t])
-        cost += cp.sum(cp.multiply(Q_T if t == T - 1 else Q_S, cp.square(s[t + 1] - ref[t + 1])))
-        cost += cp.sum(cp.multiply(Q_U, cp.square(u[t] - UH)))
-    prob = cp.Problem(cp.Minimize(cost), cons)
-    prob.solve(
-        solver=cp.CLARABEL, canon_backend=cp.SCIPY_CANON_BACKEND, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10
-    )
-    assert prob.status == cp.OPTIMAL
-    np.testing.assert_allclose(res.states, s.value, atol=1e-5)
-    np.testing.assert_allclose(res.inputs, u.value, atol=1e-4)  # the last inputs are weakly determined
-    np.testing.assert_allclose(res.state_slack[:, fin], e.value, atol=1e-5)
-    assert res.objective == pytest.approx(prob.value, rel=1e-6)
+    s, u, e, value = _clarabel_box_qp(s0, A, B, c, ref, np.tile(s_min, (T, 1)), np.tile(s_max, (T, 1)), soft=True)
+    np.testing.assert_allclose(res.states, s, atol=1e-5)
+    np.testing.assert_allclose(res.inputs, u, atol=1e-4)  # the last inputs are weakly determined
+    np.testing.assert_allclose(res.state_slack[:, fin], e, atol=1e-5)
+    assert res.objective == pytest.approx(value, rel=1e-6)
+
+
+def test_bound_recovery_relaxes_violated_bounds_and_matches_clarabel():
+    """s0 above the speed box: plain hard bounds are infeasible; with ``bound_recovery`` the violated bound is
+    relaxed to ``s0 - (t - 1) * rate`` (never tighter than the box) and the result is the clarabel solution of that
+    relaxed QP; the next solve from a state inside the box uses the plain bounds again."""
+    s0, A, B, c, ref = _problem(seed=8)
+    s0[3] = 8.0  # above the 6 m/s limit
+    s_min, s_max = MODEL.state_bounds()
+    u_min, u_max = MODEL.input_bounds()
+    rate = np.full(9, 0.3)
+    qp = StateInputQP(T, Q_s=Q_S, Q_u=Q_U, Q_terminal=Q_T, u_hover=UH, s_min=s_min, s_max=s_max, u_min=u_min,
+                      u_max=u_max, bound_recovery=rate)
+    assert not _qp(bounds=True).solve(s0, A, B, c, ref).solved
+    res = qp.solve(s0, A, B, c, ref)
+    assert res.solved, res.status
+    assert qp.n_relaxed == 1
+    t = np.arange(T)
+    hi_v = np.maximum(s_max[3], s0[3] - t * 0.3)  # the relaxed bound on v_east at s_1..s_T
+    assert np.all(res.states[1:, 3] <= hi_v + 1e-7)
+    assert res.states[-1, 3] <= s_max[3] + 1e-7  # back inside the box by the end of the horizon
+    hi = np.tile(s_max, (T, 1))
+    hi[:, 3] = hi_v
+    s, _, _, value = _clarabel_box_qp(s0, A, B, c, ref, np.tile(s_min, (T, 1)), hi)
+    np.testing.assert_allclose(res.states, s, atol=1e-5)
+    assert res.objective == pytest.approx(value, rel=1e-6)
+    # back inside the box: the plain bounds again (the same answer as a QP without recovery)
+    s1, A1, B1, c1, ref1 = _problem(seed=9)
+    again = qp.solve(s1, A1, B1, c1, ref1)
+    plain = _qp(bounds=True).solve(s1, A1, B1, c1, ref1)
+    assert again.solved and plain.solved and qp.n_relaxed == 1
+    np.testing.assert_allclose(again.states, plain.states, atol=1e-6)
+    with pytest.raises(StateQPError, match="bound_recovery"):
+        StateInputQP(T, Q_s=Q_S, Q_u=Q_U, bound_recovery=np.zeros(9))

@@ -56,6 +56,18 @@ stays selectable; measured on closed-loop lockstep flights with the rotorpy plan
   The escape shares ``budget_s``: on a tick where it can fire the plain ADMM stops at ``1 - escape_share`` of the
   budget and the candidates split the rest (rotating order across ticks when time runs out), so plan() never
   overruns its budget because of it (measured before: up to 211 ms for 4 candidates of 50 ms each).
+- opt-in, committed trajectories (``stop_check``, :mod:`flightstack.planners.contingency`): a plan is accepted only when
+  it, followed by ``stop_steps`` steps of braking from its last state, is collision-free; that whole trajectory is
+  committed, and when a later tick has no usable plan the fallback is the committed trajectory's remainder (its
+  states, re-checked against the obstacles seen since) rather than braking from scratch. Measured before: in the
+  paper world most collisions happened while braking from scratch, with that braking trajectory itself unsafe.
+- opt-in, reference governor (``reference_lead_s``, :mod:`flightstack.planners.reference_governor`): the time-indexed
+  reference is tracked from at most ``reference_lead_s`` ahead of the vehicle's projection onto it, so a vehicle
+  that fell behind (detour, fallback, escape) does not sprint to catch up (measured before: 9-14 m/s against a
+  4 m/s reference, with most collisions at those speeds).  These three did not raise the paper-world success rate
+  (see ``stop_check``'s comment for the measurement), so the defaults stay as benchmarked.
+- opt-in, ``bound_recovery_mps2_radps``: a measured state outside the model's speed/tilt box makes the hard-bounded state
+  QP infeasible (every such tick was a fallback); the violated bounds are relaxed to what the state can reach.
 - the prediction model's attitude time constant / drag are config fields (``model_tau_att_s``,
   ``model_drag_per_s``, defaults = QuadrotorModel's 0.15 s and 0.1 /s). One-step prediction errors against the
   rotorpy plant (paper world seed 2, 250 plans): tau 0.15 s / drag 0.1: velocity median 0.11 m/s (p95 0.18), roll
@@ -94,7 +106,9 @@ from flightstack.planners.base import (
     VehicleState,
     obstacle_snapshot,
 )
+from flightstack.planners.contingency import CommittedTrajectory, with_stop
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
+from flightstack.planners.reference_governor import ReferenceGovernor, reference_window
 from flightstack.planners.safety import (
     ObstaclePack,
     PartsPack,
@@ -119,7 +133,8 @@ _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 # (field names, integer?, lower bound, bound excluded?, what is expected) checked by ScaleADMMConfig.__post_init__
 _CONFIG_RANGES: tuple[tuple[tuple[str, ...], bool, float, bool, str], ...] = (
-    (("horizon", "escape_after", "escape_iterations", "safety_substeps", "max_iterations"), True, 1, False,
+    (("horizon", "escape_after", "escape_iterations", "safety_substeps", "max_iterations", "stop_steps"), True, 1,
+     False,
      "an int >= 1"),
     (("max_obstacles",), True, 0, False, "an int >= 0"),
     (("dt_s", "sigma", "budget_s", "model_tau_att_s", "model_max_tilt_rad", "model_max_speed_xy_mps",
@@ -174,10 +189,24 @@ class ScaleADMMConfig:
     # the box, but flew worse in the paper world (8 seeds, compute_scale 1: 1/8 successes against 5/8 with hard
     # bounds: the plans then overshoot the speed limit), so hard is the default
     soft_state_bounds: bool = False
+    # hard state bounds that the measured state already violates (faster or more tilted than the model allows) are
+    # relaxed to what the state can reach at these rates (speed m/s^2, tilt rad/s), so the state QP stays feasible
+    # and slows the vehicle back into the box (before: "state QP primal_infeasible" and a fallback on every such
+    # tick); None = plain hard bounds
+    bound_recovery_mps2_radps: tuple[float, float] | None = None
     # fallback: the unsafe new plan cut to its last safe step plus a braking tail, tried before the shifted previous
     # plan (PlanStatus.TRUNCATED). Off: with it the deterministic paper flight seed 2 (budget 30 s, no latency)
     # collided, without it seeds 0-2 reach the goal; its effect with real latency is not measured separately
     truncate_unsafe_plans: bool = False
+    # committed trajectories (:mod:`flightstack.planners.contingency`): a plan is accepted only when it followed by
+    # ``stop_steps`` steps of braking from its last state is collision-free too; that whole trajectory is the
+    # fallback of the next ticks (its remainder, as verified), so a failing tick never has to brake from scratch
+    # Opt-in: over 40 paper seeds (compute_scale 1, with reference_lead_s 0.5, bound recovery and 4.5 / 2 m/s, 0.5 rad
+    # limits) 12/40 reached the goal against 14/40 for the defaults: the collisions moved from braking-from-scratch
+    # fallbacks to committed-trajectory fallbacks (the vehicle, after aggressive unconverged plans, leaves the
+    # committed states by 0.2-1 m)
+    stop_check: bool = False
+    stop_steps: int = 20
     dtype: str = "float64"
     device: str = "cpu"
     lemke_fallback: bool = True  # piqp re-solve of uncertified dual QPs inside solve_dual_qps
@@ -215,6 +244,11 @@ class ScaleADMMConfig:
     model_max_tilt_rad: float = math.radians(35.0)
     model_max_speed_xy_mps: float = 6.0  # per axis (east, north); soft bound, see soft_state_bounds
     model_max_speed_z_mps: float = 3.0
+    model_thrust_acc_range_mps2: tuple[float, float] = (0.3 * 9.80665, 2.0 * 9.80665)  # mass-normalised thrust
+    # reference governor (beyond the paper, :mod:`flightstack.planners.reference_governor`): the reference is
+    # tracked from at most this far (s, reference time) ahead of the vehicle's projection onto it, so a vehicle that
+    # fell behind does not sprint to catch up; None = the paper's time-indexed reference
+    reference_lead_s: float | None = None
 
     def __post_init__(self) -> None:
         def bad(name: str, expect: str) -> None:
@@ -242,6 +276,18 @@ class ScaleADMMConfig:
             bad("sensing_box_m", "3 positive sizes (m)")
         if self.dtype not in _DTYPES:
             bad("dtype", f"one of {sorted(_DTYPES)}")
+        thr = self.model_thrust_acc_range_mps2
+        if not (len(thr) == 2 and all(isinstance(x, int | float) and math.isfinite(x) for x in thr)
+                and 0 <= thr[0] < 9.80665 < thr[1]):
+            bad("model_thrust_acc_range_mps2", "(min, max) m/s^2 with 0 <= min < g < max")
+        rec = self.bound_recovery_mps2_radps
+        if rec is not None and not (len(rec) == 2 and all(isinstance(x, int | float) and math.isfinite(x) and x > 0
+                                                          for x in rec)):
+            bad("bound_recovery_mps2_radps", "None or 2 finite numbers > 0 (m/s^2, rad/s)")
+        lead = self.reference_lead_s
+        if lead is not None and (isinstance(lead, bool) or not isinstance(lead, int | float) or not math.isfinite(lead)
+                                 or lead < 0):
+            bad("reference_lead_s", "None or a finite number >= 0")
 
     @classmethod
     def paper_exact(cls, **changes: Any) -> ScaleADMMConfig:
@@ -250,7 +296,8 @@ class ScaleADMMConfig:
         samples only, and QuadrotorModel's own default time constant and drag. ``changes`` override fields."""
         m = QuadrotorModel()
         base = {"active_alpha": None, "obstacle_inflation_m": 0.0, "R_du": None, "escape": False,
-                "safety_substeps": 1, "model_tau_att_s": m.tau_att_s, "model_drag_per_s": m.drag_per_s}
+                "safety_substeps": 1, "reference_lead_s": None, "stop_check": False,
+                "model_tau_att_s": m.tau_att_s, "model_drag_per_s": m.drag_per_s}
         base.update(changes)
         return cls(**base)
 
@@ -385,7 +432,9 @@ class ScaleADMMPlanner:
             tau_att_s=cfg.model_tau_att_s,
             drag_per_s=cfg.model_drag_per_s,
             limits=QuadrotorLimits(max_tilt_rad=cfg.model_max_tilt_rad, max_speed_xy_mps=cfg.model_max_speed_xy_mps,
-                                   max_speed_z_mps=cfg.model_max_speed_z_mps),
+                                   max_speed_z_mps=cfg.model_max_speed_z_mps,
+                                   thrust_acc_min_mps2=float(cfg.model_thrust_acc_range_mps2[0]),
+                                   thrust_acc_max_mps2=float(cfg.model_thrust_acc_range_mps2[1])),
         )
         if abs(self.model.dt_s - cfg.dt_s) > 1e-12:
             raise ValueError(f"model.dt_s {self.model.dt_s} differs from ScaleADMMConfig.dt_s {cfg.dt_s}")
@@ -416,11 +465,16 @@ class ScaleADMMPlanner:
             u_hover=self.model.hover_input().numpy(),
             R_du=None if cfg.R_du is None else np.asarray(cfg.R_du, float),
             soft_state_bounds=cfg.soft_state_bounds,
+            bound_recovery=None if cfg.bound_recovery_mps2_radps is None else np.array(
+                [1.0] * 3 + [cfg.bound_recovery_mps2_radps[0] * cfg.dt_s] * 3
+                + [cfg.bound_recovery_mps2_radps[1] * cfg.dt_s] * 2 + [1.0]),
             eps_abs=cfg.qp_eps_abs,
             eps_rel=cfg.qp_eps_rel,
         )
         self._warm: ADMMState | None = None
         self._last_plan: Plan | None = None
+        self._committed: CommittedTrajectory | None = None  # the last trajectory sent, through its stop
+        self.governor = ReferenceGovernor(cfg.reference_lead_s)
         self.last_safety: SafetyReport | None = None
         self.last_iterate: ADMMState | None = None
         self._iter_times: deque[float] = deque(maxlen=32)
@@ -435,6 +489,8 @@ class ScaleADMMPlanner:
         """Forget warm-start data and the previous plan (new flight)."""
         self._warm = None
         self._last_plan = None
+        self._committed = None
+        self.governor.reset()
         self.last_safety = None
         self.last_iterate = None
         self._stall_pos.clear()
@@ -481,12 +537,18 @@ class ScaleADMMPlanner:
         plan_status = status
         message = ""
         report: SafetyReport | None = None
+        full: tuple[np.ndarray, np.ndarray] | None = None  # the plan through its verified stop (committed if sent)
         if failure:
             message = f"solver failure: {failure}"
         else:
             report = self._timed_check(states, geom)
             if not report.safe:
                 message = f"ADMM plan unsafe after {k_done} iterations ({status.name}): {report.message}"
+            else:
+                full, stop_rep = self._stopped(states, inputs, geom)
+                if full is None:
+                    message = (f"ADMM plan after {k_done} iterations ({status.name}) has no safe stop after its "
+                               f"horizon: {stop_rep.message}")
         t_safety = time.perf_counter() - t_safe0
         escape_note = ""
         if cfg.escape and geom.M > 0:
@@ -505,7 +567,7 @@ class ScaleADMMPlanner:
                 own_cost = self._tracking_cost(states, inputs, s_ref) if not message else math.inf
                 esc = self._escape(s0, s0_np, s_ref, geom, chosen, sel.keys, report, stats, own_cost, deadline_s)
                 if esc is not None:
-                    it, states, inputs, report, status, k_done, escape_note = esc
+                    it, states, inputs, report, status, k_done, escape_note, full = esc
                     dyn_defect = float(np.max(np.abs(states - it.states.detach().cpu().numpy())))
                     plan_status, message, failure = status, "", ""
                     self.last_iterate = it
@@ -513,7 +575,7 @@ class ScaleADMMPlanner:
         if message:  # fallback: the new plan truncated to its safe part, else previous plan shifted, else brake
             t_fb0 = time.perf_counter()
             new_plan = None if failure else (states, inputs, report)
-            states, inputs, plan_status, report, fb_msg = self._fallback(s0_np, state.t_s, geom, new_plan)
+            states, inputs, plan_status, report, fb_msg, full = self._fallback(s0_np, state.t_s, geom, new_plan)
             message = f"{message}; {fb_msg}"
             t_safety += time.perf_counter() - t_fb0
             logger.warning("scale_admm: %s", message)
@@ -523,6 +585,8 @@ class ScaleADMMPlanner:
             self._warm = it if cfg.warm_start else None
         if self._warm is not None:
             self._warm.t0_s = state.t_s
+        if full is not None:  # else (the committed remainder was sent) the committed trajectory stays
+            self._committed = CommittedTrajectory(state.t_s, self.dt_s, full[0], full[1])
         self.last_safety = report
         self._safety_time = t_safety
         total = time.perf_counter() - t_start
@@ -564,8 +628,9 @@ class ScaleADMMPlanner:
             "n_active_triples": stats.n_active_last,
             "residual_history": stats.history,
             "tracking_cost": self._tracking_cost(states, inputs, s_ref),
+            "reference_delay_s": self.governor.delay_s,
         }
-        self._last_plan = plan  # what the vehicle flies; the next fallback shifts it
+        self._last_plan = plan  # what the vehicle flies (its first input is the next plan's input-rate reference)
         return plan
 
     def _admm(
@@ -623,7 +688,7 @@ class ScaleADMMPlanner:
                     break
                 # time for one more iteration (this one, or the recent median if that is larger) plus the check
                 recent = float(np.median(self._iter_times)) if self._iter_times else dt_it
-                reserve = max(recent, dt_it) + self._safety_time_est()
+                reserve = max(recent, dt_it) + self._safety_time_est() * (2.0 if cfg.stop_check else 1.0)
                 if k_done < max_iterations and time.perf_counter() + reserve > deadline_s:
                     status = PlanStatus.DEADLINE
                     break
@@ -757,10 +822,12 @@ class ScaleADMMPlanner:
             states = rollout_np(self.model, s0_np, inputs)
             rep = self._timed_check(states, geom)
             cost = self._tracking_cost(states, inputs, s_ref)
-            tried.append(f"{label} ({k} it): cost {cost:.1f} {'safe' if rep.safe else 'unsafe'}")
-            if rep.safe and cost < best_cost:
+            full = self._stopped(states, inputs, geom)[0] if rep.safe and cost < best_cost else None
+            verdict = "unsafe" if not rep.safe else "safe" if full is not None or cost >= best_cost else "no safe stop"
+            tried.append(f"{label} ({k} it): cost {cost:.1f} {verdict}")
+            if full is not None:
                 best_cost = cost
-                best = (it, states, inputs, rep, status, k, label)
+                best = (it, states, inputs, rep, status, k, label, full)
         self._escape_next = start + n_tried
         self._escape_pending = n_tried < n and best is None
         own = "unsafe/failed" if not math.isfinite(own_cost) else f"{own_cost:.1f}"
@@ -768,10 +835,10 @@ class ScaleADMMPlanner:
         if best is None:
             logger.info("scale_admm: no escape candidate accepted%s", summary)
             return None
-        it, states, inputs, rep, status, k, label = best
+        it, states, inputs, rep, status, k, label, full = best
         self._escape_next = 0
         logger.info("scale_admm: escape candidate %s accepted%s", label, summary)
-        return it, states, inputs, rep, status, k, f"{summary}; took {label}"
+        return it, states, inputs, rep, status, k, f"{summary}; took {label}", full
 
     # ------------------------------------------------------------------ ADMM steps
     def active_triples(self, it: ADMMState, geom: _Geometry) -> torch.Tensor:
@@ -989,14 +1056,15 @@ class ScaleADMMPlanner:
         return r
 
     # ------------------------------------------------------------------ helpers
-    def _check(self, states: np.ndarray, geom: _Geometry) -> SafetyReport:
-        """The exact safety check; an error inside it counts as unsafe (reported, never raised)."""
+    def _check(self, states: np.ndarray, geom: _Geometry, t_offset_steps: int = 0) -> SafetyReport:
+        """The exact safety check of ``states`` (the first one at ``t_offset_steps`` steps after the state time);
+        an error inside it counts as unsafe (reported, never raised)."""
         cfg = self.config
         try:
             n_t, sub = states.shape[0], cfg.safety_substeps
             # moving obstacles: where they are at every checked pose (samples and sub-steps, as check_trajectory
             # interpolates the poses)
-            tr = geom.translations(geom.t0_s + self.dt_s * np.arange((n_t - 1) * sub + 1) / sub)
+            tr = geom.translations(geom.t0_s + self.dt_s * (t_offset_steps + np.arange((n_t - 1) * sub + 1) / sub))
             pack = (geom.check_pack or geom.obs_pack).with_translations(None)
             return check_trajectory(
                 self.parts_pack, pack, self.model, states, cfg.safety_margin,
@@ -1015,10 +1083,10 @@ class ScaleADMMPlanner:
         """Expected duration of one exact safety check (running mean of the measured ones)."""
         return getattr(self, "_check_s", 0.005)
 
-    def _timed_check(self, states: np.ndarray, geom: _Geometry) -> SafetyReport:
+    def _timed_check(self, states: np.ndarray, geom: _Geometry, t_offset_steps: int = 0) -> SafetyReport:
         """:meth:`_check`, timed for :meth:`_safety_time_est`."""
         t0 = time.perf_counter()
-        rep = self._check(states, geom)
+        rep = self._check(states, geom, t_offset_steps)
         dt = time.perf_counter() - t0
         self._check_s = dt if not hasattr(self, "_check_s") else 0.7 * self._check_s + 0.3 * dt
         return rep
@@ -1060,10 +1128,9 @@ class ScaleADMMPlanner:
         return grown
 
     def _reference(self, reference: Reference, t0_s: float, s0: np.ndarray) -> np.ndarray:
-        s_ref = reference.window(t0_s, self.dt_s, self.horizon + 1)
-        # unwrap the reference yaw to the branch nearest the current yaw
-        s_ref[:, YAW] += math.tau * round((s0[YAW] - s_ref[0, YAW]) / math.tau)
-        return s_ref
+        """The reference window ``(T+1, 9)`` from the governed reference time, yaw unwrapped near ``s0``'s."""
+        return reference_window(reference, t0_s, self.dt_s, self.horizon + 1, float(s0[YAW]), self.governor,
+                                s0[0:3])
 
     def _cold_iterate(self, s0: torch.Tensor, geom: _Geometry, keys: tuple[str, ...]) -> ADMMState:
         """Hover inputs rolled out from the measured state, zero multipliers."""
@@ -1126,89 +1193,119 @@ class ScaleADMMPlanner:
             it.active_mask = am.reshape(-1)
         return it
 
+    def _stopped(
+        self, states: np.ndarray, inputs: np.ndarray, geom: _Geometry, j: int | None = None
+    ) -> tuple[tuple[np.ndarray, np.ndarray] | None, SafetyReport | None]:
+        """The plan ``states (T+1, 9)``, ``inputs (T, 4)`` followed up to step ``j`` (default T; states[0..j]
+        already checked safe) and then braked (:func:`~flightstack.planners.contingency.with_stop`) for the rest of
+        the horizon plus ``stop_steps`` (``stop_check``; without it only up to the horizon). Returns
+        ``((states, inputs), report of the braking part)`` when that part is collision-free, else
+        ``(None, report)``; ``(plan, None)`` when there is nothing to brake (j = T without ``stop_check``)."""
+        cfg = self.config
+        T = inputs.shape[0]
+        j = T if j is None else j
+        n_brake = T - j + (cfg.stop_steps if cfg.stop_check else 0)
+        if n_brake == 0:
+            return (states, inputs), None
+        st, u = with_stop(self.model, states, inputs, j, n_brake)
+        rep = self._timed_check(st[j:], geom, j)
+        return ((st, u) if rep.safe else None), rep
+
     def _truncated(
         self, states: np.ndarray, inputs: np.ndarray, report: SafetyReport, geom: _Geometry
-    ) -> tuple[np.ndarray, np.ndarray, SafetyReport, int] | None:
-        """The unsafe new plan followed up to step ``j`` and then braked (:func:`brake_trajectory` from its state
-        at ``j``), for the largest ``j`` (among the last safe step, half of it, and 1) that makes the whole
-        trajectory safe; ``(states, inputs, report, j)`` or None. An ADMM plan that has not converged by the
-        deadline is often unsafe only near the end of the horizon (an obstacle that has just come into it): its
-        first part is still the best motion there is, and the braking tail keeps a safe stop in reserve."""
+    ) -> tuple[tuple[np.ndarray, np.ndarray], SafetyReport, int] | None:
+        """The new plan followed up to step ``j`` and then braked (:meth:`_stopped`), for the largest ``j`` among
+        its last safe step (one less when the horizon is safe but its stop is not), two thirds and one third of it,
+        and 1 that is collision-free through the stop; ``((states, inputs), report, j)`` or None. An ADMM plan that
+        has not converged by the deadline is often unsafe only near the end of the horizon (an obstacle that has
+        just come into it): its first part is still the best motion there is."""
         T = self.horizon
-        bad = np.flatnonzero(report.alpha_steps[1:] < 1.0 + self.config.safety_margin)
-        if bad.size == 0 or not np.all(np.isfinite(states)):
+        if not np.all(np.isfinite(states)):
             return None
-        k_safe = int(bad[0])  # states[0..k_safe] and the intervals between them are safe
-        for j in sorted({k_safe, k_safe // 2, 1}, reverse=True):
-            if j < 1:
-                continue
-            xs_b, us_b = brake_trajectory(self.model, states[j], T - j)
-            st = np.concatenate([states[: j + 1], xs_b[1:]])
-            u = np.concatenate([inputs[:j], us_b])
-            rep = self._timed_check(st, geom)
-            if rep.safe:
-                return st, u, rep, j
+        bad = np.flatnonzero(report.alpha_steps[1:] < 1.0 + self.config.safety_margin)
+        k_safe = T if bad.size == 0 else int(bad[0])  # states[0..k_safe] and the intervals between them are safe
+        first = k_safe if k_safe < T else T - 1
+        for j in sorted({x for x in (first, (2 * k_safe) // 3, k_safe // 3, 1) if x >= 1}, reverse=True):
+            full, rep = self._stopped(states, inputs, geom, j)
+            if full is not None and rep is not None:
+                return full, rep, j
         return None
 
     def _fallback(
         self, s0: np.ndarray, t_s: float, geom: _Geometry,
         new_plan: tuple[np.ndarray, np.ndarray, SafetyReport | None] | None = None,
-    ) -> tuple[np.ndarray, np.ndarray, PlanStatus, SafetyReport, str]:
-        """The new (unsafe) plan truncated to its safe part with a braking tail (:meth:`_truncated`; status
-        TRUNCATED when it keeps at least half the horizon), else the previous plan shifted (if it is still safe
-        from the current state), else a braking trajectory (or the truncation, when it keeps less).
+    ) -> tuple[np.ndarray, np.ndarray, PlanStatus, SafetyReport, str, tuple[np.ndarray, np.ndarray] | None]:
+        """What to send when the new plan is unusable: ``(states (T+1, 9), inputs (T, 4), status, report, message,
+        full)``, ``full`` the trajectory through its stop to commit (None: the committed one stays).
 
-        When neither is safe, the one whose first unsafe step comes later (then: the larger min alpha*) is sent,
-        and the message says NOT SAFE: it leaves the most time for the next plans.
+        In order: the new plan truncated with a braking tail (:meth:`_truncated`, with ``truncate_unsafe_plans``;
+        status TRUNCATED when it keeps at least half the horizon), else the committed trajectory's remainder
+        (``stop_check``; without it the previous plan's inputs shifted and re-rolled from the measured state;
+        FALLBACK_SHIFTED, re-checked against the obstacles now), else the truncation that keeps less, else braking
+        from the current state (FALLBACK_BRAKE). When nothing is safe, the one whose first unsafe step comes later
+        (then: the larger min alpha*) is sent, and the message says NOT SAFE: it leaves the most time for the next
+        plans.
         """
+        cfg = self.config
         T = self.horizon
-        thr = 1.0 + self.config.safety_margin
+        thr = 1.0 + cfg.safety_margin
         trunc = None
-        if self.config.truncate_unsafe_plans and new_plan is not None and new_plan[2] is not None:
+        if cfg.truncate_unsafe_plans and new_plan is not None and new_plan[2] is not None:
             trunc = self._truncated(new_plan[0], new_plan[1], new_plan[2], geom)
-            if trunc is not None and trunc[3] >= (T + 1) // 2:
-                st, u, rep, j = trunc
+            if trunc is not None and trunc[2] >= (T + 1) // 2:
+                full, rep, j = trunc
                 msg = f"fallback: the new plan for {j} steps, then braking ({rep.message})"
-                return st, u, PlanStatus.TRUNCATED, rep, msg
-        prev = self._last_plan
+                return full[0][: T + 1], full[1][:T], PlanStatus.TRUNCATED, rep, msg, full
+        hover = self.model.hover_input().numpy()
         shifted = None
-        if prev is not None and prev.horizon == T:
-            k = int(round((t_s - prev.t0_s) / self.dt_s))
+        if cfg.stop_check:  # the committed trajectory's remainder: the states the autopilot was tracking
+            c = self._committed
+            rem = c.remainder(t_s, T + 1, hover) if c is not None else None
+            what = "the committed trajectory from step"
+            if rem is None:
+                shifted_msg = "no committed trajectory" if c is None else "committed trajectory ended"
+        else:  # the previous plan's inputs shifted, re-rolled from the measured state
+            prev = self._last_plan
+            k = -1 if prev is None or prev.horizon != T else int(round((t_s - prev.t0_s) / self.dt_s))
+            rem = None
+            what = "previous plan shifted by"
             if 0 <= k < T:
-                u = shifted_inputs(prev.inputs, k, tail=self.model.hover_input().numpy())
-                st = rollout_np(self.model, s0, u)
-                rep = self._timed_check(st, geom)
-                if rep.safe:
-                    msg = f"fallback: previous plan shifted by {k} ({rep.message})"
-                    return st, u, PlanStatus.FALLBACK_SHIFTED, rep, msg
-                shifted = (st, u, rep, k)
-                shifted_msg = f"shifted previous plan unsafe ({rep.message})"
+                u = shifted_inputs(prev.inputs, k, tail=hover)
+                rem = (rollout_np(self.model, s0, u), u, k)
             else:
-                shifted_msg = f"previous plan too old ({k} steps)"
-        else:
-            shifted_msg = "no previous plan"
+                shifted_msg = ("no previous plan" if prev is None or prev.horizon != T
+                               else f"previous plan too old ({k} steps)")
+        if rem is not None:
+            st, u, k = rem
+            rep = self._timed_check(st, geom)  # obstacles seen since it was sent
+            if rep.safe:
+                msg = f"fallback: {what} {k} ({rep.message})"
+                return st[: T + 1], u[:T], PlanStatus.FALLBACK_SHIFTED, rep, msg, None if cfg.stop_check else (st, u)
+            shifted = (st, u, rep, k)
+            shifted_msg = f"{what} {k} unsafe ({rep.message})"
         if trunc is not None:  # the new plan's first steps, then braking: safe, and closer to the plan than braking now
-            st, u, rep, j = trunc
+            full, rep, j = trunc
             msg = f"{shifted_msg}; fallback: the new plan for {j} steps, then braking ({rep.message})"
-            return st, u, PlanStatus.FALLBACK_BRAKE, rep, msg
-        st, u = brake_trajectory(self.model, s0, T)
+            return full[0][: T + 1], full[1][:T], PlanStatus.FALLBACK_BRAKE, rep, msg, full
+        st, u = brake_trajectory(self.model, s0, T + (cfg.stop_steps if cfg.stop_check else 0))
         rep = self._timed_check(st, geom)
         if not rep.safe and shifted is not None:
 
             def score(r: SafetyReport) -> tuple[int, float]:
                 bad = np.flatnonzero(r.alpha_steps[1:] < thr)
-                return (int(bad[0]) if bad.size else T, float(r.min_alpha))
+                return (int(bad[0]) if bad.size else r.alpha_steps.shape[0], float(r.min_alpha))
 
             if score(shifted[2]) > score(rep):
                 st_s, u_s, rep_s, k = shifted
                 msg = (
-                    f"{shifted_msg}; braking trajectory NOT SAFE either ({rep.message}); fallback: previous plan "
-                    f"shifted by {k}, NOT SAFE, its first unsafe step is later"
+                    f"{shifted_msg}; braking trajectory NOT SAFE either ({rep.message}); fallback: {what} {k}, NOT "
+                    "SAFE, its first unsafe step is later"
                 )
-                return st_s, u_s, PlanStatus.FALLBACK_SHIFTED, rep_s, msg
+                return (st_s[: T + 1], u_s[:T], PlanStatus.FALLBACK_SHIFTED, rep_s, msg,
+                        None if cfg.stop_check else (st_s, u_s))
         verdict = "safe" if rep.safe else "NOT SAFE either"
         msg = f"{shifted_msg}; fallback: braking trajectory ({verdict}: {rep.message})"
-        return st, u, PlanStatus.FALLBACK_BRAKE, rep, msg
+        return st[: T + 1], u[:T], PlanStatus.FALLBACK_BRAKE, rep, msg, (st, u)
 
     def with_config(self, **changes: Any) -> ScaleADMMPlanner:
         """A new planner with some settings changed (same parts and model)."""

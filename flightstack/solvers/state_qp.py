@@ -152,6 +152,10 @@ class StateInputQP:
             ||eps||^2`` (an exact penalty: no violation whenever the hard problem is feasible and the l1 weight
             exceeds its multipliers). Input bounds stay hard. Keeps the QP feasible when ``s0`` or a poor
             linearisation leaves the state box unreachable.
+        bound_recovery: (n_s,) optional per-step recovery rates of the hard state bounds: when ``s0`` is outside
+            the box (a vehicle measured faster or more tilted than the model allows), the bound of entry k at step
+            t is relaxed to ``|s0[k]| - (t - 1) * bound_recovery[k]`` (never tighter than the box), so the QP stays
+            feasible and brings the state back into the box at that rate instead of failing (None: hard bounds).
         eps_abs, eps_rel, max_iter: piqp settings.
     """
 
@@ -173,6 +177,7 @@ class StateInputQP:
         soft_state_bounds: bool = False,
         soft_l1_weight: float = 1e3,
         soft_l2_weight: float = 1e2,
+        bound_recovery=None,
         eps_abs: float = 1e-8,
         eps_rel: float = 1e-9,
         max_iter: int = 200,
@@ -224,9 +229,37 @@ class StateInputQP:
         s_hi[self._soft_idx] = inf
         self.x_l = np.concatenate([np.tile(s_lo, T), np.tile(self.u_min, T), np.zeros(self.n_eps)])
         self.x_u = np.concatenate([np.tile(s_hi, T), np.tile(self.u_max, T), np.full(self.n_eps, inf)])
+        self.bound_recovery = None if bound_recovery is None else _vec("bound_recovery", bound_recovery, ns)
+        if self.bound_recovery is not None and np.any(self.bound_recovery <= 0):
+            raise StateQPError(f"bound_recovery: {self.bound_recovery.tolist()}, expected all entries > 0")
+        self._x_bounds_relaxed = False
+        self.n_relaxed = 0  # solves whose state bounds were relaxed because s0 was outside the box
         self._solver: piqp.SparseSolver | None = None
         self.n_setups = 0
         self.n_updates = 0
+
+    def _state_box(self, s0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Variable bounds for this solve: the plain ones, or (``bound_recovery``, ``s0`` outside the hard box) the
+        state bounds relaxed to what the state can reach from ``s0`` at the recovery rates."""
+        rec = self.bound_recovery
+        if rec is None:
+            return self.x_l, self.x_u
+        hard = np.ones(self.n_s, dtype=bool)
+        hard[self._soft_idx] = False
+        over = hard & (s0 > self.s_max)
+        under = hard & (s0 < self.s_min)
+        if not (np.any(over) or np.any(under)):
+            return self.x_l, self.x_u
+        self.n_relaxed += 1
+        T, ns = self.T, self.n_s
+        t = np.arange(0, T, dtype=float)[:, None]  # step 1 keeps s0's excess (the attitude has to respond first)
+        lo = self.x_l[: T * ns].reshape(T, ns).copy()
+        hi = self.x_u[: T * ns].reshape(T, ns).copy()
+        hi = np.where(over[None], np.maximum(hi, s0[None] - t * rec[None]), hi)
+        lo = np.where(under[None], np.minimum(lo, s0[None] + t * rec[None]), lo)
+        x_l, x_u = self.x_l.copy(), self.x_u.copy()
+        x_l[: T * ns], x_u[: T * ns] = lo.ravel(), hi.ravel()
+        return x_l, x_u
 
     # ------------------------------------------------------------------ structure
     def _su(self, t: int) -> int:  # offset of s_t, t = 1..T
@@ -377,6 +410,7 @@ class StateInputQP:
         g_extra = None if g_extra is None else _arr("g_extra", g_extra, (T, ns))
         u_prev = None if u_prev is None else _arr("u_prev", u_prev, (nu,))
         self._assemble(s0, A, B, c, s_ref, H_extra, g_extra, u_prev)
+        x_l, x_u = self._state_box(s0)
 
         if self._solver is None:
             solver = piqp.SparseSolver()
@@ -385,12 +419,16 @@ class StateInputQP:
             st.eps_abs = self.eps_abs
             st.eps_rel = self.eps_rel
             st.max_iter = self.max_iter
-            solver.setup(self._P, self._q, self._Aeq, self._beq, self._G, self._h_l, self._h_u, self.x_l, self.x_u)
+            solver.setup(self._P, self._q, self._Aeq, self._beq, self._G, self._h_l, self._h_u, x_l, x_u)
             self._solver = solver
             self.n_setups += 1
         else:
-            self._solver.update(P=self._P, c=self._q, A=self._Aeq, b=self._beq)
+            if x_l is not self.x_l or self._x_bounds_relaxed:  # relaxed now, or relaxed last time
+                self._solver.update(P=self._P, c=self._q, A=self._Aeq, b=self._beq, x_l=x_l, x_u=x_u)
+            else:
+                self._solver.update(P=self._P, c=self._q, A=self._Aeq, b=self._beq)
             self.n_updates += 1
+        self._x_bounds_relaxed = x_l is not self.x_l
         status = self._solver.solve()
         res = self._solver.result
         z = np.array(res.x, dtype=np.float64)

@@ -1,0 +1,64 @@
+"""Committed trajectories: every plan a vehicle is sent continues into a verified braking stop.
+
+A receding-horizon plan that is collision-free over its own horizon can still end fast and pointed at an
+obstacle just beyond it; the next tick then has no safe plan and brakes from wherever the vehicle is, often too
+late (measured in the paper world: most collisions happened during such braking fallbacks, with the braking
+trajectory itself already unsafe). The planner therefore accepts a plan only when the plan followed by a braking
+tail from its last state (:func:`with_stop`) is collision-free, and keeps that whole trajectory as the
+*committed* one (:class:`CommittedTrajectory`). When a later plan fails, the committed trajectory's remainder is
+the fallback: its states were verified when it was accepted, the autopilot keeps tracking them (setpoints are
+the plan's states), and it ends at rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightstack.models import QuadrotorModel
+from flightstack.planners.safety import brake_trajectory
+
+__all__ = ["CommittedTrajectory", "with_stop"]
+
+
+def with_stop(
+    model: QuadrotorModel, states: np.ndarray, inputs: np.ndarray, j: int, n_brake: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``states (T+1, 9)`` / ``inputs (T, 4)`` followed up to step ``j`` (0 <= j <= T), then ``n_brake`` steps of
+    :func:`~flightstack.planners.safety.brake_trajectory` from ``states[j]``: ``(j + n_brake + 1, 9)`` states and
+    ``(j + n_brake, 4)`` inputs (dynamically consistent with the model when ``states`` is)."""
+    T = inputs.shape[0]
+    if not (0 <= j <= T) or n_brake < 0:
+        raise ValueError(f"with_stop: j={j} (expected 0..{T}), n_brake={n_brake} (expected >= 0)")
+    xs_b, us_b = brake_trajectory(model, states[j], n_brake)
+    return np.concatenate([states[: j + 1], xs_b[1:]]), np.concatenate([inputs[:j], us_b])
+
+
+@dataclass(frozen=True)
+class CommittedTrajectory:
+    """The last trajectory sent, through its braking stop: ``states (K+1, 9)`` and ``inputs (K, 4)`` from
+    ``t0_s`` at ``dt_s``."""
+
+    t0_s: float
+    dt_s: float
+    states: np.ndarray
+    inputs: np.ndarray
+
+    def remainder(
+        self, t_s: float, n_states: int, hover_input: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """What is left of it at ``t_s``: ``(states (>= n_states, 9), inputs, k)`` from step ``k`` (the step
+        nearest ``t_s``), padded beyond its end by its last position at rest (zero velocity, hover input); None
+        when ``t_s`` is before its start or past its end."""
+        k = int(round((t_s - self.t0_s) / self.dt_s))
+        if k < 0 or k >= self.states.shape[0] - 1:
+            return None
+        st, u = self.states[k:].copy(), self.inputs[k:].copy()
+        missing = n_states - st.shape[0]
+        if missing > 0:
+            rest = st[-1].copy()
+            rest[3:6] = 0.0
+            st = np.concatenate([st, np.repeat(rest[None], missing, 0)])
+            u = np.concatenate([u, np.repeat(np.asarray(hover_input, float)[None], missing, 0)])
+        return st, u, k

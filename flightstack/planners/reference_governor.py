@@ -1,0 +1,87 @@
+"""Reference governor: re-times a time-indexed reference so that it never runs away from a vehicle that fell behind.
+
+A planner that tracks ``reference(t)`` at wall time ``t`` sprints after a detour, a braking fallback or an
+escape manoeuvre: the position error to the reference grows with the time lost, and the tracking cost pulls the
+vehicle to well above the reference speed (measured in the paper world: 9-14 m/s against a 4 m/s reference, and
+most collisions happened at those speeds, in the dense half, while catching up). The governor keeps a reference
+time ``tau`` that advances at most at the real-time rate and is never more than ``lead_s`` ahead of the vehicle's
+projection onto the reference path, so the reference the planner sees moves at the reference's own speed, from
+at most ``lead_s`` ahead of the vehicle. Time lost stays lost (the navigation time grows by it); nothing sprints.
+
+``lead_s = None`` switches it off (``tau = t``: the paper's time-indexed tracking).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flightstack.planners.base import YAW, Reference
+
+__all__ = ["ReferenceGovernor", "reference_window"]
+
+
+class ReferenceGovernor:
+    """Stateful reference time for one flight (``reset()`` between flights).
+
+    Args:
+        lead_s: the reference is at most this far (in reference time) ahead of the vehicle's projection onto the
+            reference path; None = off.
+        search_back_s: the projection searches the path from this much before the last reference time (a vehicle
+            pushed back, e.g. by braking, is found) up to ``lead_s`` after the real-time one.
+        step_s: sampling of the projection search.
+    """
+
+    def __init__(self, lead_s: float | None = 0.5, search_back_s: float = 2.0, step_s: float = 0.05) -> None:
+        if lead_s is not None and not (isinstance(lead_s, int | float) and math.isfinite(lead_s) and lead_s >= 0):
+            raise ValueError(f"ReferenceGovernor.lead_s: {lead_s!r}, expected None or a finite number >= 0")
+        for name, v in (("search_back_s", search_back_s), ("step_s", step_s)):
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ReferenceGovernor.{name}: {v!r}, expected a finite number > 0")
+        self.lead_s = None if lead_s is None else float(lead_s)
+        self.search_back_s = float(search_back_s)
+        self.step_s = float(step_s)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the reference time (a new flight)."""
+        self._tau: float | None = None
+        self._t: float | None = None
+        self._ref_id: int | None = None
+
+    @property
+    def delay_s(self) -> float:
+        """Reference time lost so far (real time minus reference time at the last call; 0 before any)."""
+        return 0.0 if self._tau is None or self._t is None else max(0.0, self._t - self._tau)
+
+    def time_for(self, reference: Reference, t_s: float, pos_enu_m: np.ndarray) -> float:
+        """The reference time to track from at real time ``t_s`` with the vehicle at ``pos_enu_m (3,)``."""
+        t_s = float(t_s)
+        if self.lead_s is None:
+            return t_s
+        fresh = self._tau is None or self._t is None or t_s < self._t or id(reference) != self._ref_id
+        tau_prev = min(t_s, float(reference.t_s[0])) if fresh else self._tau
+        nominal = t_s if fresh else min(t_s, tau_prev + (t_s - self._t))  # advances at most at the real-time rate
+        lo = max(float(reference.t_s[0]), tau_prev - self.search_back_s)
+        hi = max(lo, min(float(reference.t_s[-1]), nominal + self.lead_s))
+        grid = np.arange(lo, hi + 0.5 * self.step_s, self.step_s)
+        pts = np.stack([np.interp(grid, reference.t_s, reference.pos_enu_m[:, a]) for a in range(3)], axis=1)
+        d2 = np.sum((pts - np.asarray(pos_enu_m, float)[None, :3]) ** 2, axis=1)
+        tau_proj = float(grid[int(np.argmin(d2))])
+        tau = min(nominal, tau_proj + self.lead_s)
+        tau = max(tau, tau_prev) if not fresh else tau  # never runs backwards
+        self._tau, self._t, self._ref_id = tau, t_s, id(reference)
+        return tau
+
+
+def reference_window(
+    reference: Reference, t0_s: float, dt_s: float, n: int, yaw_rad: float,
+    governor: ReferenceGovernor | None = None, pos_enu_m: np.ndarray | None = None,
+) -> np.ndarray:
+    """Reference states ``(n, 9)`` for a plan from real time ``t0_s``: from the governed reference time (when a
+    ``governor`` and ``pos_enu_m`` are given), yaw unwrapped to the branch nearest ``yaw_rad``."""
+    tau = governor.time_for(reference, t0_s, pos_enu_m) if governor is not None and pos_enu_m is not None else t0_s
+    s_ref = reference.window(tau, dt_s, n)
+    s_ref[:, YAW] += math.tau * round((yaw_rad - s_ref[0, YAW]) / math.tau)
+    return s_ref

@@ -1,0 +1,90 @@
+"""Committed trajectories: every plan sent continues into a verified braking stop, and that is the fallback."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from flightstack.collision import scale as scale_mod
+from flightstack.geometry import Polytope
+from flightstack.geometry.robot import quadrotor_body
+from flightstack.models import QuadrotorModel
+from flightstack.planners.base import PlanStatus, Reference, VehicleState
+from flightstack.planners.contingency import CommittedTrajectory, with_stop
+from flightstack.planners.scale_admm import ScaleADMMConfig, ScaleADMMPlanner
+
+MODEL = QuadrotorModel()
+PARTS = quadrotor_body()
+
+
+def _exact_min_alpha(obstacles: list[Polytope], states: np.ndarray) -> float:
+    """min alpha* over all parts, obstacles and states[1:] by the HiGHS reference ``min_scale``."""
+    R = MODEL.rotation(torch.as_tensor(states)).numpy()
+    return min(scale_mod.min_scale(p, R[t], states[t, 0:3], ob)
+               for p in PARTS for ob in obstacles for t in range(1, states.shape[0]))
+
+
+def _straight(p0, p1, duration_s: float) -> Reference:
+    t = np.arange(0.0, duration_s + 1e-9, 0.1)
+    a = np.clip(t / duration_s, 0, 1)[:, None]
+    pos = (1 - a) * np.asarray(p0, float) + a * np.asarray(p1, float)
+    vel = np.tile((np.asarray(p1, float) - np.asarray(p0, float)) / duration_s, (len(t), 1))
+    return Reference(t, pos, vel, np.full(len(t), np.pi / 2))
+
+
+def test_with_stop_is_the_plan_then_a_dynamically_consistent_brake() -> None:
+    s0 = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
+    u = np.tile(MODEL.hover_input().numpy(), (16, 1))
+    states = MODEL.rollout_np(s0, u)
+    st, uu = with_stop(MODEL, states, u, 10, 20)
+    assert st.shape == (31, 9) and uu.shape == (30, 4)
+    np.testing.assert_allclose(st[:11], states[:11])
+    np.testing.assert_allclose(MODEL.rollout_np(s0, uu), st, atol=1e-9)
+    assert np.linalg.norm(st[-1, 3:6]) < 0.5  # braked from 4 m/s
+    with pytest.raises(ValueError, match="with_stop: j=17"):
+        with_stop(MODEL, states, u, 17, 3)
+
+
+def test_committed_remainder_shifts_pads_at_rest_and_ends() -> None:
+    states = np.zeros((6, 9))
+    states[:, 4] = [3.0, 2.0, 1.0, 0.5, 0.2, 0.1]
+    states[:, 1] = np.cumsum(states[:, 4]) * 0.1
+    c = CommittedTrajectory(10.0, 0.1, states, np.ones((5, 4)))
+    hover = np.array([0.0, 0.0, 0.0, 9.8])
+    st, u, k = c.remainder(10.2, 6, hover)
+    assert k == 2 and st.shape == (6, 9) and u.shape == (5, 4)
+    np.testing.assert_allclose(st[:4], states[2:])
+    assert np.all(st[4:, 3:6] == 0.0) and np.all(st[4:, 1] == states[-1, 1])  # its last position, at rest
+    np.testing.assert_allclose(u[3:], hover[None].repeat(2, 0))
+    assert c.remainder(9.9, 6, hover) is None  # before its start
+    assert c.remainder(10.5, 6, hover) is None  # at its end
+
+
+def test_plans_are_accepted_only_with_a_safe_stop_and_the_committed_stop_is_the_fallback() -> None:
+    """A wall 6.5 m ahead of a vehicle flying at 4 m/s: the reference runs through it. Every plan sent is, with its
+    braking tail, collision-free by the HiGHS reference; a plan whose horizon is free but whose stop is not is
+    refused ("no safe stop"), and the fallback is the committed trajectory's remainder (the same states)."""
+    wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, 7.0, 1.0), name="wall")]
+    ref = _straight((0, 0, 1), (0, 40, 1), 10.0)  # 4 m/s north, straight through the wall
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False, stop_check=True))
+    s = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
+    refused = shifted = 0
+    for k in range(8):
+        plan = pl.plan(VehicleState(0.1 * k, s[0:3], s[3:6], s[6:9]), ref, wall)
+        c = pl._committed
+        assert c is not None and c.states.shape[0] >= plan.states.shape[0] + pl.config.stop_steps - k
+        assert _exact_min_alpha(wall, c.states) >= 1.0 - 1e-6  # the whole committed trajectory, through its stop
+        refused += "no safe stop" in plan.message
+        if plan.status == PlanStatus.FALLBACK_SHIFTED:
+            shifted += 1
+            j = int(round((0.1 * k - c.t0_s) / 0.1))
+            np.testing.assert_allclose(plan.states, c.states[j : j + plan.states.shape[0]])
+        s = plan.states[1]  # the vehicle flies the plan exactly
+    assert refused >= 1 and shifted >= 1
+    assert s[1] < 7.0 - 0.15 - 0.2  # still in front of the wall's face (body half-width ~0.2 m)
+    # without the stop check the same first plan is accepted as it is (the paper's acceptance)
+    off = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False))  # stop_check is opt-in
+    s0 = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
+    first = off.plan(VehicleState(0.0, s0[0:3], s0[3:6], s0[6:9]), ref, wall)
+    assert "no safe stop" not in first.message

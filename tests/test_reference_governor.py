@@ -1,0 +1,92 @@
+"""ReferenceGovernor: re-timing of the time-indexed reference for a vehicle that fell behind."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightstack.planners.base import Reference
+from flightstack.planners.reference_governor import ReferenceGovernor, reference_window
+
+
+def _straight(speed: float = 4.0, duration: float = 20.0) -> Reference:
+    t = np.arange(0.0, duration + 1e-9, 0.1)
+    pos = np.stack([np.zeros_like(t), speed * t, np.ones_like(t)], 1)
+    return Reference(t, pos, np.tile([0.0, speed, 0.0], (len(t), 1)), np.full(len(t), 0.3))
+
+
+REF = _straight()
+
+
+def test_on_track_the_reference_is_real_time() -> None:
+    g = ReferenceGovernor(lead_s=0.5)
+    for k in range(50):
+        t = 0.1 * k
+        assert g.time_for(REF, t, np.array([0.0, 4.0 * t, 1.0])) == pytest.approx(t, abs=1e-9)
+    assert g.delay_s == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_stuck_vehicle_keeps_the_reference_at_most_lead_ahead_and_never_backwards() -> None:
+    g = ReferenceGovernor(lead_s=0.5)
+    stuck = np.array([0.3, 8.0, 1.0])  # at the reference's t = 2 s, then held there (a wall)
+    taus = [g.time_for(REF, 0.1 * k, stuck if 0.1 * k >= 2.0 else np.array([0.0, 0.4 * k, 1.0])) for k in range(80)]
+    assert max(taus) <= 2.0 + 0.5 + 1e-9  # projection (2 s) + lead
+    assert all(b >= a - 1e-12 for a, b in zip(taus, taus[1:], strict=False))  # monotone
+    assert g.delay_s == pytest.approx(7.9 - 2.5, abs=0.06)
+    # the vehicle moves on: the reference advances at the real-time rate from where it was (time lost stays lost)
+    t_a = g.time_for(REF, 8.0, np.array([0.0, 10.2, 1.0]))
+    t_b = g.time_for(REF, 8.1, np.array([0.0, 10.6, 1.0]))
+    assert t_b - t_a == pytest.approx(0.1, abs=1e-9)
+    # the window the planner sees starts there, with the reference's own speed (no sprint)
+    w = reference_window(REF, 8.2, 0.1, 17, 0.0, g, np.array([0.0, 11.0, 1.0]))
+    assert w[0, 1] == pytest.approx(4.0 * g._tau, abs=1e-9)
+    assert np.allclose(w[:, 4], 4.0)
+
+
+def test_off_time_restart_and_a_new_reference_start_fresh() -> None:
+    g = ReferenceGovernor(lead_s=0.5)
+    g.time_for(REF, 5.0, np.array([0.0, 2.0, 1.0]))
+    # time went backwards (a new flight without reset): projection over the whole path, capped at real time
+    assert g.time_for(REF, 1.0, np.array([0.0, 4.0, 1.0])) == pytest.approx(1.0, abs=1e-9)
+    other = _straight(speed=2.0)
+    assert g.time_for(other, 3.0, np.array([0.0, 6.0, 1.0])) == pytest.approx(3.0, abs=1e-9)
+    g.reset()
+    assert g.delay_s == 0.0
+
+
+def test_off_is_the_paper_time_indexed_reference() -> None:
+    g = ReferenceGovernor(lead_s=None)
+    assert g.time_for(REF, 7.3, np.array([0.0, 0.0, 1.0])) == 7.3
+    w = reference_window(REF, 7.3, 0.1, 5, 0.3 + 2 * math.tau, g, np.zeros(3))
+    np.testing.assert_allclose(w[:, 1], 4.0 * (7.3 + 0.1 * np.arange(5)))
+    assert w[0, 8] == pytest.approx(0.3 + 2 * math.tau)  # yaw unwrapped to the current branch
+
+
+@pytest.mark.parametrize("kw, field", [({"lead_s": -1.0}, "lead_s"), ({"lead_s": math.nan}, "lead_s"),
+                                       ({"search_back_s": 0.0}, "search_back_s"), ({"step_s": math.inf}, "step_s")])
+def test_bad_settings_name_the_field(kw, field) -> None:
+    with pytest.raises(ValueError, match=rf"ReferenceGovernor\.{field}: .*expected"):
+        ReferenceGovernor(**kw)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.3), st.floats(-3.0, 3.0), st.floats(-2.0, 2.0)), min_size=2, max_size=40))
+def test_property_bounded_lead_monotone_and_never_ahead_of_real_time(steps) -> None:
+    g = ReferenceGovernor(lead_s=0.4)
+    t, y, prev = 0.0, 0.0, None
+    for dt, dy, dx in steps:
+        t += dt
+        y = max(0.0, y + dy)
+        p = np.array([dx, y, 1.0])
+        tau = g.time_for(REF, t, p)
+        assert tau <= t + 1e-12
+        if prev is not None:
+            assert tau >= prev - 1e-12
+        # never more than lead ahead of the vehicle's projection (the straight path: y / 4), unless monotonicity
+        # holds it where it already was
+        assert tau <= max(y / 4.0 + 0.4 + 0.05, prev if prev is not None else 0.0) + 1e-9
+        prev = tau
