@@ -323,35 +323,39 @@ def test_soft_bounds_recover_infeasible_start_and_match_clarabel():
     assert res.objective == pytest.approx(value, rel=1e-6)
 
 
-def test_bound_recovery_relaxes_violated_bounds_and_matches_clarabel():
-    """s0 above the speed box: plain hard bounds are infeasible; with ``bound_recovery`` the violated bound is
-    relaxed to ``s0 - (t - 1) * rate`` (never tighter than the box) and the result is the clarabel solution of that
-    relaxed QP; the next solve from a state inside the box uses the plain bounds again."""
+def test_relax_to_widens_the_box_to_contain_a_braking_rollout_and_matches_clarabel():
+    """s0 above the speed box: plain hard bounds are infeasible; with ``relax_to`` = the model's braking rollout from
+    s0, each step's bound is widened to contain it (plus the margin) and the result is the clarabel solution of that
+    relaxed QP; the next solve without ``relax_to`` uses the plain bounds again."""
+    from flightstack.planners.safety import brake_trajectory
+
     s0, A, B, c, ref = _problem(seed=8)
     s0[3] = 8.0  # above the 6 m/s limit
     s_min, s_max = MODEL.state_bounds()
     u_min, u_max = MODEL.input_bounds()
-    rate = np.full(9, 0.3)
     qp = StateInputQP(T, Q_s=Q_S, Q_u=Q_U, Q_terminal=Q_T, u_hover=UH, s_min=s_min, s_max=s_max, u_min=u_min,
-                      u_max=u_max, bound_recovery=rate)
+                      u_max=u_max)
     assert not _qp(bounds=True).solve(s0, A, B, c, ref).solved
-    res = qp.solve(s0, A, B, c, ref)
+    brake = brake_trajectory(MODEL, s0, T)[0][1:]
+    margin = np.array([0.0] * 3 + [0.2] * 3 + [0.05] * 2 + [0.0])
+    res = qp.solve(s0, A, B, c, ref, relax_to=brake, relax_margin=margin)
     assert res.solved, res.status
     assert qp.n_relaxed == 1
-    t = np.arange(T)
-    hi_v = np.maximum(s_max[3], s0[3] - t * 0.3)  # the relaxed bound on v_east at s_1..s_T
-    assert np.all(res.states[1:, 3] <= hi_v + 1e-7)
-    assert res.states[-1, 3] <= s_max[3] + 1e-7  # back inside the box by the end of the horizon
     hi = np.tile(s_max, (T, 1))
-    hi[:, 3] = hi_v
-    s, _, _, value = _clarabel_box_qp(s0, A, B, c, ref, np.tile(s_min, (T, 1)), hi)
+    hi = np.where(brake > hi, brake + margin[None], hi)
+    lo = np.tile(s_min, (T, 1))
+    lo = np.where(brake < lo, brake - margin[None], lo)
+    fin = np.isfinite(s_max)
+    assert np.all(res.states[1:, fin] <= hi[:, fin] + 1e-7) and np.all(res.states[1:, fin] >= lo[:, fin] - 1e-7)
+    assert np.any(hi[:, 3] > s_max[3])  # the first steps needed the widening
+    s, _, _, value = _clarabel_box_qp(s0, A, B, c, ref, lo, hi)
     np.testing.assert_allclose(res.states, s, atol=1e-5)
     assert res.objective == pytest.approx(value, rel=1e-6)
-    # back inside the box: the plain bounds again (the same answer as a QP without recovery)
+    # a state inside the box again: the plain bounds (the same answer as a QP that never relaxed)
     s1, A1, B1, c1, ref1 = _problem(seed=9)
     again = qp.solve(s1, A1, B1, c1, ref1)
     plain = _qp(bounds=True).solve(s1, A1, B1, c1, ref1)
     assert again.solved and plain.solved and qp.n_relaxed == 1
     np.testing.assert_allclose(again.states, plain.states, atol=1e-6)
-    with pytest.raises(StateQPError, match="bound_recovery"):
-        StateInputQP(T, Q_s=Q_S, Q_u=Q_U, bound_recovery=np.zeros(9))
+    with pytest.raises(StateQPError, match="relax_to"):
+        qp.solve(s0, A, B, c, ref, relax_to=brake[:-1])

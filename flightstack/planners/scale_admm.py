@@ -66,8 +66,9 @@ stays selectable; measured on closed-loop lockstep flights with the rotorpy plan
   that fell behind (detour, fallback, escape) does not sprint to catch up (measured before: 9-14 m/s against a
   4 m/s reference, with most collisions at those speeds).  These three did not raise the paper-world success rate
   (see ``stop_check``'s comment for the measurement), so the defaults stay as benchmarked.
-- opt-in, ``bound_recovery_mps2_radps``: a measured state outside the model's speed/tilt box makes the hard-bounded state
-  QP infeasible (every such tick was a fallback); the violated bounds are relaxed to what the state can reach.
+- opt-in, ``relax_bounds_to_brake``: a measured state outside the model's speed/tilt box makes the hard-bounded
+  state QP infeasible (every such tick was a fallback replaying old inputs); the bounds are widened per step to
+  contain the braking rollout from the measured state.
 - the prediction model's attitude time constant / drag are config fields (``model_tau_att_s``,
   ``model_drag_per_s``, defaults = QuadrotorModel's 0.15 s and 0.1 /s). One-step prediction errors against the
   rotorpy plant (paper world seed 2, 250 plans): tau 0.15 s / drag 0.1: velocity median 0.11 m/s (p95 0.18), roll
@@ -189,11 +190,11 @@ class ScaleADMMConfig:
     # the box, but flew worse in the paper world (8 seeds, compute_scale 1: 1/8 successes against 5/8 with hard
     # bounds: the plans then overshoot the speed limit), so hard is the default
     soft_state_bounds: bool = False
-    # hard state bounds that the measured state already violates (faster or more tilted than the model allows) are
-    # relaxed to what the state can reach at these rates (speed m/s^2, tilt rad/s), so the state QP stays feasible
-    # and slows the vehicle back into the box (before: "state QP primal_infeasible" and a fallback on every such
-    # tick); None = plain hard bounds
-    bound_recovery_mps2_radps: tuple[float, float] | None = None
+    # a measured state outside (or within 10 % of) the model's speed/tilt box: the hard bounds are widened per step
+    # to contain the braking rollout from it (a feasible trajectory), so the state QP stays feasible and slows the
+    # vehicle back into the box. Without it the QP is infeasible on every such tick and the fallback replays the
+    # previous plan's inputs: measured in the wall scenario, a runaway to 11 m/s into the ground
+    relax_bounds_to_brake: bool = False
     # fallback: the unsafe new plan cut to its last safe step plus a braking tail, tried before the shifted previous
     # plan (PlanStatus.TRUNCATED). Off: with it the deterministic paper flight seed 2 (budget 30 s, no latency)
     # collided, without it seeds 0-2 reach the goal; its effect with real latency is not measured separately
@@ -280,10 +281,6 @@ class ScaleADMMConfig:
         if not (len(thr) == 2 and all(isinstance(x, int | float) and math.isfinite(x) for x in thr)
                 and 0 <= thr[0] < 9.80665 < thr[1]):
             bad("model_thrust_acc_range_mps2", "(min, max) m/s^2 with 0 <= min < g < max")
-        rec = self.bound_recovery_mps2_radps
-        if rec is not None and not (len(rec) == 2 and all(isinstance(x, int | float) and math.isfinite(x) and x > 0
-                                                          for x in rec)):
-            bad("bound_recovery_mps2_radps", "None or 2 finite numbers > 0 (m/s^2, rad/s)")
         lead = self.reference_lead_s
         if lead is not None and (isinstance(lead, bool) or not isinstance(lead, int | float) or not math.isfinite(lead)
                                  or lead < 0):
@@ -465,15 +462,14 @@ class ScaleADMMPlanner:
             u_hover=self.model.hover_input().numpy(),
             R_du=None if cfg.R_du is None else np.asarray(cfg.R_du, float),
             soft_state_bounds=cfg.soft_state_bounds,
-            bound_recovery=None if cfg.bound_recovery_mps2_radps is None else np.array(
-                [1.0] * 3 + [cfg.bound_recovery_mps2_radps[0] * cfg.dt_s] * 3
-                + [cfg.bound_recovery_mps2_radps[1] * cfg.dt_s] * 2 + [1.0]),
             eps_abs=cfg.qp_eps_abs,
             eps_rel=cfg.qp_eps_rel,
         )
         self._warm: ADMMState | None = None
         self._last_plan: Plan | None = None
         self._committed: CommittedTrajectory | None = None  # the last trajectory sent, through its stop
+        self._relax_to: np.ndarray | None = None  # this plan's braking envelope for the state QP's bounds
+        self._relax_margin = np.array([0.0] * 3 + [0.2] * 3 + [0.05] * 2 + [0.0])  # m/s, rad
         self.governor = ReferenceGovernor(cfg.reference_lead_s)
         self.last_safety: SafetyReport | None = None
         self.last_iterate: ADMMState | None = None
@@ -516,6 +512,7 @@ class ScaleADMMPlanner:
         tk = {"dtype": self.dtype, "device": self.device}
         s0 = torch.as_tensor(s0_np, **tk)
         it = self._initial_iterate(s0, state.t_s, geom, sel.keys)
+        self._relax_to = self._brake_envelope(s0_np)
         stats = _Stats()
         t_setup = time.perf_counter() - t_start
 
@@ -1025,7 +1022,7 @@ class ScaleADMMPlanner:
             u_prev = self._last_plan.inputs[0]
         res = self.qp.solve(
             s0.detach().cpu().numpy(), A.detach().cpu().numpy(), B.detach().cpu().numpy(),
-            c.detach().cpu().numpy(), s_ref, H, g, u_prev,
+            c.detach().cpu().numpy(), s_ref, H, g, u_prev, relax_to=self._relax_to, relax_margin=self._relax_margin,
         )
         ok = res.status == "solved" and bool(np.all(np.isfinite(res.states))) and bool(np.all(np.isfinite(res.inputs)))
         if ok:
@@ -1192,6 +1189,18 @@ class ScaleADMMPlanner:
             am[:, dst] = _shift_time(w.active_mask.reshape(N, -1, T), k, 2)[:, src]
             it.active_mask = am.reshape(-1)
         return it
+
+    def _brake_envelope(self, s0: np.ndarray) -> np.ndarray | None:
+        """States ``(T, 9)`` at t = 1..T of the braking rollout from ``s0`` when ``relax_bounds_to_brake`` and ``s0``
+        is outside or within 10 % of the model's hard speed/tilt box (the state QP widens its bounds to contain
+        them), else None."""
+        if not self.config.relax_bounds_to_brake:
+            return None
+        _, hi = self.model.state_bounds()
+        fin = np.isfinite(hi)
+        if not np.any(np.abs(s0[fin]) > 0.9 * hi[fin]):
+            return None
+        return brake_trajectory(self.model, s0, self.horizon)[0][1:]
 
     def _stopped(
         self, states: np.ndarray, inputs: np.ndarray, geom: _Geometry, j: int | None = None

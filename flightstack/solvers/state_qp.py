@@ -152,10 +152,6 @@ class StateInputQP:
             ||eps||^2`` (an exact penalty: no violation whenever the hard problem is feasible and the l1 weight
             exceeds its multipliers). Input bounds stay hard. Keeps the QP feasible when ``s0`` or a poor
             linearisation leaves the state box unreachable.
-        bound_recovery: (n_s,) optional per-step recovery rates of the hard state bounds: when ``s0`` is outside
-            the box (a vehicle measured faster or more tilted than the model allows), the bound of entry k at step
-            t is relaxed to ``|s0[k]| - (t - 1) * bound_recovery[k]`` (never tighter than the box), so the QP stays
-            feasible and brings the state back into the box at that rate instead of failing (None: hard bounds).
         eps_abs, eps_rel, max_iter: piqp settings.
     """
 
@@ -177,7 +173,6 @@ class StateInputQP:
         soft_state_bounds: bool = False,
         soft_l1_weight: float = 1e3,
         soft_l2_weight: float = 1e2,
-        bound_recovery=None,
         eps_abs: float = 1e-8,
         eps_rel: float = 1e-9,
         max_iter: int = 200,
@@ -229,36 +224,28 @@ class StateInputQP:
         s_hi[self._soft_idx] = inf
         self.x_l = np.concatenate([np.tile(s_lo, T), np.tile(self.u_min, T), np.zeros(self.n_eps)])
         self.x_u = np.concatenate([np.tile(s_hi, T), np.tile(self.u_max, T), np.full(self.n_eps, inf)])
-        self.bound_recovery = None if bound_recovery is None else _vec("bound_recovery", bound_recovery, ns)
-        if self.bound_recovery is not None and np.any(self.bound_recovery <= 0):
-            raise StateQPError(f"bound_recovery: {self.bound_recovery.tolist()}, expected all entries > 0")
         self._x_bounds_relaxed = False
-        self.n_relaxed = 0  # solves whose state bounds were relaxed because s0 was outside the box
+        self.n_relaxed = 0  # solves whose hard state bounds were widened (``relax_to``)
         self._solver: piqp.SparseSolver | None = None
         self.n_setups = 0
         self.n_updates = 0
 
-    def _state_box(self, s0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Variable bounds for this solve: the plain ones, or (``bound_recovery``, ``s0`` outside the hard box) the
-        state bounds relaxed to what the state can reach from ``s0`` at the recovery rates."""
-        rec = self.bound_recovery
-        if rec is None:
+    def _state_box(self, relax_to: np.ndarray | None, margin: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Variable bounds for this solve: the plain ones, or the hard state bounds widened where ``relax_to
+        (T, n_s)`` (states at t = 1..T that must stay feasible) lies outside them, to contain it with ``margin``."""
+        if relax_to is None:
             return self.x_l, self.x_u
-        hard = np.ones(self.n_s, dtype=bool)
-        hard[self._soft_idx] = False
-        over = hard & (s0 > self.s_max)
-        under = hard & (s0 < self.s_min)
-        if not (np.any(over) or np.any(under)):
+        T, ns = self.T, self.n_s
+        lo = self.x_l[: T * ns].reshape(T, ns)
+        hi = self.x_u[: T * ns].reshape(T, ns)
+        m = np.zeros(ns) if margin is None else margin
+        new_hi = np.where(relax_to > hi, relax_to + m[None], hi)
+        new_lo = np.where(relax_to < lo, relax_to - m[None], lo)
+        if np.array_equal(new_hi, hi) and np.array_equal(new_lo, lo):
             return self.x_l, self.x_u
         self.n_relaxed += 1
-        T, ns = self.T, self.n_s
-        t = np.arange(0, T, dtype=float)[:, None]  # step 1 keeps s0's excess (the attitude has to respond first)
-        lo = self.x_l[: T * ns].reshape(T, ns).copy()
-        hi = self.x_u[: T * ns].reshape(T, ns).copy()
-        hi = np.where(over[None], np.maximum(hi, s0[None] - t * rec[None]), hi)
-        lo = np.where(under[None], np.minimum(lo, s0[None] + t * rec[None]), lo)
         x_l, x_u = self.x_l.copy(), self.x_u.copy()
-        x_l[: T * ns], x_u[: T * ns] = lo.ravel(), hi.ravel()
+        x_l[: T * ns], x_u[: T * ns] = new_lo.ravel(), new_hi.ravel()
         return x_l, x_u
 
     # ------------------------------------------------------------------ structure
@@ -391,10 +378,17 @@ class StateInputQP:
         H_extra=None,
         g_extra=None,
         u_prev=None,
+        relax_to=None,
+        relax_margin=None,
     ) -> StateQPResult:
         """Solve the QP for ``s0 (n_s,)``, ``A (T, n_s, n_s)``, ``B (T, n_s, n_u)``, ``c (T, n_s)``,
         ``s_ref (T+1, n_s)`` (row 0 unused), optional ``H_extra (T, n_s, n_s)`` (PSD, on ``s_1..s_T``, symmetrised),
         ``g_extra (T, n_s)`` and ``u_prev (n_u,)`` (the input applied before ``u_0``, for ``R_du``).
+
+        ``relax_to (T, n_s)``: states at t = 1..T (e.g. a braking rollout of the model from ``s0``) that must stay
+        feasible; where they lie outside the hard state box, that step's bound is widened to contain them, plus
+        ``relax_margin (n_s,)``. For a measured state faster or more tilted than the box allows (else the hard QP is
+        infeasible on every tick until the vehicle is back inside by itself). Soft-bounded entries are unaffected.
 
         numpy arrays or torch tensors (converted to float64 numpy). Raises :class:`StateQPError` on bad shapes or
         non-finite data; a failed solve is reported through ``status``, never raised.
@@ -409,8 +403,10 @@ class StateInputQP:
         H_extra = None if H_extra is None else _arr("H_extra", H_extra, (T, ns, ns))
         g_extra = None if g_extra is None else _arr("g_extra", g_extra, (T, ns))
         u_prev = None if u_prev is None else _arr("u_prev", u_prev, (nu,))
+        relax_to = None if relax_to is None else _arr("relax_to", relax_to, (T, ns))
+        relax_margin = None if relax_margin is None else _arr("relax_margin", relax_margin, (ns,))
         self._assemble(s0, A, B, c, s_ref, H_extra, g_extra, u_prev)
-        x_l, x_u = self._state_box(s0)
+        x_l, x_u = self._state_box(relax_to, relax_margin)
 
         if self._solver is None:
             solver = piqp.SparseSolver()
