@@ -6,31 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from planner_flights import receding_horizon
 
 from flightstack.collision import min_scale, min_scale_batch
 from flightstack.planners.base import PlanStatus, VehicleState
 from flightstack.planners.obca import OBCAConfig, OBCAPlanner, obca_certificate_residuals
 from flightstack.planners.registry import make_planner
 from sim.world import make_scenario
-
-
-def receding_horizon(planner, scenario, n_steps: int, t0: float = 0.0):
-    """Fly the prediction model itself (first input of each plan); returns the plans and the final state."""
-    s = np.zeros(9)
-    if t0 == 0.0:
-        s[:3] = scenario.start_enu_m
-    else:
-        w = scenario.reference.window(t0, 0.1, 1)[0]
-        s[:6] = w[:6]
-    plans = []
-    t = t0
-    for _ in range(n_steps):
-        plan = planner.plan(VehicleState(t, s[:3].copy(), s[3:6].copy(), s[6:9].copy()), scenario.reference,
-                            scenario.obstacles)
-        plans.append(plan)
-        s = planner.model.step(torch.tensor(s), torch.tensor(plan.inputs[0])).numpy()
-        t = round(t + 0.1, 9)
-    return plans, s
 
 
 def plan_min_scale(planner, plan, obstacles) -> float:

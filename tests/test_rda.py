@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from planner_flights import receding_horizon
 
 from flightstack.collision import min_scale_batch
 from flightstack.planners.base import PlanStatus, VehicleState
@@ -14,23 +15,6 @@ from flightstack.planners.rda import RDAConfig, RDAPlanner, _Iterate, rda_residu
 from flightstack.planners.registry import make_planner
 from flightstack.solvers.state_qp import StateInputQP
 from sim.world import make_scenario
-
-
-def receding_horizon(planner, scenario, n_steps: int, t0: float = 0.0):
-    """Fly the prediction model itself (first input of each plan); returns the plans and the final state."""
-    s = np.zeros(9)
-    if t0 == 0.0:
-        s[:3] = scenario.start_enu_m
-    else:
-        s[:6] = scenario.reference.window(t0, 0.1, 1)[0, :6]
-    plans, t = [], t0
-    for _ in range(n_steps):
-        plan = planner.plan(VehicleState(t, s[:3].copy(), s[3:6].copy(), s[6:9].copy()), scenario.reference,
-                            scenario.obstacles)
-        plans.append(plan)
-        s = planner.model.step(torch.tensor(s), torch.tensor(plan.inputs[0])).numpy()
-        t = round(t + 0.1, 9)
-    return plans, s
 
 
 def _state_iterate(planner: RDAPlanner, S: np.ndarray, M: int, F: int) -> _Iterate:

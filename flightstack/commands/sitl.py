@@ -808,13 +808,7 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
         for c in children:
             if c.name == "perception" and c.proc.poll() is None:
                 c.proc.send_signal(signal.SIGCONT)
-        for c in reversed(children):
-            c.terminate()
-        for c in reversed(children):
-            c.wait(20.0)
-        bus_seen = hub.counts() if hub is not None else None
-        if hub is not None:
-            hub.close()
+        bus_seen = stop_children(children, hub)
         if relay is not None:
             relay.stop()
     ob_summary: dict[str, Any] = {}
@@ -888,12 +882,7 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, _interrupt)  # children are stopped by run_sitl's cleanup
     if args.fleet is not None:
         return _run_fleet(args, planner_options, overrides)
-    tmp = None
-    if args.save:
-        work = Path(args.save) / "sitl"
-    else:
-        tmp = tempfile.mkdtemp(prefix="flightstack-sitl-")
-        work = Path(tmp)
+    work, tmp = _work_dir(args, "sitl")
     try:
         result = run_sitl(args.scenario, args.seed, planner=args.planner, planner_options=planner_options,
                           overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
@@ -909,23 +898,55 @@ def run(args: argparse.Namespace) -> int:
     if args.save and len(traj["t"]):
         save_flight_dir(Path(args.save), scenario, args.planner, result, ob_summary, traj,
                         {"wall_s": result["wall_s"], "faults": [f.__dict__ for f in faults]})
+    saved = f"  saved: {args.save} (flight.json, trajectory.npz, world.json; logs in {work})" if args.save else ""
+    _print_result(args, result, summary_text(scenario, args.planner, result), saved)
+    if not args.headless and (work / "flight.rrd").exists():
+        _open_viewer(work / "flight.rrd")
+    return _finish(tmp, result["success"])
+
+
+def _work_dir(args: argparse.Namespace, name: str) -> tuple[Path, str | None]:
+    """The run folder: ``--save DIR``/``name``, else a new temporary folder (returned too, to clean up)."""
+    if args.save:
+        return Path(args.save) / name, None
+    tmp = tempfile.mkdtemp(prefix=f"flightstack-{name}-")
+    return Path(tmp), tmp
+
+
+def _print_result(args: argparse.Namespace, result: dict[str, Any], text: str, saved: str) -> None:
+    """Write ``--result-json``; print the result as JSON (``--json``) or ``text``, its problems and ``saved``."""
     if args.result_json:
         Path(args.result_json).write_text(json.dumps(result, indent=1, default=_json_default))
     if args.json:
         print(json.dumps(result, default=_json_default))
-    else:
-        print(summary_text(scenario, args.planner, result))
-        for p in result["problems"]:
-            print(f"  problem: {p}")
-        if args.save:
-            print(f"  saved: {args.save} (flight.json, trajectory.npz, world.json; logs in {work})")
-    if not args.headless and (work / "flight.rrd").exists():
-        _open_viewer(work / "flight.rrd")
-    if tmp is not None and result["success"]:
+        return
+    print(text)
+    for p in result["problems"]:
+        print(f"  problem: {p}")
+    if saved:
+        print(saved)
+
+
+def _finish(tmp: str | None, success: bool) -> int:
+    """Remove the temporary run folder ``tmp`` after a success (else say where its logs are); the exit code."""
+    if tmp is not None and success:
         shutil.rmtree(tmp, ignore_errors=True)
     elif tmp is not None:
         print(f"  logs kept in {tmp}")
-    return EXIT_SUCCESS if result["success"] else EXIT_FAILURE
+    return EXIT_SUCCESS if success else EXIT_FAILURE
+
+
+def stop_children(children: list[Child], hub: BusHub | None) -> dict[str, Any] | None:
+    """Stop ``children`` in reverse start order (terminate all, then wait up to 20 s each) and close the Zenoh
+    ``hub``; returns what the hub saw (None without one)."""
+    for c in reversed(children):
+        c.terminate()
+    for c in reversed(children):
+        c.wait(20.0)
+    seen = hub.counts() if hub is not None else None
+    if hub is not None:
+        hub.close()
+    return seen
 
 
 def _run_fleet(args: argparse.Namespace, planner_options: dict[str, Any], overrides: dict[str, Any]) -> int:
@@ -933,12 +954,7 @@ def _run_fleet(args: argparse.Namespace, planner_options: dict[str, Any], overri
     from flightstack.commands.sitl_fleet import fleet_summary_text, run_sitl_fleet
 
     avoid = bool(overrides.pop("fleet.avoid_vehicles", True))
-    tmp = None
-    if args.save:
-        work = Path(args.save) / "sitl-fleet"
-    else:
-        tmp = tempfile.mkdtemp(prefix="flightstack-sitl-fleet-")
-        work = Path(tmp)
+    work, tmp = _work_dir(args, "sitl-fleet")
     try:
         result = run_sitl_fleet(args.fleet, work=work, planner=args.planner, planner_options=planner_options,
                                 avoid_vehicles=avoid, overrides=overrides, timeout_s=args.timeout, nice=args.nice,
@@ -946,19 +962,8 @@ def _run_fleet(args: argparse.Namespace, planner_options: dict[str, Any], overri
     except ValueError as exc:
         sys.stderr.write(f"flightstack sitl: error: {exc}\n")
         return EXIT_USAGE
-    if args.result_json:
-        Path(args.result_json).write_text(json.dumps(result, indent=1, default=_json_default))
-    if args.json:
-        print(json.dumps(result, default=_json_default))
-    else:
-        print(fleet_summary_text(result))
-        for p in result["problems"]:
-            print(f"  problem: {p}")
-    if tmp is not None and result["success"]:
-        shutil.rmtree(tmp, ignore_errors=True)
-    elif tmp is not None:
-        print(f"  logs kept in {tmp}")
-    return EXIT_SUCCESS if result["success"] else EXIT_FAILURE
+    _print_result(args, result, fleet_summary_text(result), "")
+    return _finish(tmp, result["success"])
 
 
 def _json_default(o: Any) -> Any:

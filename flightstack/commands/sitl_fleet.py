@@ -159,6 +159,7 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
         free_port,
         send_pilot_command,
         send_pilot_mode,
+        stop_children,
         write_checked_onboard_config,
     )
     from flightstack.geometry.robot import quadrotor_body
@@ -255,13 +256,7 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
             ob_rcs[s["vehicle"]] = s["onboard"].wait(45.0)
         time.sleep(0.5)  # the autopilots record a little more ground truth
     finally:
-        for c in reversed(children):
-            c.terminate()
-        for c in reversed(children):
-            c.wait(20.0)
-        bus_seen = hub.counts() if hub is not None else None
-        if hub is not None:
-            hub.close()
+        bus_seen = stop_children(children, hub)
     vehicles: dict[str, Any] = {}
     trajs, t0s = [], []
     problems: list[str] = []

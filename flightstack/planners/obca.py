@@ -34,12 +34,12 @@ import torch
 from scipy.optimize import nnls
 
 from flightstack.geometry import Polytope
-from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorModel
 from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, PlanStatus, Reference, VehicleState
+from flightstack.planners.baseline_setup import config_from_dict, planner_setup
 from flightstack.planners.moving import snapshot_obstacles
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
-from flightstack.planners.safety import ObstaclePack, PartsPack, brake_trajectory, check_trajectory, shifted_inputs
+from flightstack.planners.safety import ObstaclePack, brake_trajectory, check_trajectory, shifted_inputs
 
 logger = logging.getLogger(__name__)
 
@@ -109,10 +109,7 @@ class OBCAConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> OBCAConfig:
         """Build from a mapping; unknown keys raise ``ValueError`` naming them."""
-        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"OBCAConfig: unknown option(s) {unknown}; known: {sorted(cls.__dataclass_fields__)}")
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+        return config_from_dict(cls, d)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -212,20 +209,14 @@ class OBCAPlanner:
         parts: list[Polytope] | None = None,
         model: QuadrotorModel | None = None,
     ) -> None:
-        if isinstance(config, dict):
-            config = OBCAConfig.from_dict(config)
-        self.config = cfg = config or OBCAConfig()
-        self.model = model or QuadrotorModel(dt_s=cfg.dt_s)
-        if abs(self.model.dt_s - cfg.dt_s) > 1e-12:
-            raise ValueError(f"model.dt_s {self.model.dt_s} differs from OBCAConfig.dt_s {cfg.dt_s}")
+        setup = planner_setup(OBCAConfig, config, parts, model)
+        self.config = cfg = setup.config
+        self.model = setup.model
         self.dt_s = cfg.dt_s
         self.horizon = cfg.horizon
-        self.parts = [p.as_robot_part() for p in (parts if parts is not None else quadrotor_body())]
-        self.parts_pack = PartsPack.from_parts(self.parts)
-        self.Q_s = np.asarray(cfg.Q_s, float)
-        self.Q_u = np.asarray(cfg.Q_u, float)
-        self.Q_terminal = self.Q_s if cfg.Q_terminal is None else np.asarray(cfg.Q_terminal, float)
-        self.u_hover = self.model.hover_input().numpy()
+        self.parts = setup.parts
+        self.parts_pack = setup.parts_pack
+        self.Q_s, self.Q_u, self.Q_terminal, self.u_hover = setup.Q_s, setup.Q_u, setup.Q_terminal, setup.u_hover
         self._solvers: dict[tuple[int, int], _Solver] = {}
         self._warm: _Warm | None = None
         self._last_plan: Plan | None = None

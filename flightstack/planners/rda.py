@@ -52,12 +52,12 @@ import scipy.sparse as sp
 import torch
 
 from flightstack.geometry import Polytope
-from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorModel
 from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, PlanStatus, Reference, VehicleState
+from flightstack.planners.baseline_setup import config_from_dict, planner_setup
 from flightstack.planners.moving import snapshot_obstacles
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
-from flightstack.planners.safety import ObstaclePack, PartsPack, brake_trajectory, check_trajectory, shifted_inputs
+from flightstack.planners.safety import ObstaclePack, brake_trajectory, check_trajectory, shifted_inputs
 from flightstack.solvers.state_qp import tracking_cost
 
 logger = logging.getLogger(__name__)
@@ -123,10 +123,7 @@ class RDAConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RDAConfig:
         """Build from a mapping; unknown keys raise ``ValueError`` naming them."""
-        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"RDAConfig: unknown option(s) {unknown}; known: {sorted(cls.__dataclass_fields__)}")
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+        return config_from_dict(cls, d)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -229,25 +226,19 @@ class RDAPlanner:
         parts: list[Polytope] | None = None,
         model: QuadrotorModel | None = None,
     ) -> None:
-        if isinstance(config, dict):
-            config = RDAConfig.from_dict(config)
-        self.config = cfg = config or RDAConfig()
-        self.model = model or QuadrotorModel(dt_s=cfg.dt_s)
-        if abs(self.model.dt_s - cfg.dt_s) > 1e-12:
-            raise ValueError(f"model.dt_s {self.model.dt_s} differs from RDAConfig.dt_s {cfg.dt_s}")
+        setup = planner_setup(RDAConfig, config, parts, model)
+        self.config = cfg = setup.config
+        self.model = setup.model
         self.dt_s = cfg.dt_s
         self.horizon = cfg.horizon
-        self.parts = [p.as_robot_part() for p in (parts if parts is not None else quadrotor_body())]
-        self.parts_pack = PartsPack.from_parts(self.parts)
+        self.parts = setup.parts
+        self.parts_pack = setup.parts_pack
+        self.Q_s, self.Q_u, self.Q_terminal, self.u_hover = setup.Q_s, setup.Q_u, setup.Q_terminal, setup.u_hover
         nr = max(cfg.part_faces, max(p.n_faces for p in self.parts))
         GH = [_pad(np.asarray(p.A), np.asarray(p.b), nr) for p in self.parts]
         self._G = np.stack([g for g, _ in GH])  # (N, nr, 3) body frame
         self._h = np.stack([h for _, h in GH])  # (N, nr)
         self.nr = nr
-        self.Q_s = np.asarray(cfg.Q_s, float)
-        self.Q_u = np.asarray(cfg.Q_u, float)
-        self.Q_terminal = self.Q_s if cfg.Q_terminal is None else np.asarray(cfg.Q_terminal, float)
-        self.u_hover = self.model.hover_input().numpy()
         self.s_min, self.s_max = self.model.state_bounds()
         if not cfg.state_bounds:
             self.s_min, self.s_max = np.full(9, -np.inf), np.full(9, np.inf)

@@ -107,6 +107,7 @@ from flightstack.planners.base import (
     VehicleState,
     obstacle_snapshot,
 )
+from flightstack.planners.baseline_setup import config_from_dict
 from flightstack.planners.contingency import CommittedTrajectory, with_stop
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
 from flightstack.planners.reference_governor import ReferenceGovernor, reference_window
@@ -301,12 +302,7 @@ class ScaleADMMConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ScaleADMMConfig:
         """Build from a mapping; unknown keys raise ``ValueError`` naming them."""
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"ScaleADMMConfig: unknown option(s) {unknown}; known: {sorted(known)}")
-        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
-        return cls(**kw)
+        return config_from_dict(cls, d)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -1,0 +1,64 @@
+"""What the baseline planners (OBCA, RDA) share when they are built: config coercion, the model, the parts and the
+cost weights, so that both read their settings the same way."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import numpy as np
+
+from flightstack.geometry import Polytope
+from flightstack.geometry.robot import quadrotor_body
+from flightstack.models import QuadrotorModel
+from flightstack.planners.safety import PartsPack
+
+__all__ = ["PlannerSetup", "config_from_dict", "planner_setup"]
+
+C = TypeVar("C")
+
+
+def config_from_dict(cls: type[C], d: dict[str, Any]) -> C:
+    """``cls(**d)`` for a config dataclass; lists become tuples; unknown keys raise ``ValueError`` naming them."""
+    known = set(cls.__dataclass_fields__)  # type: ignore[attr-defined]
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown option(s) {unknown}; known: {sorted(known)}")
+    return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
+@dataclass(frozen=True)
+class PlannerSetup:
+    """A baseline planner's resolved settings: ``config``, prediction ``model``, robot ``parts`` (as robot parts,
+    body frame) and their ``parts_pack``, diagonal weights ``Q_s (9,)``, ``Q_u (4,)``, ``Q_terminal (9,)`` and the
+    model's ``u_hover (4,)``."""
+
+    config: Any
+    model: QuadrotorModel
+    parts: list[Polytope]
+    parts_pack: PartsPack
+    Q_s: np.ndarray
+    Q_u: np.ndarray
+    Q_terminal: np.ndarray
+    u_hover: np.ndarray
+
+
+def planner_setup(
+    config_cls: type, config: Any, parts: list[Polytope] | None, model: QuadrotorModel | None
+) -> PlannerSetup:
+    """Resolve a baseline's constructor arguments: ``config`` an instance of ``config_cls``, a dict of its fields or
+    None (defaults); ``model`` default ``QuadrotorModel(dt_s=config.dt_s)`` (a model with another dt raises
+    ``ValueError``); ``parts`` default :func:`~flightstack.geometry.robot.quadrotor_body`."""
+    if isinstance(config, dict):
+        config = config_from_dict(config_cls, config)
+    cfg = config or config_cls()
+    model = model or QuadrotorModel(dt_s=cfg.dt_s)
+    if abs(model.dt_s - cfg.dt_s) > 1e-12:
+        raise ValueError(f"model.dt_s {model.dt_s} differs from {config_cls.__name__}.dt_s {cfg.dt_s}")
+    robot = [p.as_robot_part() for p in (parts if parts is not None else quadrotor_body())]
+    Q_s = np.asarray(cfg.Q_s, float)
+    return PlannerSetup(
+        config=cfg, model=model, parts=robot, parts_pack=PartsPack.from_parts(robot), Q_s=Q_s,
+        Q_u=np.asarray(cfg.Q_u, float), Q_terminal=Q_s if cfg.Q_terminal is None else np.asarray(cfg.Q_terminal, float),
+        u_hover=model.hover_input().numpy(),
+    )
