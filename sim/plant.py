@@ -210,6 +210,28 @@ class _LeanModel:
         out[16:20] = (cmd - rs) / self.tau_m
         return out
 
+    def se3_tm(self, s: np.ndarray, x_des: np.ndarray, v_des: np.ndarray, a_des: np.ndarray, yaw: float,
+               yaw_dot: float) -> np.ndarray:
+        """SE3Control.update's ``(cmd_thrust, cmd_moment)`` as one (4,) vector (N, N m)."""
+        F_des = self.m * (-self.kp_pos * (s[0:3] - x_des) - self.kd_pos * (s[3:6] - v_des) + a_des)
+        F_des[2] += self.m * self.g
+        R = _quat_xyzw_to_R(s[6:10])
+        u1 = float(F_des @ R[:, 2])
+        b3 = F_des / math.sqrt(F_des @ F_des)
+        b2 = _cross(b3, np.array([math.cos(yaw), math.sin(yaw), 0.0]))
+        b2 /= math.sqrt(b2 @ b2)
+        b1 = _cross(b2, b3)
+        R_des = np.stack([b1, b2, b3], axis=1)
+        u2 = self._att_moment(R, R_des, s[10:13], np.array([0.0, 0.0, yaw_dot]), self.kp_att, self.kd_att)
+        return np.array([u1, u2[0], u2[1], u2[2]])
+
+    def ctatt_tm(self, s: np.ndarray, q_des_xyzw: np.ndarray, thrust_n: float) -> np.ndarray:
+        """The ``cmd_ctatt`` attitude loop's ``(thrust, moment)`` as one (4,) vector (N, N m)."""
+        R = _quat_xyzw_to_R(s[6:10])
+        R_des = _quat_xyzw_to_R(np.asarray(q_des_xyzw, dtype=float))
+        u2 = self._att_moment(R, R_des, s[10:13], np.zeros(3), self.veh_kp_att, self.veh_kd_att)
+        return np.array([thrust_n, u2[0], u2[1], u2[2]])
+
     @staticmethod
     def _speeds(TM_to_f: np.ndarray, TM: np.ndarray, k_eta: float) -> np.ndarray:
         f = TM_to_f @ TM / k_eta
@@ -224,24 +246,39 @@ class _LeanModel:
     def se3(self, s: np.ndarray, x_des: np.ndarray, v_des: np.ndarray, a_des: np.ndarray, yaw: float,
             yaw_dot: float) -> np.ndarray:
         """SE3Control.update(...)["cmd_motor_speeds"]."""
-        F_des = self.m * (-self.kp_pos * (s[0:3] - x_des) - self.kd_pos * (s[3:6] - v_des) + a_des)
-        F_des[2] += self.m * self.g
-        R = _quat_xyzw_to_R(s[6:10])
-        u1 = float(F_des @ R[:, 2])
-        b3 = F_des / math.sqrt(F_des @ F_des)
-        b2 = _cross(b3, np.array([math.cos(yaw), math.sin(yaw), 0.0]))
-        b2 /= math.sqrt(b2 @ b2)
-        b1 = _cross(b2, b3)
-        R_des = np.stack([b1, b2, b3], axis=1)
-        u2 = self._att_moment(R, R_des, s[10:13], np.array([0.0, 0.0, yaw_dot]), self.kp_att, self.kd_att)
-        return self._speeds(self.ctl_TM_to_f, np.array([u1, u2[0], u2[1], u2[2]]), self.k_eta)
+        return self._speeds(self.ctl_TM_to_f, self.se3_tm(s, x_des, v_des, a_des, yaw, yaw_dot), self.k_eta)
 
     def ctatt(self, s: np.ndarray, q_des_xyzw: np.ndarray, thrust_n: float) -> np.ndarray:
         """Multirotor.get_cmd_motor_speeds for control_abstraction='cmd_ctatt'."""
-        R = _quat_xyzw_to_R(s[6:10])
-        R_des = _quat_xyzw_to_R(np.asarray(q_des_xyzw, dtype=float))
-        u2 = self._att_moment(R, R_des, s[10:13], np.zeros(3), self.veh_kp_att, self.veh_kd_att)
-        return self._speeds(self.veh_TM_to_f, np.array([thrust_n, u2[0], u2[1], u2[2]]), self.k_eta)
+        return self._speeds(self.veh_TM_to_f, self.ctatt_tm(s, q_des_xyzw, thrust_n), self.k_eta)
+
+
+def prioritized_rotor_thrusts(TM_to_f: np.ndarray, TM: np.ndarray, f_min: float, f_max: float) -> np.ndarray:
+    """Rotor thrusts ``(4,)`` (N) for collective thrust and moments ``TM = (T, Mx, My, Mz)`` with an autopilot's
+    allocation priorities (PX4's sequential desaturation, ArduCopter's motor mixer): roll/pitch and thrust first
+    (the roll/pitch part scaled down only if its spread exceeds the rotors' range, then the collective shifted into
+    the range), yaw last with the headroom that is left. rotorpy's plain ``TM_to_f @ TM`` followed by clipping
+    turns a saturating yaw demand into a collective-thrust surge instead (measured: a 6 deg yaw step at hover drove
+    two rotors to 0 and two to 1300 rad/s, 3.7x hover thrust, and the vehicle climbed at 19 m/s^2 and rolled 49 deg)."""
+    TM = np.asarray(TM, dtype=float)
+    col = TM_to_f @ np.array([TM[0], 0.0, 0.0, 0.0])
+    rp = TM_to_f @ np.array([0.0, TM[1], TM[2], 0.0])
+    yaw = TM_to_f @ np.array([0.0, 0.0, 0.0, TM[3]])
+    span = float(rp.max() - rp.min())
+    if span > f_max - f_min:
+        rp = rp * ((f_max - f_min) / span)
+    f = col + rp
+    if f.max() > f_max:
+        f = f - (f.max() - f_max)
+    elif f.min() < f_min:
+        f = f + (f_min - f.min())
+    k = 1.0
+    for fi, yi in zip(f, yaw, strict=True):
+        if yi > 1e-12:
+            k = min(k, (f_max - fi) / yi)
+        elif yi < -1e-12:
+            k = min(k, (f_min - fi) / yi)
+    return f + max(k, 0.0) * yaw
 
 
 @dataclass
@@ -276,6 +313,8 @@ class RotorpyPlant:
             its acceleration contribution saturated at ``max_integral_acc_mps2``; frozen on the ground and
             while the position error is saturated (anti-windup). Defaults: PX4's MPC_XY/Z_VEL_I_ACC.
         record: keep the ground-truth trajectory (t, pos, quat) at plant rate, see ``history()``.
+        mixer: ``"prioritized"`` (default: roll/pitch and thrust before yaw, as PX4 and ArduPilot allocate, see
+            :func:`prioritized_rotor_thrusts`) or ``"rotorpy"`` (rotorpy's unprioritized ``TM_to_f`` and clipping).
         dynamics: ``"lean"`` (default: rotorpy's equations re-implemented without per-call overhead, checked
             against rotorpy in the tests) or ``"rotorpy"`` (call rotorpy's own functions; about 5x slower).
     """
@@ -297,6 +336,7 @@ class RotorpyPlant:
         aero: bool = True,
         record: bool = False,
         dynamics: str = "lean",
+        mixer: str = "prioritized",
     ) -> None:
         from rotorpy.controllers.quadrotor_control import SE3Control
         from rotorpy.vehicles.hummingbird_params import quad_params as hummingbird
@@ -317,6 +357,9 @@ class RotorpyPlant:
         self._controller = SE3Control(self.params)
         if dynamics not in ("lean", "rotorpy"):
             raise PlantError(f"dynamics: {dynamics!r}, expected 'lean' or 'rotorpy'")
+        if mixer not in ("prioritized", "rotorpy"):
+            raise PlantError(f"mixer: {mixer!r}, expected 'prioritized' or 'rotorpy'")
+        self.mixer = mixer
         self._lean = _LeanModel(self._vehicle, self._controller) if dynamics == "lean" else None
         self._hover_speed = math.sqrt(self.mass_kg * GRAVITY_MPS2 / (4.0 * float(self.params["k_eta"])))
         self.max_thrust_acc_mps2 = (4.0 * float(self.params["k_eta"]) * float(self.params["rotor_speed_max"]) ** 2
@@ -512,20 +555,34 @@ class RotorpyPlant:
             q = self._att.quat_wxyz
             q_xyzw = np.array([q[1], q[2], q[3], q[0]])
             thrust_n = self.mass_kg * self._att.thrust_acc_mps2
+            TM_to_f = np.array(veh.TM_to_f, dtype=float) if lean is None else lean.veh_TM_to_f
             if lean is not None:
-                cmd = lean.ctatt(_pack(self._s), q_xyzw, thrust_n)
+                TM = lean.ctatt_tm(_pack(self._s), q_xyzw, thrust_n)
+                cmd = None if self.mixer == "prioritized" else lean.ctatt(_pack(self._s), q_xyzw, thrust_n)
             else:
                 veh.control_abstraction = "cmd_ctatt"
                 try:
                     cmd = veh.get_cmd_motor_speeds(self._s, {"cmd_thrust": thrust_n, "cmd_q": q_xyzw})
                 finally:
                     veh.control_abstraction = "cmd_motor_speeds"
+                TM = None
+                if self.mixer == "prioritized":  # the same attitude loop (rotorpy's equations) for its moments
+                    TM = _LeanModel(veh, self._controller).ctatt_tm(_pack(self._s), q_xyzw, thrust_n)
         else:
             fo = self._flat_output() if flat is None else flat
+            TM_to_f = np.array(self._controller.TM_to_f, dtype=float) if lean is None else lean.ctl_TM_to_f
             if lean is not None:
-                cmd = lean.se3(_pack(self._s), fo["x"], fo["x_dot"], fo["x_ddot"], fo["yaw"], fo["yaw_dot"])
+                TM = lean.se3_tm(_pack(self._s), fo["x"], fo["x_dot"], fo["x_ddot"], fo["yaw"], fo["yaw_dot"])
+                cmd = None if self.mixer == "prioritized" else lean._speeds(TM_to_f, TM, lean.k_eta)
             else:
-                cmd = self._controller.update(self._t, self._s, fo)["cmd_motor_speeds"]
+                out = self._controller.update(self._t, self._s, fo)
+                cmd = out["cmd_motor_speeds"]
+                TM = np.concatenate([[out["cmd_thrust"]], np.asarray(out["cmd_moment"], dtype=float)])
+        if self.mixer == "prioritized" and TM is not None:
+            k_eta = float(self.params["k_eta"])
+            f = prioritized_rotor_thrusts(TM_to_f, TM, k_eta * float(self.params["rotor_speed_min"]) ** 2,
+                                          k_eta * float(self.params["rotor_speed_max"]) ** 2)
+            cmd = np.sqrt(np.maximum(f, 0.0) / k_eta)
         return np.clip(np.asarray(cmd, dtype=float), self.params["rotor_speed_min"], self.params["rotor_speed_max"])
 
     def _step_once(self, h: float) -> None:

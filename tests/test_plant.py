@@ -238,3 +238,49 @@ def test_lean_and_rotorpy_paths_fly_the_same():
     np.testing.assert_allclose(states[0].quat_wxyz, states[1].quat_wxyz, atol=1e-9)
     with pytest.raises(PlantError, match="dynamics"):
         RotorpyPlant(dynamics="fast")
+
+
+def test_prioritized_mixer_keeps_thrust_and_roll_pitch_and_sacrifices_yaw():
+    """The allocation of an autopilot (PX4 sequential desaturation / ArduCopter mixer): unsaturated demands are
+    rotorpy's ``TM_to_f @ TM`` exactly; a saturating yaw demand keeps the collective thrust and the roll/pitch
+    moments and gets only the yaw that fits; every rotor thrust stays in range."""
+    from sim.plant import prioritized_rotor_thrusts
+
+    p = RotorpyPlant(seed=0)
+    M = np.array(p._controller.TM_to_f, dtype=float)
+    k = float(p.params["k_eta"])
+    f_min, f_max = k * float(p.params["rotor_speed_min"]) ** 2, k * float(p.params["rotor_speed_max"]) ** 2
+    hover = p.mass_kg * 9.81
+    small = np.array([hover, 1e-3, -2e-3, 1e-4])
+    np.testing.assert_allclose(prioritized_rotor_thrusts(M, small, f_min, f_max), M @ small, rtol=1e-12)
+    TM_inv = np.linalg.inv(M)
+    big_yaw = np.array([hover, 2e-3, 0.0, 0.5])  # far more yaw than the rotors can give at this thrust
+    f = prioritized_rotor_thrusts(M, big_yaw, f_min, f_max)
+    assert np.all(f >= f_min - 1e-9) and np.all(f <= f_max + 1e-9)
+    got = TM_inv @ f
+    assert got[0] == pytest.approx(hover, rel=1e-9)  # collective kept
+    np.testing.assert_allclose(got[1:3], big_yaw[1:3], atol=1e-9)  # roll/pitch kept
+    assert 0.0 < got[3] < big_yaw[3]  # yaw reduced to what fits
+    plain = np.clip(M @ big_yaw, f_min, f_max)  # rotorpy: clipping turns it into a thrust surge
+    assert (TM_inv @ plain)[0] > 1.5 * hover
+
+
+@pytest.mark.parametrize("mixer", ["prioritized", "rotorpy"])
+def test_yaw_step_at_hover_does_not_launch_the_vehicle(mixer):
+    """A yaw setpoint step (11 deg) with a yaw-rate feed-forward at hover (what a new plan can send): with the
+    prioritized mixer the vehicle holds its altitude within 3 cm; rotorpy's clipping mixer climbs 15 cm in 0.3 s
+    (the failure mode it replaces)."""
+    p = RotorpyPlant(seed=0, mixer=mixer)
+    p.reset([0.0, 0.0, 1.0], yaw_rad=0.2)
+    p.set_setpoint(TrajectorySetpoint(pos_enu_m=(0.0, 0.0, 1.0), vel_enu_mps=(0.0, 0.0, 0.0),
+                                      acc_enu_mps2=(0.0, 0.0, 0.0), yaw_rad=0.2))
+    p.step(0.5)
+    p.set_setpoint(TrajectorySetpoint(pos_enu_m=(0.0, 0.0, 1.0), vel_enu_mps=(0.0, 0.0, 0.0),
+                                      acc_enu_mps2=(0.0, 0.0, 0.0), yaw_rad=0.0, yaw_rate_radps=-1.0))
+    z = [p.step(0.005).pos_enu_m[2] for _ in range(60)]
+    if mixer == "prioritized":
+        assert max(abs(v - 1.0) for v in z) < 0.03
+    else:
+        assert max(z) > 1.1
+    with pytest.raises(PlantError, match="mixer"):
+        RotorpyPlant(mixer="fancy")
