@@ -81,7 +81,9 @@ def test_latency_and_drops_are_survived_with_retries():
     with _Running(faults) as (ap, cmd):
         cmd.timesync = TimesyncEstimator(max_rtt_ns=2_000_000_000)
         t0 = time.monotonic()
-        results = [cmd.request_message("HOME_POSITION", timeout_s=0.5) for _ in range(6)]
+        # 25 % drops each way: a round trip fails with p = 1 - 0.75^2 = 0.44, so the default 4 attempts miss with
+        # p = 0.44^4 = 3.7 % per request (20 % for six: the flaky failure this test had); 9 attempts: 0.06 %
+        results = [cmd.request_message("HOME_POSITION", timeout_s=0.5, retries=8) for _ in range(6)]
         assert all(r.accepted for r in results)
         assert any(r.attempts > 1 for r in results) or ap._in.n_dropped + ap._out.n_dropped > 0
         assert time.monotonic() - t0 >= 6 * 0.1  # every round trip pays 2 x 50 ms

@@ -379,9 +379,11 @@ class Commander:
         interval_us = -1.0 if rate_hz == 0 else (0.0 if rate_hz < 0 else 1e6 / float(rate_hz))
         return self.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us), timeout_s=timeout_s)
 
-    def request_message(self, message: str | int, *, timeout_s: float = 1.0) -> CommandResult:
-        """MAV_CMD_REQUEST_MESSAGE (the message itself arrives separately; see ``last_message``)."""
-        return self.command_long(MAV_CMD_REQUEST_MESSAGE, (float(self._message_id(message)),), timeout_s=timeout_s)
+    def request_message(self, message: str | int, *, timeout_s: float = 1.0, retries: int = 3) -> CommandResult:
+        """MAV_CMD_REQUEST_MESSAGE (the message itself arrives separately; see ``last_message``); ``retries`` as in
+        :meth:`command_long`."""
+        return self.command_long(MAV_CMD_REQUEST_MESSAGE, (float(self._message_id(message)),), timeout_s=timeout_s,
+                                 retries=retries)
 
     # ------------------------------------------------------------------ setpoints
     def send_trajectory_setpoint(self, sp: TrajectorySetpoint) -> msgs.PositionTargetNed:

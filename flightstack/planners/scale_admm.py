@@ -64,8 +64,9 @@ stays selectable; measured on closed-loop lockstep flights with the rotorpy plan
 - opt-in, reference governor (``reference_lead_s``, :mod:`flightstack.planners.reference_governor`): the time-indexed
   reference is tracked from at most ``reference_lead_s`` ahead of the vehicle's projection onto it, so a vehicle
   that fell behind (detour, fallback, escape) does not sprint to catch up (measured before: 9-14 m/s against a
-  4 m/s reference, with most collisions at those speeds).  These three did not raise the paper-world success rate
-  (see ``stop_check``'s comment for the measurement), so the defaults stay as benchmarked.
+  4 m/s reference, with most collisions at those speeds; most of that speed turned out to be the plant's motor
+  mixer, since fixed in ``sim.plant``). These three did not raise the paper-world success rate (see
+  ``stop_check``'s comment for the measurement), so the defaults stay as benchmarked.
 - opt-in, ``relax_bounds_to_brake``: a measured state outside the model's speed/tilt box makes the hard-bounded
   state QP infeasible (every such tick was a fallback replaying old inputs); the bounds are widened per step to
   contain the braking rollout from the measured state.
@@ -203,10 +204,9 @@ class ScaleADMMConfig:
     # committed trajectories (:mod:`flightstack.planners.contingency`): a plan is accepted only when it followed by
     # ``stop_steps`` steps of braking from its last state is collision-free too; that whole trajectory is the
     # fallback of the next ticks (its remainder, as verified), so a failing tick never has to brake from scratch
-    # Opt-in: over 40 paper seeds (compute_scale 1, with reference_lead_s 0.5, bound recovery and 4.5 / 2 m/s, 0.5 rad
-    # limits) 12/40 reached the goal against 14/40 for the defaults: the collisions moved from braking-from-scratch
-    # fallbacks to committed-trajectory fallbacks (the vehicle, after aggressive unconverged plans, leaves the
-    # committed states by 0.2-1 m)
+    # Opt-in: over 40 paper seeds (compute_scale 1, with the prioritized-mixer plant) the defaults reached the goal in
+    # 30/40 flights, stop_check + reference_lead_s 0.5 + relax_bounds_to_brake in 26/39 (2 timeouts); with rotorpy's
+    # clipping mixer (before the plant fix) 12/40 against 14/40
     stop_check: bool = False
     stop_steps: int = 20
     dtype: str = "float64"
