@@ -113,6 +113,31 @@ def test_state_machine_moves_to_the_clear_spot_before_landing():
     assert d.setpoint is None or d.setpoint.pos_enu_m == spot
 
 
+def test_stop_request_over_the_wall_moves_to_the_clear_spot_before_landing():
+    """SIGTERM (stop request) while over the wall: hold for failsafe.sigterm_hold_s, then the landing-spot check;
+    the land command waits until the vehicle is at the clear spot (the stop path skipped the relocation before and
+    landed on the wall's top in the SITL restart test)."""
+    sm, obs = _sm_at_goal(lambda pos: find_landing_spot(BODY, [WALL], pos))
+    obs = dataclasses.replace(obs, goal_reached=False)
+    t = obs.now_s
+    events, cmds = [], []
+    for k in range(80):  # 1 s of stop hold, then relocation: never a land command while away from the spot
+        t += 0.1
+        d = sm.step(dataclasses.replace(obs, now_s=t, stop_requests=1))
+        events += d.events
+        cmds += d.commands
+    assert any("descent blocked by wall" in e for e in events), events
+    assert sm.phase == Phase.LAND and ("land",) not in cmds
+    spot = d.setpoint.pos_enu_m
+    assert d.stream == "hold" and spot != obs.pos_enu_m
+    at = dataclasses.replace(obs, pos_enu_m=spot, speed_mps=0.1, stop_requests=1)
+    for _ in range(20):
+        t += 0.1
+        d = sm.step(dataclasses.replace(at, now_s=t))
+        cmds += d.commands
+    assert ("land",) in cmds
+
+
 def test_state_machine_lands_anyway_after_the_relocate_timeout_and_says_so():
     sm, obs = _sm_at_goal(lambda pos: find_landing_spot(BODY, [WALL], pos), land_relocate_timeout_s=2.0)
     sm.step(obs)

@@ -519,7 +519,10 @@ class MissionStateMachine:
             elif self._elapsed(obs) >= fs.sigterm_hold_s:
                 self._stop_stage = "land"
                 self._start_land(d, obs, "stop request: landing")
-                self._land_cmd_s = obs.now_s
+                if self._relocate_sp is None:  # it has held for sigterm_hold_s already: land now
+                    self._land_cmd_s = obs.now_s
+                # else: the descent here is blocked; move to the clear spot first (this skipped it before and
+                # landed on the wall's top in the SITL restart test)
                 self._phase_land(d, obs)
             return
         # Hold faults: keep holding at the failsafe position; a worse fault takes over the reason.
