@@ -121,7 +121,7 @@ def test_stop_request_over_the_wall_moves_to_the_clear_spot_before_landing():
     obs = dataclasses.replace(obs, goal_reached=False)
     t = obs.now_s
     events, cmds = [], []
-    for k in range(80):  # 1 s of stop hold, then relocation: never a land command while away from the spot
+    for _ in range(80):  # 1 s of stop hold, then relocation: never a land command while away from the spot
         t += 0.1
         d = sm.step(dataclasses.replace(obs, now_s=t, stop_requests=1))
         events += d.events

@@ -41,16 +41,13 @@ def armed_events(r: dict) -> list[dict]:
     return [e for e in r["autopilot_events"] if e["event"] == "armed"]
 
 
-def assert_safe_end(r: dict, *, resume_collision_known: bool = False) -> None:
+def assert_safe_end(r: dict) -> None:
     """No collision (exact test on the ground truth), armed once, and the vehicle landed or holding.
 
-    ``resume_collision_known``: the flight resumes tracking from a hover in front of the wall after failsafe
-    holds or a restart in the air. Measured there (2026-12-13, after the landing-spot fix removed the other
-    cause, landing on the wall's top): 1 collision in 5 runs of the telemetry-freeze test and 1 in about 8 of
-    the restart test: after the resume the cold-started plans switch between the right and the left detour
-    within a second, each plan checked safe, and the vehicle, lagging the reversal, cuts the wall's corner.
-    Open planner problem (issue 5); such a collision is reported as XFAIL naming the contact, after every other
-    assertion of the test has passed; call this last.
+    The resume-in-front-of-the-wall collisions these fault tests used to report as XFAIL (1 in 5 and 1 in 8 runs)
+    had two causes, both fixed on 2026-12-13: the plant's motor mixer turned yaw demands into thrust surges (the
+    vehicle climbed and rolled off its plan), and a stop request over the wall skipped the landing-spot relocation
+    and landed on its top. Measured after the fixes: 0 collisions in 6 telemetry-freeze and 5 restart runs.
     """
     assert r["problems"] == [], r["problems"]
     assert len(armed_events(r)) == 1, armed_events(r)
@@ -58,8 +55,6 @@ def assert_safe_end(r: dict, *, resume_collision_known: bool = False) -> None:
     if final["landed_state"] != "ON_GROUND":
         assert final["mode"] in ("HOLD", "POSCTL", "OFFBOARD", "LAND"), final
         assert final["pos_enu_m"][2] > 0.3, final
-    if r["collision"] and resume_collision_known:
-        pytest.xfail(f"known planner problem: collision after resuming in front of the wall: {r['collision_event']}")
     assert r["collision"] is False, r["collision_event"]
 
 
@@ -185,7 +180,7 @@ def test_sitl_telemetry_freeze_stale_obstacles_link_loss_and_return(tmp_path):
     assert r["relay"]["down_dropped"] > 0 and r["relay"]["up_dropped"] > 0
     assert r["landed"] and r["onboard_exit_code"] in (0, 1)
     assert "flightstack run: " in _onboard_log(r).splitlines()[-1]
-    assert_safe_end(r, resume_collision_known=True)
+    assert_safe_end(r)
 
 
 def test_sitl_pilot_start_then_pilot_mode_change_stops_commanding(tmp_path):
@@ -225,7 +220,7 @@ def test_sitl_crash_restart_in_air_resumes_without_rearming_then_sigterm_lands(t
     assert "FAILSAFE/stop_requested" in tr or "goal" in r["onboard_outcome"], tr
     assert r["onboard_exit_code"] == 0 and ("stop request" in r["onboard_outcome"] or "goal" in r["onboard_outcome"])
     assert r["landed"] and not r["autopilot_final"]["armed"]
-    assert_safe_end(r, resume_collision_known=True)
+    assert_safe_end(r)
 
 
 def test_sitl_unsafe_plans_hold_then_land(tmp_path):

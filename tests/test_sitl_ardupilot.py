@@ -57,13 +57,6 @@ def test_sitl_cli_ardupilot_wall_guided_takeoff_track_land(tmp_path, headless_cl
     onboard_log = (work / "onboard.log").read_text()
     assert "TAKEOFF -> TRACK" in onboard_log and "command ('takeoff', " in onboard_log
     assert r["max_setpoint_gap_s"] is not None and r["max_setpoint_gap_s"] < 0.5, r["max_setpoint_gap_s"]
-    if (r["collision"] or not r["reached_goal"]) and r["landed"]:
-        # the planner's known problems in front of the wall (its local minimum there, plans switching detour sides;
-        # tests/test_sitl.py reports the same for PX4): every link/autopilot assertion above passed and the vehicle
-        # landed; measured: 1 run in 9 after a planner failsafe, and once the mission time limit (a clean-clone CI
-        # run with the whole suite on 2 cores). What this test is for, the ArduPilot link, worked.
-        pytest.xfail(f"known planner problem at the wall: collision {r['collision_event']}, goal reached "
-                     f"{r['reached_goal']}, planner failsafe {'FAILSAFE (planner)' in onboard_log}")
     # judged like the PX4 flight: collision-free by the exact test, goal reached, NAV_LAND, disarmed on landing
     assert r["collision"] is False, r["collision_event"]
     from sim.flight_io import load_trajectory, recheck
