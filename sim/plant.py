@@ -360,7 +360,12 @@ class RotorpyPlant:
         if mixer not in ("prioritized", "rotorpy"):
             raise PlantError(f"mixer: {mixer!r}, expected 'prioritized' or 'rotorpy'")
         self.mixer = mixer
-        self._lean = _LeanModel(self._vehicle, self._controller) if dynamics == "lean" else None
+        # rotorpy's controller equations (also what the prioritized mixer allocates from, in both dynamics modes)
+        self._eqs = _LeanModel(self._vehicle, self._controller)
+        self._lean = self._eqs if dynamics == "lean" else None
+        k_eta = float(self.params["k_eta"])
+        self._f_min = k_eta * float(self.params["rotor_speed_min"]) ** 2  # rotor thrust range (N)
+        self._f_max = k_eta * float(self.params["rotor_speed_max"]) ** 2
         self._hover_speed = math.sqrt(self.mass_kg * GRAVITY_MPS2 / (4.0 * float(self.params["k_eta"])))
         self.max_thrust_acc_mps2 = (4.0 * float(self.params["k_eta"]) * float(self.params["rotor_speed_max"]) ** 2
                                     / self.mass_kg)
@@ -549,41 +554,42 @@ class RotorpyPlant:
     def _motor_command(self, flat: dict[str, Any] | None = None) -> np.ndarray:
         if not self._armed:
             return np.zeros(4)
-        veh = self._vehicle
-        lean = self._lean
+        cmd = self._rotorpy_speeds(flat) if self.mixer == "rotorpy" else self._prioritized_speeds(flat)
+        return np.clip(np.asarray(cmd, dtype=float), self.params["rotor_speed_min"], self.params["rotor_speed_max"])
+
+    def _prioritized_speeds(self, flat: dict[str, Any] | None) -> np.ndarray:
+        """Motor speeds from the controller's thrust and moments (rotorpy's equations, ``_LeanModel``) through
+        :func:`prioritized_rotor_thrusts`."""
+        eqs, s = self._eqs, _pack(self._s)
+        if self._att is not None:
+            q = self._att.quat_wxyz
+            TM = eqs.ctatt_tm(s, np.array([q[1], q[2], q[3], q[0]]), self.mass_kg * self._att.thrust_acc_mps2)
+            TM_to_f = eqs.veh_TM_to_f
+        else:
+            fo = self._flat_output() if flat is None else flat
+            TM = eqs.se3_tm(s, fo["x"], fo["x_dot"], fo["x_ddot"], fo["yaw"], fo["yaw_dot"])
+            TM_to_f = eqs.ctl_TM_to_f
+        f = prioritized_rotor_thrusts(TM_to_f, TM, self._f_min, self._f_max)
+        return np.sqrt(np.maximum(f, 0.0) / eqs.k_eta)
+
+    def _rotorpy_speeds(self, flat: dict[str, Any] | None) -> np.ndarray:
+        """rotorpy's own motor speeds (``TM_to_f @ TM``, clipped by the caller): lean or rotorpy's functions."""
+        veh, lean = self._vehicle, self._lean
         if self._att is not None:
             q = self._att.quat_wxyz
             q_xyzw = np.array([q[1], q[2], q[3], q[0]])
             thrust_n = self.mass_kg * self._att.thrust_acc_mps2
-            TM_to_f = np.array(veh.TM_to_f, dtype=float) if lean is None else lean.veh_TM_to_f
             if lean is not None:
-                TM = lean.ctatt_tm(_pack(self._s), q_xyzw, thrust_n)
-                cmd = None if self.mixer == "prioritized" else lean.ctatt(_pack(self._s), q_xyzw, thrust_n)
-            else:
-                veh.control_abstraction = "cmd_ctatt"
-                try:
-                    cmd = veh.get_cmd_motor_speeds(self._s, {"cmd_thrust": thrust_n, "cmd_q": q_xyzw})
-                finally:
-                    veh.control_abstraction = "cmd_motor_speeds"
-                TM = None
-                if self.mixer == "prioritized":  # the same attitude loop (rotorpy's equations) for its moments
-                    TM = _LeanModel(veh, self._controller).ctatt_tm(_pack(self._s), q_xyzw, thrust_n)
-        else:
-            fo = self._flat_output() if flat is None else flat
-            TM_to_f = np.array(self._controller.TM_to_f, dtype=float) if lean is None else lean.ctl_TM_to_f
-            if lean is not None:
-                TM = lean.se3_tm(_pack(self._s), fo["x"], fo["x_dot"], fo["x_ddot"], fo["yaw"], fo["yaw_dot"])
-                cmd = None if self.mixer == "prioritized" else lean._speeds(TM_to_f, TM, lean.k_eta)
-            else:
-                out = self._controller.update(self._t, self._s, fo)
-                cmd = out["cmd_motor_speeds"]
-                TM = np.concatenate([[out["cmd_thrust"]], np.asarray(out["cmd_moment"], dtype=float)])
-        if self.mixer == "prioritized" and TM is not None:
-            k_eta = float(self.params["k_eta"])
-            f = prioritized_rotor_thrusts(TM_to_f, TM, k_eta * float(self.params["rotor_speed_min"]) ** 2,
-                                          k_eta * float(self.params["rotor_speed_max"]) ** 2)
-            cmd = np.sqrt(np.maximum(f, 0.0) / k_eta)
-        return np.clip(np.asarray(cmd, dtype=float), self.params["rotor_speed_min"], self.params["rotor_speed_max"])
+                return lean.ctatt(_pack(self._s), q_xyzw, thrust_n)
+            veh.control_abstraction = "cmd_ctatt"
+            try:
+                return veh.get_cmd_motor_speeds(self._s, {"cmd_thrust": thrust_n, "cmd_q": q_xyzw})
+            finally:
+                veh.control_abstraction = "cmd_motor_speeds"
+        fo = self._flat_output() if flat is None else flat
+        if lean is not None:
+            return lean.se3(_pack(self._s), fo["x"], fo["x_dot"], fo["x_ddot"], fo["yaw"], fo["yaw_dot"])
+        return self._controller.update(self._t, self._s, fo)["cmd_motor_speeds"]
 
     def _step_once(self, h: float) -> None:
         from rotorpy.vehicles.multirotor import Multirotor
