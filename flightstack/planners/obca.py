@@ -39,6 +39,7 @@ from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, Plan
 from flightstack.planners.baseline_setup import config_from_dict, planner_setup
 from flightstack.planners.moving import snapshot_obstacles
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
+from flightstack.planners.reference_governor import reference_window
 from flightstack.planners.safety import ObstaclePack, brake_trajectory, check_trajectory, shifted_inputs
 
 logger = logging.getLogger(__name__)
@@ -257,8 +258,7 @@ class OBCAPlanner:
         obstacles = snapshot_obstacles(obstacles, state.t_s, self.name)  # moving ones frozen at t_s (see moving.py)
         sel = select_obstacles(obstacles, s0[0:3], cfg.sensing_box_m, cfg.max_obstacles)
         chosen = [obstacles[j] for j in sel.indices]
-        s_ref = reference.window(state.t_s, self.dt_s, T + 1)
-        s_ref[:, YAW] += math.tau * round((s0[YAW] - s_ref[0, YAW]) / math.tau)
+        s_ref = reference_window(reference, state.t_s, self.dt_s, T + 1, float(s0[YAW]))
         m = len(chosen)
         F = max([cfg.obstacle_faces] + [int(math.ceil(o.n_faces / 4) * 4) for o in chosen])
         info: dict[str, Any] = {"n_obstacles": m, "n_in_box": sel.n_in_box, "obstacle_keys": sel.keys}

@@ -57,6 +57,7 @@ from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, Plan
 from flightstack.planners.baseline_setup import config_from_dict, planner_setup
 from flightstack.planners.moving import snapshot_obstacles
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
+from flightstack.planners.reference_governor import reference_window
 from flightstack.planners.safety import ObstaclePack, brake_trajectory, check_trajectory, shifted_inputs
 from flightstack.solvers.state_qp import tracking_cost
 
@@ -286,8 +287,7 @@ class RDAPlanner:
         AB = [_pad(np.asarray(o.A), np.asarray(o.b), F) for o in chosen]
         A = np.stack([a for a, _ in AB]) if M else np.zeros((0, F, 3))
         b = np.stack([v for _, v in AB]) if M else np.zeros((0, F))
-        s_ref = reference.window(state.t_s, self.dt_s, T + 1)
-        s_ref[:, YAW] += math.tau * round((s0[YAW] - s_ref[0, YAW]) / math.tau)
+        s_ref = reference_window(reference, state.t_s, self.dt_s, T + 1, float(s0[YAW]))
         it = self._initial_iterate(s0, state.t_s, M, F, sel.keys)
         dual_s = state_s = mult_s = 0.0
         n_socps = 0

@@ -578,7 +578,7 @@ class ScaleADMMPlanner:
             self._warm = it if cfg.warm_start else None
         if self._warm is not None:
             self._warm.t0_s = state.t_s
-        if full is not None:  # else (the committed remainder was sent) the committed trajectory stays
+        if full is not None and cfg.stop_check:  # else (the committed remainder was sent) the committed one stays
             self._committed = CommittedTrajectory(state.t_s, self.dt_s, full[0], full[1])
         self.last_safety = report
         self._safety_time = t_safety
