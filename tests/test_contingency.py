@@ -61,6 +61,68 @@ def test_committed_remainder_shifts_pads_at_rest_and_ends() -> None:
     assert c.remainder(10.5, 6, hover) is None  # at its end
 
 
+def test_committed_remainder_between_samples_is_the_interpolated_setpoint_path() -> None:
+    """At a time between two samples the remainder's states are the plan interpolated at t + i dt (what the autopilot
+    was tracking), so sending it does not make the setpoint jump."""
+    s0 = np.array([0.0, 0.0, 1.0, 0.0, 3.0, 0.0, 0.05, 0.0, 0.3])
+    u = np.tile(MODEL.hover_input().numpy() + np.array([0.1, 0.0, 0.2, 0.5]), (8, 1))
+    states = MODEL.rollout_np(s0, u)
+    c = CommittedTrajectory(5.0, 0.1, states, u)
+    st, uu, k = c.remainder(5.23, 9, MODEL.hover_input().numpy())
+    assert k == 2 and st.shape == (9, 9) and uu.shape == (8, 4)
+    for i in range(6):  # 5.23 + i 0.1 inside the trajectory (up to 5.73; it ends at 5.8)
+        f = 2.3 + i
+        i0 = int(np.floor(f))
+        np.testing.assert_allclose(st[i], (i0 + 1 - f) * states[i0] + (f - i0) * states[i0 + 1], atol=1e-12)
+    np.testing.assert_allclose(st[6:, 0:3], np.repeat(st[5:6, 0:3], 3, 0))  # then its last sample, at rest
+    assert np.all(st[6:, 3:6] == 0.0)
+    np.testing.assert_allclose(uu[:6], u[2:])
+
+
+def test_extended_brakes_from_the_end_and_keeps_the_trajectory() -> None:
+    s0 = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
+    u = np.tile(MODEL.hover_input().numpy(), (16, 1))
+    states = MODEL.rollout_np(s0, u)
+    c = CommittedTrajectory(0.0, 0.1, states, u)
+    assert c.extended(MODEL, 10) is c  # long enough already
+    e = c.extended(MODEL, 33)
+    assert e.states.shape == (33, 9) and e.inputs.shape == (32, 4) and e.t0_s == c.t0_s
+    np.testing.assert_allclose(e.states[:17], states)
+    np.testing.assert_allclose(MODEL.rollout_np(s0, e.inputs), e.states, atol=1e-9)  # dynamically consistent
+    assert np.linalg.norm(e.states[-1, 3:6]) < 0.5  # braked from 4 m/s
+
+
+@pytest.mark.parametrize("tracks", [True, False])
+def test_fallback_flies_the_previous_plans_states_not_its_inputs_from_the_measured_state(tracks: bool) -> None:
+    """The vehicle is off its predicted state (0.4 m/s faster sideways, as after a model error). A wall then makes the
+    new plan unusable: the fallback is the previous plan's states shifted (the path that was verified and is being
+    tracked), not its inputs re-rolled from the measured state (which would carry the velocity error into a
+    different path); ``fallback_tracks_states=False`` keeps the re-roll."""
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False, fallback_tracks_states=tracks))
+    ref = _straight((0, 0, 1), (0, 40, 1), 10.0)
+    s = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
+    first = pl.plan(VehicleState(0.0, s[0:3], s[3:6], s[6:9]), ref, [])
+    assert first.status == PlanStatus.CONVERGED
+    s1 = first.states[1].copy()
+    s1[3] += 0.4  # measured: drifting east
+    wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, 9.5, 1.0), name="wall")]
+    weak = pl.with_config(sigma=1e-4, max_iterations=1)  # the iterate runs into the wall: the new plan is unsafe
+    weak._last_plan, weak._committed = pl._last_plan, pl._committed
+    fast = _straight((0, 0, 1), (0, 40, 1), 4.0)  # 10 m/s: tracking it runs into the wall within the horizon
+    nxt = weak.plan(VehicleState(0.1, s1[0:3], s1[3:6], s1[6:9]), fast, wall)
+    assert nxt.status.is_fallback, nxt.message
+    if tracks:
+        assert nxt.status == PlanStatus.FALLBACK_SHIFTED, nxt.message
+        assert "states shifted by 1" in nxt.message
+        np.testing.assert_allclose(nxt.states[:16], first.states[1:])
+        np.testing.assert_allclose(nxt.inputs[:15], first.inputs[1:])
+        assert _exact_min_alpha(wall, nxt.states) >= 1.0
+    else:
+        assert nxt.status == PlanStatus.FALLBACK_SHIFTED and "previous plan shifted by 1" in nxt.message, nxt.message
+        np.testing.assert_allclose(nxt.states[0], s1)  # re-rolled from the measured state
+        assert abs(nxt.states[-1, 0] - first.states[-1, 0]) > 0.3  # ... and off the previous path
+
+
 def test_plans_are_accepted_only_with_a_safe_stop_and_the_committed_stop_is_the_fallback() -> None:
     """A wall 6.5 m ahead of a vehicle flying at 4 m/s: the reference runs through it. Every plan sent is, with its
     braking tail, collision-free by the HiGHS reference; a plan whose horizon is free but whose stop is not is

@@ -151,6 +151,19 @@ def test_linearize_vs_finite_differences(substeps):
         torch.testing.assert_close(B[..., k], fd, atol=1e-8, rtol=0)
 
 
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_linearize_np_equals_the_torch_linearization(substeps):
+    model = QuadrotorModel(substeps=substeps, tau_att_s=0.2, drag_per_s=0.3)
+    s, u = _random_su(16, seed=7)
+    A, B, c = model.linearize(s, u)
+    A2, B2, c2 = model.linearize_np(s.numpy(), u.numpy())
+    np.testing.assert_allclose(A2, A.numpy(), atol=1e-13, rtol=0)
+    np.testing.assert_allclose(B2, B.numpy(), atol=1e-13, rtol=0)
+    np.testing.assert_allclose(c2, c.numpy(), atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="linearize_np: expected s_bar"):
+        model.linearize_np(s.numpy()[:, :8], u.numpy())
+
+
 def test_jacobians_match_autograd():
     s, u = _random_su(8, seed=5)
     _, As, Bu = MODEL.step_and_jacobians(s, u)

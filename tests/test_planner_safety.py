@@ -26,6 +26,7 @@ from flightstack.planners.safety import (
     sat_min_scale_triples,
     scale_lower_bound,
     shifted_inputs,
+    sphere_lower_bound,
 )
 from flightstack.planners.scale_admm import ScaleADMMConfig, ScaleADMMPlanner
 
@@ -255,3 +256,34 @@ def test_scale_lower_bound_with_need_below_matches_the_full_grid_below_it_and_st
             sat = sat_min_scale_triples(PACK, pack, R, p, trip).reshape(full.shape)
             assert np.all(fast <= sat + 1e-9)  # a lower bound everywhere
             assert np.all((fast < need) == below)  # the same triples are flagged below need_below
+
+
+def test_sphere_lower_bound_is_a_bound_and_its_box_term_is_tight_for_walls():
+    """The cheap prefilter (ball about the part vs the obstacle's ball and AABB) stays <= the exact SAT alpha* for
+    rotated, elongated and moving obstacles; next to a long thin wall its AABB term is far tighter than the ball
+    alone (the ball of a 10 m wall reaches 5 m out)."""
+    rng = np.random.default_rng(11)
+    obstacles = [
+        Polytope.box(rng.uniform(0.05, 3.0, 3), rng.uniform(-3, 3, 3),
+                     rotation=Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(), name=f"o{k}")
+        for k in range(10)
+    ]
+    obs = ObstaclePack.from_obstacles(obstacles, 6)
+    T = 12
+    yaw = rng.uniform(-np.pi, np.pi, T)
+    R = np.stack([[[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]] for a in yaw])
+    p = rng.uniform(-3, 3, (T, 3))
+    trip = np.argwhere(np.ones((PACK.n, obs.m, T), bool))
+    for pack in (obs, obs.with_translations(rng.uniform(-0.5, 0.5, (T, obs.m, 3)))):
+        lb = sphere_lower_bound(PACK, pack, R, p)
+        sat = sat_min_scale_triples(PACK, pack, R, p, trip).reshape(lb.shape)
+        assert lb.shape == (PACK.n, obs.m, T) and np.all(lb >= 0.0)
+        assert np.all(lb <= sat + 1e-9)
+    wall = ObstaclePack.from_obstacles([Polytope.box((5.0, 0.1, 2.0), (0.0, 2.0, 1.0), name="wall")], 6)
+    R1, p1 = np.eye(3)[None], np.array([[0.0, 0.0, 1.0]])  # 1.9 m in front of the wall's face
+    lb = sphere_lower_bound(PACK, wall, R1, p1)
+    r_part = np.linalg.norm(PACK.verts, axis=-1).max(-1)
+    ball_only = max(0.0, 2.0 - float(np.linalg.norm([5.0, 0.1, 2.0]))) / r_part  # 0: the ball reaches the vehicle
+    assert np.all(ball_only == 0.0)
+    sat = sat_min_scale_triples(PACK, wall, R1, p1, np.argwhere(np.ones(lb.shape, bool))).reshape(lb.shape)
+    assert np.all(lb > 0.5 * sat) and np.all(lb <= sat + 1e-9)

@@ -371,6 +371,72 @@ class QuadrotorModel:
             X = X + w * (K1 + 2.0 * K2 + 2.0 * K3 + K4)
         return x, X[..., :9], X[..., 9:]
 
+    def _stage_np(self, x: np.ndarray, u: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_stage` in numpy for ``x (T, 9)``, ``u (T, 4)``, ``X (T, 9, 13)``."""
+        cr, sr = np.cos(x[:, 6]), np.sin(x[:, 6])
+        cp, sp = np.cos(x[:, 7]), np.sin(x[:, 7])
+        cy, sy = np.cos(x[:, 8]), np.sin(x[:, 8])
+        a = u[:, 3]
+        T = x.shape[0]
+        td = np.stack([cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr], -1)  # R e3 (T, 3)
+        G = np.empty((T, 3, 3))  # d(R e3)/d(roll, pitch, yaw) as columns, times the thrust
+        G[:, 0, 0] = -cy * sp * sr + sy * cr
+        G[:, 0, 1] = cy * cp * cr
+        G[:, 0, 2] = -sy * sp * cr + cy * sr
+        G[:, 1, 0] = -sy * sp * sr - cy * cr
+        G[:, 1, 1] = sy * cp * cr
+        G[:, 1, 2] = cy * sp * cr + sy * sr
+        G[:, 2, 0] = -cp * sr
+        G[:, 2, 1] = -sp * cr
+        G[:, 2, 2] = 0.0
+        G *= a[:, None, None]
+        k = self.drag_per_s
+        inv_tau = 1.0 / self.tau_att_s
+        v = x[:, 3:6]
+        f = np.empty((T, STATE_DIM))
+        f[:, 0:3] = v
+        f[:, 3:6] = td * a[:, None] - k * v
+        f[:, 5] -= self.gravity_mps2
+        f[:, 6] = (u[:, 0] - x[:, 6]) * inv_tau
+        f[:, 7] = (u[:, 1] - x[:, 7]) * inv_tau
+        f[:, 8] = u[:, 2]
+        KX = np.zeros((T, STATE_DIM, 13))
+        KX[:, 0:3] = X[:, 3:6]
+        KX[:, 3:6] = G @ X[:, 6:9] - k * X[:, 3:6]
+        KX[:, 3:6, 12] += td
+        KX[:, 6:8] = -inv_tau * X[:, 6:8]
+        KX[:, 6, 9] += inv_tau
+        KX[:, 7, 10] += inv_tau
+        KX[:, 8, 11] = 1.0
+        return f, KX
+
+    def linearize_np(self, s_bar: np.ndarray, u_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`linearize` for one trajectory in float64 numpy: ``s_bar (T, 9)``, ``u_bar (T, 4)`` ->
+        ``A (T, 9, 9)``, ``B (T, 9, 4)``, ``c (T, 9)`` (the same RK4 derivatives; the planner's state QP is solved on
+        the CPU, and at T ~ 16 numpy's per-operation cost is a fraction of torch's). Tested equal to :meth:`linearize`.
+        """
+        s_bar = np.asarray(s_bar, dtype=float)
+        u_bar = np.asarray(u_bar, dtype=float)
+        if s_bar.ndim != 2 or s_bar.shape[1] != STATE_DIM or u_bar.shape != (s_bar.shape[0], INPUT_DIM):
+            raise ValueError(f"linearize_np: expected s_bar (T, 9) and u_bar (T, 4), got {s_bar.shape} and "
+                             f"{u_bar.shape}")
+        T = s_bar.shape[0]
+        h = self.dt_s / self.substeps
+        x = s_bar
+        X = np.zeros((T, STATE_DIM, 13))
+        X[:, :, :STATE_DIM] = np.eye(STATE_DIM)
+        for _ in range(self.substeps):
+            k1, K1 = self._stage_np(x, u_bar, X)
+            k2, K2 = self._stage_np(x + 0.5 * h * k1, u_bar, X + 0.5 * h * K1)
+            k3, K3 = self._stage_np(x + 0.5 * h * k2, u_bar, X + 0.5 * h * K2)
+            k4, K4 = self._stage_np(x + h * k3, u_bar, X + h * K3)
+            w = h / 6.0
+            x = x + w * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            X = X + w * (K1 + 2.0 * K2 + 2.0 * K3 + K4)
+        A, B = X[:, :, :STATE_DIM], X[:, :, STATE_DIM:]
+        c = x - np.einsum("tij,tj->ti", A, s_bar) - np.einsum("tij,tj->ti", B, u_bar)
+        return A, B, c
+
     def linearize(self, s_bar: torch.Tensor, u_bar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Affine model about a nominal: ``s_{t+1} ~= A_t s_t + B_t u_t + c_t``.
 

@@ -418,9 +418,7 @@ class RDAPlanner:
         sig = cfg.sigma
         T, ns, nu = self.horizon, 9, 4
         N, M = it.lam.shape[0], it.lam.shape[1]
-        with torch.no_grad():
-            Al, Bl, cl = (x.numpy() for x in self.model.linearize(torch.tensor(it.states[:-1]),
-                                                                  torch.tensor(it.inputs)))
+        Al, Bl, cl = self.model.linearize_np(it.states[:-1], it.inputs)  # as the proposed planner's state step
         S_bar = it.states[1:]
         Hs = np.zeros((T, ns, ns))
         gs = np.zeros((T, ns))

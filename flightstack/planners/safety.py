@@ -185,18 +185,26 @@ class ObstaclePack:
 
 def sphere_lower_bound(parts: PartsPack, obs: ObstaclePack, R: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Cheap lower bound on alpha* for every (part, obstacle, step), ``(N, M, T)``: the part scaled by alpha lies in
-    the ball of radius ``alpha r_i`` about its centre (``r_i`` its farthest vertex), the obstacle in the ball of
-    radius ``r_j`` about its vertex mean ``c_j``; disjoint balls separate, so ``alpha* >= (|rho - c_j| - r_j) / r_i``.
+    the ball of radius ``alpha r_i`` about its centre (``r_i`` its farthest vertex); the obstacle lies in the ball of
+    radius ``r_j`` about its vertex mean ``c_j`` and in its axis-aligned bounding box; a ball disjoint from either
+    separates, so ``alpha* >= max(|rho - c_j| - r_j, dist(rho, AABB_j)) / r_i`` (the box term is the tight one for
+    long, thin obstacles such as walls and poles).
     """
     T = R.shape[0]
     rho = p[:, None, :] + np.einsum("tab,nb->tna", R, parts.centers)  # (T, N, 3)
     r_part = np.linalg.norm(parts.verts, axis=-1).max(-1)  # (N,)
     c = obs.verts.mean(1)  # (M, 3): padding repeats vertices, the mean stays inside the hull
     r_obs = np.linalg.norm(obs.verts - c[:, None], axis=-1).max(-1)  # (M,)
+    lo, hi = obs.verts.min(1), obs.verts.max(1)  # (M, 3)
     tr = obs._trans_for(T)
     cw = c[None] if tr is None else c[None] + tr  # (1 or T, M, 3)
-    dist = np.linalg.norm(rho[:, :, None, :] - cw[:, None], axis=-1)  # (T, N, M)
-    lb = np.maximum(dist - r_obs[None, None], 0.0) / np.maximum(r_part, 1e-12)[None, :, None]
+    low = lo[None] if tr is None else lo[None] + tr
+    high = hi[None] if tr is None else hi[None] + tr
+    rel = rho[:, :, None, :]  # (T, N, 1, 3)
+    dist = np.linalg.norm(rel - cw[:, None], axis=-1) - r_obs[None, None]  # (T, N, M)
+    out = np.maximum(np.maximum(low[:, None] - rel, rel - high[:, None]), 0.0)
+    dist = np.maximum(dist, np.sqrt((out * out).sum(-1)))
+    lb = np.maximum(dist, 0.0) / np.maximum(r_part, 1e-12)[None, :, None]
     return lb.transpose(1, 2, 0)
 
 

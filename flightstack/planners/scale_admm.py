@@ -22,7 +22,9 @@ Stopping (paper): ``sum ||zeta^{k+1} - zeta^k||^2 + ||xi^{k+1} - xi^k||^2 <= eps
 ``sum ||lambda^{k+1} - lambda^k||^2 + ||mu^{k+1} - mu^k||^2 <= eps_dual``, an iteration cap and a compute budget
 (``PlanStatus.DEADLINE``). The returned plan is the inputs of the last iterate rolled out through the nonlinear
 model from the measured state, checked with the exact alpha* (:mod:`flightstack.planners.safety`); an unsafe plan
-or a solver failure is replaced by the previous plan shifted (if still safe) or a braking trajectory.
+or a solver failure is replaced by the previous plan's states shifted to now and continued by braking from its end
+(``fallback_tracks_states``: the path the autopilot was tracking, re-checked against the obstacles now), else a braking
+trajectory from the measured state.
 
 Warm start across MPC steps: states, inputs, duals, multipliers and Lemke bases shifted by the elapsed steps and
 remapped by obstacle identity (:func:`~flightstack.planners.obstacle_select.obstacle_keys`).
@@ -209,6 +211,11 @@ class ScaleADMMConfig:
     # clipping mixer (before the plant fix) 12/40 against 14/40
     stop_check: bool = False
     stop_steps: int = 20
+    # the fallback flies the previous plan's states (shifted to now, continued by braking from its end) as the
+    # autopilot was tracking them; False = the previous plan's inputs re-rolled from the measured state (the prediction
+    # model's error then bends the path: measured in the paper world, the re-rolled path was often unsafe where the
+    # tracked one had been verified a tick before)
+    fallback_tracks_states: bool = True
     dtype: str = "float64"
     device: str = "cpu"
     lemke_fallback: bool = True  # piqp re-solve of uncertified dual QPs inside solve_dual_qps
@@ -330,6 +337,10 @@ class ADMMState:
     t0_s: float = 0.0
     active: torch.Tensor | None = None  # flat indices of the triples in the ADMM (last dual update)
     active_mask: torch.Tensor | None = None  # (N*M*T,) bool, the hysteresis of the active set
+    # per-iteration caches (the same states and active set serve the dual update and the penalty terms): the states
+    # tensor they were computed for and its (R (T, 3, 3), rho (T, N, 3)); the active index tensor and its gathers
+    pose_cache: tuple[Any, ...] | None = field(default=None, repr=False)
+    flat_cache: tuple[Any, ...] | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -578,7 +589,7 @@ class ScaleADMMPlanner:
             self._warm = it if cfg.warm_start else None
         if self._warm is not None:
             self._warm.t0_s = state.t_s
-        if full is not None and cfg.stop_check:  # else (the committed remainder was sent) the committed one stays
+        if full is not None:  # else (the committed remainder was sent) the committed one stays
             self._committed = CommittedTrajectory(state.t_s, self.dt_s, full[0], full[1])
         self.last_safety = report
         self._safety_time = t_safety
@@ -847,7 +858,7 @@ class ScaleADMMPlanner:
         cfg = self.config
         if cfg.active_alpha is not None:
             st = it.states.detach().cpu().numpy()
-            R = self.model.rotation(it.states[1:]).detach().cpu().numpy()
+            R = self._pose(it, geom, it.states[1:])[0].detach().cpu().numpy()
             p = st[1:, 0:3]
             # alpha* of the true obstacles; inflating by delta lowers a part's alpha* by about delta / its inradius
             thr = 1.0 + cfg.alpha_margin + cfg.active_alpha + cfg.obstacle_inflation_m / self._r_part_min
@@ -864,15 +875,30 @@ class ScaleADMMPlanner:
             return near.nonzero().squeeze(1)
         return torch.arange(N * M * T, device=self.device)
 
+    def _pose(self, it: ADMMState, geom: _Geometry, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``R (T, 3, 3)`` and the part centres ``rho (T, N, 3)`` of the states ``s (T, 9)``, cached on ``it``."""
+        pc = it.pose_cache
+        key = (s.data_ptr(), tuple(s.shape), s._version)  # the cache holds s, so its storage cannot be reused
+        if pc is None or pc[1] != key:
+            pc = (s, key, self.model.rotation(s), self.model.part_centers(s, geom.c))
+            it.pose_cache = pc
+        return pc[2], pc[3]
+
     def _flat(self, it: ADMMState, geom: _Geometry, idx: torch.Tensor, s: torch.Tensor):
-        """Per-triple data for flat indices ``idx``: (i, j, t), A, b, C, d, R_t, rho_ti."""
-        M, T = geom.M, self.horizon
-        i = torch.div(idx, M * T, rounding_mode="floor")
-        j = torch.div(idx, T, rounding_mode="floor") % M
-        t = idx % T
-        R = self.model.rotation(s)  # (T, 3, 3)
-        rho = self.model.part_centers(s, geom.c)  # (T, N, 3)
-        return i, j, t, R, rho
+        """Per-triple data for flat indices ``idx``: ``(i, j, t)``, the gathered ``C_j (B', no, 3)``,
+        ``A_i (B', nr, 3)``, ``d_tj (B', no)``, and ``R_t (T, 3, 3)``, ``rho (T, N, 3)`` of the states ``s (T, 9)``.
+        Both halves are cached on ``it`` (the states by storage, shape and version, the active set by identity: it is a
+        new tensor per dual update), so the dual update and the penalty terms of one iteration share them."""
+        R, rho = self._pose(it, geom, s)
+        fc = it.flat_cache
+        if fc is None or fc[0] is not idx:
+            M, T = geom.M, self.horizon
+            i = torch.div(idx, M * T, rounding_mode="floor")
+            j = torch.div(idx, T, rounding_mode="floor") % M
+            t = idx % T
+            fc = (idx, i, j, t, geom.C[j], geom.A[i], geom.d[t, j])
+            it.flat_cache = fc
+        return fc[1:], R, rho
 
     def dual_update(self, it: ADMMState, geom: _Geometry, stats: _Stats) -> None:
         """Step 1: the dual QPs of all active (i, j, t) at the current states, one batched Lemke call."""
@@ -924,16 +950,15 @@ class ScaleADMMPlanner:
 
     def _subset_batch(self, it: ADMMState, geom: _Geometry, idx: torch.Tensor, s: torch.Tensor) -> DualQPBatch:
         """The dual QPs (same data as :func:`build_dual_qp`) of the triples ``idx`` only, as a (B', 1, 1) batch."""
-        i, j, t, R, rho = self._flat(it, geom, idx, s)
+        (i, j, t, Cj, Ai, d_tj), R, rho = self._flat(it, geom, idx, s)
         nr, no = geom.nr, geom.no
         n = nr + no + 1
         B = int(idx.numel())
         tk = {"dtype": self.dtype, "device": self.device}
-        Cj = geom.C[j]  # (B, no, 3)
         rho_k = rho[t, i]  # (B, 3)
         K = torch.zeros((B, n, 4), **tk)
-        K[:, :nr, 1:] = geom.A[i]
-        K[:, nr : nr + no, 0] = geom.d[t, j] - torch.einsum("bof,bf->bo", Cj, rho_k)
+        K[:, :nr, 1:] = Ai
+        K[:, nr : nr + no, 0] = d_tj - torch.einsum("bof,bf->bo", Cj, rho_k)
         K[:, nr : nr + no, 1:] = torch.einsum("bof,bfg->bog", Cj, R[t])
         K[:, nr + no, 0] = 1.0
         zeta_f = it.zeta.reshape(-1)[idx]
@@ -946,16 +971,15 @@ class ScaleADMMPlanner:
     def _residuals_flat(self, it: ADMMState, geom: _Geometry, idx: torch.Tensor, s: torch.Tensor):
         """``T + margin`` (B',) and ``R`` (B', 3) of the active triples at states ``s (T, 9)``, plus the gathered
         data used by the Jacobian."""
-        i, j, t, R, rho = self._flat(it, geom, idx, s)
+        (i, j, t, Cj, Ai, d_tj), R, rho = self._flat(it, geom, idx, s)
         nr, no = geom.nr, geom.no
         lam = it.lam.reshape(-1, nr)[idx]
         mu = it.mu.reshape(-1, no)[idx]
         gamma = it.gamma.reshape(-1)[idx]
-        Cj = geom.C[j]
         a = torch.einsum("bof,bo->bf", Cj, mu)  # C_j^T mu (world)
         rho_k = rho[t, i]
-        T_res = 1.0 + self.config.alpha_margin + (geom.d[t, j] * mu).sum(-1) - (a * rho_k).sum(-1) + gamma
-        R_res = torch.einsum("brf,br->bf", geom.A[i], lam) + torch.einsum("bfg,bf->bg", R[t], a)
+        T_res = 1.0 + self.config.alpha_margin + (d_tj * mu).sum(-1) - (a * rho_k).sum(-1) + gamma
+        R_res = torch.einsum("brf,br->bf", Ai, lam) + torch.einsum("bfg,bf->bg", R[t], a)
         return T_res, R_res, (i, t, a)
 
     def penalty_terms(self, it: ADMMState, geom: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1003,8 +1027,10 @@ class ScaleADMMPlanner:
     ) -> tuple[bool, str]:
         """Step 2: one SQP step (linearised dynamics and collision terms) as one piqp QP. Returns (ok, message)."""
         t0 = time.perf_counter()
-        s_bar, u_bar = it.states[:-1], it.inputs
-        A, B, c = self.model.linearize(s_bar, u_bar)
+        # the QP is solved on the CPU in float64: the dynamics are linearised there too (numpy; at T ~ 16 torch's
+        # per-operation cost was most of the linearisation's 1.5 ms)
+        A, B, c = self.model.linearize_np(it.states[:-1].detach().cpu().double().numpy(),
+                                          it.inputs.detach().cpu().double().numpy())
         H = g = None
         if with_collision and it.lam is not None:
             H, g = self.penalty_terms(it, geom)
@@ -1017,8 +1043,8 @@ class ScaleADMMPlanner:
         if self.config.R_du is not None and self._last_plan is not None:
             u_prev = self._last_plan.inputs[0]
         res = self.qp.solve(
-            s0.detach().cpu().numpy(), A.detach().cpu().numpy(), B.detach().cpu().numpy(),
-            c.detach().cpu().numpy(), s_ref, H, g, u_prev, relax_to=self._relax_to, relax_margin=self._relax_margin,
+            s0.detach().cpu().numpy(), A, B, c, s_ref, H, g, u_prev, relax_to=self._relax_to,
+            relax_margin=self._relax_margin,
         )
         ok = res.status == "solved" and bool(np.all(np.isfinite(res.states))) and bool(np.all(np.isfinite(res.inputs)))
         if ok:
@@ -1263,16 +1289,20 @@ class ScaleADMMPlanner:
                 return full[0][: T + 1], full[1][:T], PlanStatus.TRUNCATED, rep, msg, full
         hover = self.model.hover_input().numpy()
         shifted = None
-        if cfg.stop_check:  # the committed trajectory's remainder: the states the autopilot was tracking
-            c = self._committed
+        rem = None
+        c = self._committed
+        if cfg.stop_check or cfg.fallback_tracks_states:
+            # the committed trajectory's remainder: the states the autopilot was tracking (without stop_check the
+            # last plan sent, continued by braking from its end, checked below like everything else)
+            what = "the committed trajectory from step" if cfg.stop_check else "previous plan's states shifted by"
+            if c is not None and not cfg.stop_check:
+                c = c.extended(self.model, 2 * T + 1)
             rem = c.remainder(t_s, T + 1, hover) if c is not None else None
-            what = "the committed trajectory from step"
             if rem is None:
                 shifted_msg = "no committed trajectory" if c is None else "committed trajectory ended"
         else:  # the previous plan's inputs shifted, re-rolled from the measured state
             prev = self._last_plan
             k = -1 if prev is None or prev.horizon != T else int(round((t_s - prev.t0_s) / self.dt_s))
-            rem = None
             what = "previous plan shifted by"
             if 0 <= k < T:
                 u = shifted_inputs(prev.inputs, k, tail=hover)
@@ -1285,7 +1315,7 @@ class ScaleADMMPlanner:
             rep = self._timed_check(st, geom)  # obstacles seen since it was sent
             if rep.safe:
                 msg = f"fallback: {what} {k} ({rep.message})"
-                return st[: T + 1], u[:T], PlanStatus.FALLBACK_SHIFTED, rep, msg, None if cfg.stop_check else (st, u)
+                return st[: T + 1], u[:T], PlanStatus.FALLBACK_SHIFTED, rep, msg, self._shifted_full(st, u)
             shifted = (st, u, rep, k)
             shifted_msg = f"{what} {k} unsafe ({rep.message})"
         if trunc is not None:  # the new plan's first steps, then braking: safe, and closer to the plan than braking now
@@ -1307,10 +1337,16 @@ class ScaleADMMPlanner:
                     "SAFE, its first unsafe step is later"
                 )
                 return (st_s[: T + 1], u_s[:T], PlanStatus.FALLBACK_SHIFTED, rep_s, msg,
-                        None if cfg.stop_check else (st_s, u_s))
+                        self._shifted_full(st_s, u_s))
         verdict = "safe" if rep.safe else "NOT SAFE either"
         msg = f"{shifted_msg}; fallback: braking trajectory ({verdict}: {rep.message})"
         return st[: T + 1], u[:T], PlanStatus.FALLBACK_BRAKE, rep, msg, (st, u)
+
+    def _shifted_full(self, states: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """What a FALLBACK_SHIFTED plan commits: nothing when it is the committed remainder (that one stays), the
+        re-rolled plan itself otherwise."""
+        cfg = self.config
+        return None if (cfg.stop_check or cfg.fallback_tracks_states) else (states, inputs)
 
     def with_config(self, **changes: Any) -> ScaleADMMPlanner:
         """A new planner with some settings changed (same parts and model)."""
