@@ -524,6 +524,10 @@ class MockAutopilot:
         return MAV_RESULT_ACCEPTED
 
     def _cmd_takeoff(self, p: list[float]) -> int:
+        if self.faults.deny_takeoff:
+            self._statustext(MAV_SEVERITY_WARNING, "Takeoff denied: simulated check failure")
+            self._event("takeoff_denied", reason="deny-takeoff fault")
+            return MAV_RESULT_FAILED
         alt_amsl = p[6]
         rel = self.cfg.takeoff_alt_m if math.isnan(alt_amsl) else alt_amsl - self.cfg.home_alt_amsl_m
         if not (0.1 <= rel <= 500.0):

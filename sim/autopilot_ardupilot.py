@@ -473,7 +473,9 @@ class ArduCopterPersonality:
         must_navigate = p[2] == 0.0
         allowed = USER_TAKEOFF_NAV | (set() if must_navigate else {ALT_HOLD})
         reason = None
-        if not ap.armed:
+        if ap.faults.deny_takeoff:
+            reason = "deny-takeoff fault"
+        elif not ap.armed:
             reason = "not armed"
         elif not self.land_complete:
             reason = "already flying"

@@ -29,6 +29,8 @@ class FaultConfig:
     pilot_mode_change: ``(t_s, mode_name)``: at t_s the mode changes as a pilot's RC switch would
         (e.g. ``(8.0, "POSCTL")``), whatever the onboard computer wants.
     deny_arm: preflight checks fail: every arm request is denied.
+    deny_takeoff: every takeoff command (MAV_CMD_NAV_TAKEOFF) is refused (MAV_RESULT_FAILED, as ArduCopter answers
+        a takeoff its checks reject), while arming works.
     """
 
     drop_rate: float = 0.0
@@ -38,6 +40,7 @@ class FaultConfig:
     freeze_mode: str = "silent"
     pilot_mode_change: tuple[float, str] | None = None
     deny_arm: bool = False
+    deny_takeoff: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:

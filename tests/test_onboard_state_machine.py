@@ -164,6 +164,43 @@ def test_arm_timeout_ends_mission_on_ground():
     assert "not armed" in s.sm.outcome
 
 
+def test_ardupilot_guided_is_asked_for_without_a_prestream():
+    """ArduCopter's GUIDED needs no setpoint stream first (PX4's OFFBOARD does): the mode is asked for on the first
+    streaming tick, not after preoffboard_s."""
+    s = Sim(cfg())
+    s.set(needs_prestream=False)
+    s.step()  # WAIT_LINK -> ... -> STREAM_SETPOINTS
+    d = s.step()
+    assert s.sm.phase == Phase.STREAM_SETPOINTS and ("set_mode", "offboard") in d.commands
+    px4 = Sim(cfg())
+    px4.step(2)
+    assert all(("set_mode", "offboard") not in x.commands for x in px4.decisions)
+
+
+@pytest.mark.parametrize("result", ["DENIED", "FAILED", "TEMPORARILY_REJECTED"])
+def test_refused_takeoff_is_aborted_on_the_ground_at_once(result):
+    s = Sim(cfg(mission={"start": "auto", "takeoff_timeout_s": 30.0}))
+    s.run_until(Phase.TAKEOFF)
+    d = s.step(3)
+    assert s.sm.phase == Phase.TAKEOFF  # no answer yet: climbing
+    t_refused = s.t
+    d = s.step(takeoff_result=result)
+    assert s.sm.phase == Phase.LAND and ("land",) in d.commands
+    assert s.sm.outcome == f"takeoff refused by the autopilot ({result})"
+    d = s.step(40)  # still on the ground and armed: done after 3 s, not after takeoff_timeout_s
+    assert d.phase == Phase.DONE and d.exit_code == EXIT_MISSION_FAILED
+    assert s.t - t_refused < 5.0 and "takeoff refused" in s.sm.outcome
+    assert ("arm",) not in s.commands[s.commands.index(("land",)):]  # never re-armed
+
+
+def test_accepted_or_unanswered_takeoff_keeps_climbing():
+    for result in ("ACCEPTED", "IN_PROGRESS", ""):
+        s = Sim(cfg())
+        s.run_until(Phase.TAKEOFF)
+        s.step(5, takeoff_result=result)
+        assert s.sm.phase == Phase.TAKEOFF, result
+
+
 def test_pilot_override_in_track_stops_commanding_forever():
     s = Sim(cfg())
     s.fly_to_track()

@@ -24,22 +24,27 @@ pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(240)]
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _run_cli(cmd: list[str], tmp_path: Path, env: dict, timeout_s: float) -> tuple[subprocess.Popen, str, str]:
+    """Run ``cmd`` with its output in files (not pipes: nothing can block the run), killed after ``timeout_s``."""
+    out_path, err_path = tmp_path / "sitl.out", tmp_path / "sitl.err"
+    with open(out_path, "w") as fo, open(err_path, "w") as fe:
+        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, text=True, env=env, cwd=REPO)
+        try:
+            proc.wait(timeout=timeout_s)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+    return proc, out_path.read_text(), err_path.read_text()
+
+
 def test_sitl_cli_ardupilot_wall_guided_takeoff_track_land(tmp_path, headless_cli_env):
     save = tmp_path / "out"
     res = tmp_path / "result.json"
     cmd = [sys.executable, "-m", "flightstack.cli", "sitl", "--scenario", "wall", "--autopilot", "ardupilot",
            "--headless", "--save", str(save), "--result-json", str(res), "--planner", "scale_admm",
            "--planner-option", "budget_s=0.06", "--zenoh-port", str(free_port(socket.SOCK_STREAM))]
-    out_path, err_path = tmp_path / "sitl.out", tmp_path / "sitl.err"
-    with open(out_path, "w") as fo, open(err_path, "w") as fe:  # files, not pipes: nothing can block the run
-        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, text=True, env=headless_cli_env, cwd=REPO)
-        try:
-            proc.wait(timeout=200)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=10)
-    out, err = out_path.read_text(), err_path.read_text()
+    proc, out, err = _run_cli(cmd, tmp_path, headless_cli_env, 200)
     r = json.loads(res.read_text())
     work = save / "sitl"
     # the onboard process ran with the ArduPilot link profile, the autopilot with the ArduCopter personality
@@ -71,3 +76,33 @@ def test_sitl_cli_ardupilot_wall_guided_takeoff_track_land(tmp_path, headless_cl
     assert "SUCCESS" in out
     assert modes[-1] == "LAND", modes  # MAV_CMD_NAV_LAND at the goal
     assert [e["reason"] for e in events if e["event"] == "disarmed"] == ["landed"]  # LAND: the land detector
+
+
+def test_sitl_cli_ardupilot_refused_takeoff_is_aborted_on_the_ground(tmp_path, headless_cli_env):
+    """The mock ArduCopter refuses NAV_TAKEOFF (its --deny-takeoff fault): the onboard process aborts at once (land
+    command on the ground, exit 1, a message naming the refusal) instead of waiting out takeoff_timeout_s, and the
+    vehicle never leaves the ground and ends disarmed."""
+    save = tmp_path / "out"
+    res = tmp_path / "result.json"
+    cmd = [sys.executable, "-m", "flightstack.cli", "sitl", "--scenario", "wall", "--autopilot", "ardupilot",
+           "--autopilot-arg=--deny-takeoff", "--headless", "--save", str(save), "--result-json", str(res),
+           "--set", "mission.takeoff_timeout_s=60", "--zenoh-port", str(free_port(socket.SOCK_STREAM))]
+    proc, out, err = _run_cli(cmd, tmp_path, headless_cli_env, 150)
+    assert proc.returncode != 0, out + err[-3000:]
+    r = json.loads(res.read_text())
+    assert not r["success"] and r["collision"] is False
+    work = save / "sitl"
+    onboard_log = (work / "onboard.log").read_text()
+    assert "takeoff refused by the autopilot (FAILED)" in onboard_log, onboard_log[-3000:]
+    ap = json.loads((work / "autopilot" / "autopilot.json").read_text())
+    kinds = [e["event"] for e in ap["events"]]
+    assert "takeoff_denied" in kinds and "takeoff" not in kinds, kinds
+    assert kinds.count("armed") == 1 and "disarmed" in kinds, kinds  # never re-armed; disarmed on the ground
+    from sim.flight_io import load_trajectory
+
+    pos = load_trajectory(save)["pos_enu"]
+    assert pos[:, 2].max() < 0.2  # never left the ground
+    # aborted at the refusal, not after the 60 s takeoff timeout
+    t_arm = next(e["t_s"] for e in ap["events"] if e["event"] == "armed")
+    t_disarm = next(e["t_s"] for e in ap["events"] if e["event"] == "disarmed")
+    assert t_disarm - t_arm < 20.0, (t_arm, t_disarm)

@@ -51,6 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     faults.add_argument("--pilot-mode", nargs=2, default=None, metavar=("T", "MODE"),
                         help="switch to MODE (e.g. POSCTL, HOLD, LAND) at T s, as a pilot would")
     faults.add_argument("--deny-arm", action="store_true", help="preflight checks fail (arming denied)")
+    faults.add_argument("--deny-takeoff", action="store_true", help="every takeoff command is refused (FAILED)")
     faults.add_argument("--fault-seed", type=int, default=0)
     from sim.truth import add_truth_arguments
 
@@ -81,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
         faults = FaultConfig(drop_rate=args.drop_rate, latency_s=args.latency, jitter_s=args.jitter,
                              freeze_telemetry=tuple(args.freeze_telemetry) if args.freeze_telemetry else None,
                              freeze_mode=args.freeze_mode, pilot_mode_change=pilot, deny_arm=args.deny_arm,
+                             deny_takeoff=args.deny_takeoff,
                              seed=args.fault_seed)
         cfg = AutopilotConfig(listen_port=args.listen_port, send_port=args.send_port, system_id=args.system_id,
                               plant_rate_hz=args.rate_hz, seed=args.seed, start_enu_m=_vec3("start", args.start),

@@ -90,7 +90,8 @@ class PlannerConfig:
 class TimingConfig:
     loop_hz: float = _f(10.0, lo=0.0, lo_open=True, hi=100.0, doc="MPC loop rate (deadline = 1/loop_hz)")
     setpoint_hz: float = _f(20.0, lo=20.0, hi=250.0, doc="setpoint streamer rate")
-    preoffboard_s: float = _f(1.0, lo=0.0, hi=10.0, doc="stream setpoints this long before OFFBOARD")
+    preoffboard_s: float = _f(1.0, lo=0.0, hi=10.0,
+                              doc="stream setpoints this long before OFFBOARD (PX4; ArduPilot: none)")
 
 
 @dataclass(frozen=True)

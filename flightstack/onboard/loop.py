@@ -458,9 +458,18 @@ class OnboardProcess:
             mode=tel.mode.name, landed_known=landed_known, pos_enu_m=pos, speed_mps=speed,
             yaw_rad=float(yaw) if math.isfinite(yaw) else 0.0,
             obstacles_ok=self.obstacle_source.fresh(), plan_ok=self.plan_ok, goal_reached=goal_reached,
-            mission_over=mission_over, stop_requests=self.stop_requests)
+            mission_over=mission_over, stop_requests=self.stop_requests, takeoff_result=self._takeoff_result(),
+            needs_prestream=getattr(self.commander.profile, "needs_setpoint_stream_before_offboard", True))
         self.plan_ok = None
         return obs, tel
+
+    def _takeoff_result(self) -> str:
+        """The result of the last takeoff command carried out ("" before any)."""
+        results = self.worker.results if self.worker is not None else []
+        for _, cmd, result in reversed(results):
+            if cmd[0] == "takeoff":
+                return result
+        return ""
 
     # -- decision --------------------------------------------------------------------------------------
     def apply(self, d: Decision, obs: Observation) -> None:

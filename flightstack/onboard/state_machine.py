@@ -16,6 +16,10 @@ Rules it enforces:
 - Landing descends straight down: when a ``landing_spot`` function is given (the loop passes
   :func:`flightstack.planners.landing.find_landing_spot` over the current obstacles) and the column below is
   blocked, the vehicle first moves at its altitude to the clear spot it returns, then lands there.
+- Autopilot differences come in the observation: ``needs_prestream`` (PX4 refuses OFFBOARD without about 1 s of
+  setpoints; ArduCopter's GUIDED needs none, so its mode is asked for at once) and ``takeoff_result`` (a takeoff
+  the autopilot refuses is aborted on the ground at once: land command, exit code 1, instead of waiting
+  ``takeoff_timeout_s``).
 """
 
 from __future__ import annotations
@@ -55,6 +59,8 @@ class Fault(str, enum.Enum):
 
 
 TRANSIENT = (Fault.LINK_LOST, Fault.TELEMETRY_TIMEOUT, Fault.PLANNER, Fault.STALE_OBSTACLES)
+# final COMMAND_ACK results that refuse a takeoff (a missing ack is left to takeoff_timeout_s)
+TAKEOFF_REFUSALS = ("TEMPORARILY_REJECTED", "DENIED", "UNSUPPORTED", "FAILED", "CANCELLED")
 
 # Exit codes of the onboard process.
 EXIT_OK = 0  # mission flown (or stopped cleanly)
@@ -84,6 +90,9 @@ class Observation:
     goal_reached: bool = False
     mission_over: bool = False  # mission time limit exceeded
     stop_requests: int = 0  # SIGTERM/SIGINT count
+    takeoff_result: str = ""  # the autopilot's answer to the last takeoff command ("" = none; MAV_RESULT name)
+    # the autopilot needs setpoints streaming before it accepts OFFBOARD (PX4: yes; ArduCopter's GUIDED: no)
+    needs_prestream: bool = True
 
 
 @dataclass
@@ -315,7 +324,7 @@ class MissionStateMachine:
                 d.stream = "none"
                 self._go(d, obs, Phase.WAIT_LINK, "link lost before takeoff")
             return
-        if self._elapsed(obs) < self.cfg.timing.preoffboard_s:
+        if obs.needs_prestream and self._elapsed(obs) < self.cfg.timing.preoffboard_s:
             return
         if self._resume:
             if obs.offboard:
@@ -415,6 +424,14 @@ class MissionStateMachine:
             self._go(d, obs, Phase.TRACK, f"takeoff complete at {obs.pos_enu_m[2]:.2f} m")
             d.mission_start = "zero"
             self._phase_track(d, obs)
+        elif obs.takeoff_result in TAKEOFF_REFUSALS and not obs.in_air:
+            # refused (ArduCopter: not armed, not GUIDED, a pre-arm/EKF check): no point waiting for the timeout;
+            # the land command disarms a vehicle on the ground
+            self.outcome = f"takeoff refused by the autopilot ({obs.takeoff_result})"
+            self._start_land(d, obs, f"{self.outcome}: aborted on the ground")
+            d.commands.append(("land",))
+            self._land_cmd_s = obs.now_s
+            self._stream_hold(d)
         elif t > self.cfg.mission.takeoff_timeout_s:
             self._enter_failsafe(d, obs, Fault.TAKEOFF_TIMEOUT, f"takeoff not complete after "
                                  f"{self.cfg.mission.takeoff_timeout_s:g} s")
