@@ -92,35 +92,40 @@ def test_extended_brakes_from_the_end_and_keeps_the_trajectory() -> None:
     assert np.linalg.norm(e.states[-1, 3:6]) < 0.5  # braked from 4 m/s
 
 
-@pytest.mark.parametrize("tracks", [True, False])
-def test_fallback_flies_the_previous_plans_states_not_its_inputs_from_the_measured_state(tracks: bool) -> None:
-    """The vehicle is off its predicted state (0.4 m/s faster sideways, as after a model error). A wall then makes the
-    new plan unusable: the fallback is the previous plan's states shifted (the path that was verified and is being
-    tracked), not its inputs re-rolled from the measured state (which would carry the velocity error into a
-    different path); ``fallback_tracks_states=False`` keeps the re-roll."""
+@pytest.mark.parametrize(("tracks", "dv_mps", "t1_s", "expect"), [
+    (True, 0.2, 0.1, "states"),  # on the committed path (0.2 m/s off, one tick later): its states
+    (True, 0.5, 0.1, "reroll"),  # 0.5 m/s off it (> fallback_track_tol_mps): not what the vehicle can follow
+    (True, 0.2, 0.4, "reroll"),  # the planner did not run for 0.4 s (a hold in between): stale
+    (False, 0.2, 0.1, "reroll"),  # fallback_tracks_states=False: the old re-roll
+])
+def test_fallback_flies_the_previous_plans_states_while_the_vehicle_is_on_them(tracks, dv_mps, t1_s, expect) -> None:
+    """The vehicle is off its predicted state (faster sideways, as after a model error). A wall then makes the new
+    plan unusable: while the vehicle is on the committed path the fallback is the previous plan's states shifted (the
+    path that was verified and is being tracked), not its inputs re-rolled from the measured state (which would
+    carry the velocity error into a different path); off it, or after a gap, the inputs are re-rolled."""
     pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False, fallback_tracks_states=tracks))
     ref = _straight((0, 0, 1), (0, 40, 1), 10.0)
     s = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
     first = pl.plan(VehicleState(0.0, s[0:3], s[3:6], s[6:9]), ref, [])
     assert first.status == PlanStatus.CONVERGED
-    s1 = first.states[1].copy()
-    s1[3] += 0.4  # measured: drifting east
+    k = int(round(t1_s / 0.1))
+    s1 = first.states[k].copy()
+    s1[3] += dv_mps  # measured: drifting east
     wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, 9.5, 1.0), name="wall")]
     weak = pl.with_config(sigma=1e-4, max_iterations=1)  # the iterate runs into the wall: the new plan is unsafe
     weak._last_plan, weak._committed = pl._last_plan, pl._committed
     fast = _straight((0, 0, 1), (0, 40, 1), 4.0)  # 10 m/s: tracking it runs into the wall within the horizon
-    nxt = weak.plan(VehicleState(0.1, s1[0:3], s1[3:6], s1[6:9]), fast, wall)
-    assert nxt.status.is_fallback, nxt.message
-    if tracks:
-        assert nxt.status == PlanStatus.FALLBACK_SHIFTED, nxt.message
-        assert "states shifted by 1" in nxt.message
-        np.testing.assert_allclose(nxt.states[:16], first.states[1:])
-        np.testing.assert_allclose(nxt.inputs[:15], first.inputs[1:])
+    nxt = weak.plan(VehicleState(t1_s, s1[0:3], s1[3:6], s1[6:9]), fast, wall)
+    assert nxt.status == PlanStatus.FALLBACK_SHIFTED, nxt.message
+    if expect == "states":
+        assert f"states shifted by {k}" in nxt.message
+        np.testing.assert_allclose(nxt.states[: 17 - k], first.states[k:])
+        np.testing.assert_allclose(nxt.inputs[: 16 - k], first.inputs[k:])
         assert _exact_min_alpha(wall, nxt.states) >= 1.0
     else:
-        assert nxt.status == PlanStatus.FALLBACK_SHIFTED and "previous plan shifted by 1" in nxt.message, nxt.message
+        assert f"previous plan shifted by {k}" in nxt.message, nxt.message
         np.testing.assert_allclose(nxt.states[0], s1)  # re-rolled from the measured state
-        assert abs(nxt.states[-1, 0] - first.states[-1, 0]) > 0.3  # ... and off the previous path
+        assert abs(nxt.states[-1, 0] - first.states[-1, 0]) > 0.1  # ... and off the previous path
 
 
 def test_plans_are_accepted_only_with_a_safe_stop_and_the_committed_stop_is_the_fallback() -> None:

@@ -147,7 +147,8 @@ _CONFIG_RANGES: tuple[tuple[tuple[str, ...], bool, float, bool, str], ...] = (
       "escape_motion_m", "escape_clearance_m", "escape_max_offset_m", "escape_budget_s", "escape_gain"),
      False, 0.0, True, "a finite number > 0"),
     (("eps_pri", "eps_dual", "alpha_margin", "safety_margin", "safety_lp_band", "obstacle_inflation_m",
-      "model_drag_per_s", "state_prox", "safety_inflation_m"), False, 0.0, False, "a finite number >= 0"),
+      "model_drag_per_s", "state_prox", "safety_inflation_m", "fallback_track_tol_m", "fallback_track_tol_mps"),
+     False, 0.0, False, "a finite number >= 0"),
 )
 
 
@@ -216,6 +217,11 @@ class ScaleADMMConfig:
     # model's error then bends the path: measured in the paper world, the re-rolled path was often unsafe where the
     # tracked one had been verified a tick before)
     fallback_tracks_states: bool = True
+    # ... while the vehicle is on it: the planner ran a tick before and the measured state is this close to the
+    # remainder's first state; else (a failsafe hold in between, or the vehicle off it) the inputs are re-rolled. The
+    # committed benchmark run (tools/results/bench_paper) predates this guard
+    fallback_track_tol_m: float = 0.3
+    fallback_track_tol_mps: float = 0.3
     dtype: str = "float64"
     device: str = "cpu"
     lemke_fallback: bool = True  # piqp re-solve of uncertified dual QPs inside solve_dual_qps
@@ -1290,6 +1296,7 @@ class ScaleADMMPlanner:
         hover = self.model.hover_input().numpy()
         shifted = None
         rem = None
+        tracked = False  # the remainder below is the committed trajectory's
         c = self._committed
         if cfg.stop_check or cfg.fallback_tracks_states:
             # the committed trajectory's remainder: the states the autopilot was tracking (without stop_check the
@@ -1300,7 +1307,10 @@ class ScaleADMMPlanner:
             rem = c.remainder(t_s, T + 1, hover) if c is not None else None
             if rem is None:
                 shifted_msg = "no committed trajectory" if c is None else "committed trajectory ended"
-        else:  # the previous plan's inputs shifted, re-rolled from the measured state
+            elif not cfg.stop_check and not self._on_committed(s0, t_s, rem[0][0]):
+                rem = None  # not what the autopilot is tracking now (a hold in between, or off it): re-roll instead
+            tracked = rem is not None
+        if not tracked and not cfg.stop_check:  # the previous plan's inputs shifted, re-rolled from the measured state
             prev = self._last_plan
             k = -1 if prev is None or prev.horizon != T else int(round((t_s - prev.t0_s) / self.dt_s))
             what = "previous plan shifted by"
@@ -1315,7 +1325,7 @@ class ScaleADMMPlanner:
             rep = self._timed_check(st, geom)  # obstacles seen since it was sent
             if rep.safe:
                 msg = f"fallback: {what} {k} ({rep.message})"
-                return st[: T + 1], u[:T], PlanStatus.FALLBACK_SHIFTED, rep, msg, self._shifted_full(st, u)
+                return st[: T + 1], u[:T], PlanStatus.FALLBACK_SHIFTED, rep, msg, self._shifted_full(st, u, tracked)
             shifted = (st, u, rep, k)
             shifted_msg = f"{what} {k} unsafe ({rep.message})"
         if trunc is not None:  # the new plan's first steps, then braking: safe, and closer to the plan than braking now
@@ -1337,16 +1347,27 @@ class ScaleADMMPlanner:
                     "SAFE, its first unsafe step is later"
                 )
                 return (st_s[: T + 1], u_s[:T], PlanStatus.FALLBACK_SHIFTED, rep_s, msg,
-                        self._shifted_full(st_s, u_s))
+                        self._shifted_full(st_s, u_s, tracked))
         verdict = "safe" if rep.safe else "NOT SAFE either"
         msg = f"{shifted_msg}; fallback: braking trajectory ({verdict}: {rep.message})"
         return st[: T + 1], u[:T], PlanStatus.FALLBACK_BRAKE, rep, msg, (st, u)
 
-    def _shifted_full(self, states: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def _shifted_full(self, states: np.ndarray, inputs: np.ndarray,
+                      tracked: bool) -> tuple[np.ndarray, np.ndarray] | None:
         """What a FALLBACK_SHIFTED plan commits: nothing when it is the committed remainder (that one stays), the
         re-rolled plan itself otherwise."""
+        return None if (self.config.stop_check or tracked) else (states, inputs)
+
+    def _on_committed(self, s0: np.ndarray, t_s: float, first: np.ndarray) -> bool:
+        """The vehicle is flying the committed trajectory now: the planner ran a tick ago (no hold or gap in between,
+        during which the autopilot tracked something else) and the measured state ``s0`` is within
+        ``fallback_track_tol_m`` / ``fallback_track_tol_mps`` of the remainder's first state ``first``."""
         cfg = self.config
-        return None if (cfg.stop_check or cfg.fallback_tracks_states) else (states, inputs)
+        prev = self._last_plan
+        if prev is None or t_s - prev.t0_s > 2.5 * self.dt_s:
+            return False
+        return (float(np.linalg.norm(s0[0:3] - first[0:3])) <= cfg.fallback_track_tol_m
+                and float(np.linalg.norm(s0[3:6] - first[3:6])) <= cfg.fallback_track_tol_mps)
 
     def with_config(self, **changes: Any) -> ScaleADMMPlanner:
         """A new planner with some settings changed (same parts and model)."""
