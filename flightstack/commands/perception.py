@@ -129,7 +129,8 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
 
     def _stop(signum: int, frame: object) -> None:
-        stop.set()
+        # set from a helper thread: the interrupted main thread may hold the event's lock inside stop.wait()
+        threading.Thread(target=stop.set, name="signal-stop", daemon=True).start()
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)

@@ -101,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
     def _stop(signum: int, frame: object) -> None:
-        ap.stop()
+        # not ap.stop() here: Event.set() takes the event's lock, which the interrupted main thread may hold inside
+        # Event.wait() (the run loop's sleep): the handler then waits on it forever (seen once in CI: SIGINT ignored)
+        threading.Thread(target=ap.stop, name="signal-stop", daemon=True).start()
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
