@@ -1303,12 +1303,13 @@ class ScaleADMMPlanner:
             # last plan sent, continued by braking from its end, checked below like everything else)
             what = "the committed trajectory from step" if cfg.stop_check else "previous plan's states shifted by"
             if c is not None and not cfg.stop_check:
-                c = c.extended(self.model, 2 * T + 1)
+                # not what the autopilot is tracking now (a hold in between): re-roll instead, without the extension
+                c = c.extended(self.model, 2 * T + 1) if self._planned_last_tick(t_s) else None
             rem = c.remainder(t_s, T + 1, hover) if c is not None else None
             if rem is None:
                 shifted_msg = "no committed trajectory" if c is None else "committed trajectory ended"
-            elif not cfg.stop_check and not self._on_committed(s0, t_s, rem[0][0]):
-                rem = None  # not what the autopilot is tracking now (a hold in between, or off it): re-roll instead
+            elif not cfg.stop_check and not self._on_committed(s0, rem[0][0]):
+                rem = None  # the vehicle is off it: re-roll instead
             tracked = rem is not None
         if not tracked and not cfg.stop_check:  # the previous plan's inputs shifted, re-rolled from the measured state
             prev = self._last_plan
@@ -1358,14 +1359,16 @@ class ScaleADMMPlanner:
         re-rolled plan itself otherwise."""
         return None if (self.config.stop_check or tracked) else (states, inputs)
 
-    def _on_committed(self, s0: np.ndarray, t_s: float, first: np.ndarray) -> bool:
-        """The vehicle is flying the committed trajectory now: the planner ran a tick ago (no hold or gap in between,
-        during which the autopilot tracked something else) and the measured state ``s0`` is within
-        ``fallback_track_tol_m`` / ``fallback_track_tol_mps`` of the remainder's first state ``first``."""
-        cfg = self.config
+    def _planned_last_tick(self, t_s: float) -> bool:
+        """The planner ran a tick before ``t_s`` (no hold or gap in between, during which the autopilot tracked
+        something else than the committed trajectory)."""
         prev = self._last_plan
-        if prev is None or t_s - prev.t0_s > 2.5 * self.dt_s:
-            return False
+        return prev is not None and t_s - prev.t0_s <= 2.5 * self.dt_s
+
+    def _on_committed(self, s0: np.ndarray, first: np.ndarray) -> bool:
+        """The measured state ``s0`` is within ``fallback_track_tol_m`` / ``fallback_track_tol_mps`` of the committed
+        remainder's first state ``first``: the vehicle is flying it."""
+        cfg = self.config
         return (float(np.linalg.norm(s0[0:3] - first[0:3])) <= cfg.fallback_track_tol_m
                 and float(np.linalg.norm(s0[3:6] - first[3:6])) <= cfg.fallback_track_tol_mps)
 
