@@ -127,6 +127,13 @@ class FailsafeConfig:
                                 doc="process started while the vehicle flies: never re-arm or take off")
     on_sigterm: str = _f("land", choices=("land", "handback"))
     sigterm_hold_s: float = _f(1.0, lo=0.0)
+    link_loss_guard: bool = _f(True, doc="cut the setpoints' velocity/acceleration feed-forward where the autopilot, "
+                                         "flying the last setpoint after a link loss, would drift into an obstacle")
+    link_loss_drift_vel_s: float = _f(1.0, lo=0.0, hi=10.0,
+                                      doc="frozen-setpoint drift per m/s of feed-forward (~1/MPC_XY_P, 1/PSC_POSXY_P)")
+    link_loss_drift_acc_s2: float = _f(0.5, lo=0.0, hi=10.0, doc="frozen-setpoint drift per m/s^2 of feed-forward")
+    link_loss_drift_duration_s: float = _f(2.0, lo=0.0, hi=30.0,
+                                           doc="how long the drift lasts (COM_OF_LOSS_T + braking): moving obstacles")
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ import numpy as np
 
 from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
+from flightstack.models import QuadrotorModel
 from flightstack.onboard.config import OnboardConfig
 from flightstack.onboard.mission import Mission, load_mission
 from flightstack.onboard.sdnotify import SdNotifier
@@ -41,6 +42,8 @@ from flightstack.onboard.streamer import SetpointStreamer
 from flightstack.onboard.timing import LoopStats, MissionClock, PeriodicSchedule
 from flightstack.planners.base import Plan, PlanStatus, TrajectorySetpoint, VehicleState, obstacle_snapshot
 from flightstack.planners.landing import LandingSearch, LandingSpot, find_landing_spot
+from flightstack.planners.link_loss_guard import DriftModel, plan_feedforward_scales
+from flightstack.planners.safety import PartsPack
 
 logger = logging.getLogger(__name__)
 
@@ -286,6 +289,9 @@ class OnboardProcess:
         self.n_plan_rejected = 0
         self.n_plan_fallback = 0
         self.n_planner_errors = 0
+        self.n_guard_cut = 0  # plans whose feed-forward the link-loss guard cut somewhere
+        self.stats_guard_s: list[float] = []  # link-loss guard compute time per plan
+        self._guard_ctx: tuple[PartsPack, QuadrotorModel, DriftModel] | None = None
         self._ground_z: float | None = None
         self._first_tel_s: float | None = None
         self._last_t_boot = math.nan
@@ -571,6 +577,7 @@ class OnboardProcess:
             status = "REJECTED"
         if problem is None:
             self.plan = plan
+            self._guard_feedforward(plan, obstacles)
             if send:
                 self.streamer.set_plan(plan, self.clock.at)
                 if self.bus is not None:
@@ -601,6 +608,31 @@ class OnboardProcess:
                                       deadline_misses=self.stats.n_deadline_misses,
                                       setpoint_gap_s=self.streamer.max_gap_s,
                                       extra={"solve_time_s/loop": solve_s, "mission_time_s": t_state})
+
+    def _guard_feedforward(self, plan: Plan, obstacles: list) -> None:
+        """Link-loss guard (failsafe.link_loss_guard): sets ``plan.feedforward_scale`` so that the autopilot, flying
+        any one streamed setpoint frozen after a link loss, does not drift into an obstacle. Never raises."""
+        fc = self.cfg.failsafe
+        if not fc.link_loss_guard or not obstacles:
+            return
+        try:
+            if self._guard_ctx is None:
+                parts = getattr(self.planner, "parts", None) or quadrotor_body()
+                model = getattr(self.planner, "model", None)
+                if not isinstance(model, QuadrotorModel):
+                    model = QuadrotorModel(dt_s=plan.dt_s)
+                drift = DriftModel(vel_s=fc.link_loss_drift_vel_s, acc_s2=fc.link_loss_drift_acc_s2,
+                                   duration_s=fc.link_loss_drift_duration_s)
+                self._guard_ctx = (PartsPack.from_parts(parts), model, drift)
+            pack, model, drift = self._guard_ctx
+            w0 = time.perf_counter()
+            scale = plan_feedforward_scales(plan, pack, model, obstacles, drift)
+            self.stats_guard_s.append(time.perf_counter() - w0)
+        except Exception:  # noqa: BLE001 - the loop never dies on the guard; no feed-forward is the safe side
+            logger.exception("link-loss guard failed: streaming this plan without feed-forward")
+            scale = np.zeros(np.asarray(plan.states).shape[0])
+        plan.feedforward_scale = scale
+        self.n_guard_cut += int(bool(np.any(scale < 1.0)))
 
     def _obstacles_static(self) -> bool:
         """The planner gets exactly the mission file's obstacles (recorded once, static)."""
@@ -719,7 +751,10 @@ class OnboardProcess:
             "streamer": self.streamer.summary() if self.streamer else None,
             "tick_errors": self.n_tick_errors,
             "plans": {"n": len(self.plan_records), "rejected": self.n_plan_rejected,
-                      "fallback": self.n_plan_fallback, "errors": self.n_planner_errors},
+                      "fallback": self.n_plan_fallback, "errors": self.n_planner_errors,
+                      "feedforward_cut": self.n_guard_cut,
+                      "guard_time_s": {"median": float(np.median(self.stats_guard_s)) if self.stats_guard_s else None,
+                                       "max": max(self.stats_guard_s, default=None)}},
             "plan_records": self.plan_records,
             "commands": [{"t": t, "cmd": list(c), "result": r} for t, c, r in (self.worker.results if self.worker
                                                                                else [])],

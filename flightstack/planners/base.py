@@ -136,6 +136,9 @@ class Plan:
     n_lcps: int = 0
     min_alpha: float = math.inf
     message: str = ""
+    # (T+1,) factors in [0, 1] on the velocity/acceleration feed-forward that setpoint_at sends (None: 1); set by
+    # the onboard link-loss guard (flightstack.planners.link_loss_guard) where a frozen setpoint would drift unsafely
+    feedforward_scale: np.ndarray | None = None
 
     @property
     def horizon(self) -> int:
@@ -144,7 +147,8 @@ class Plan:
     def setpoint_at(self, t_s: float) -> TrajectorySetpoint:
         """The plan interpolated at ``t_s`` as a position/velocity/acceleration/yaw setpoint.
 
-        Before ``t0`` the first state is used; after the horizon the last state is held at zero velocity.
+        Before ``t0`` the first state is used; after the horizon the last state is held at zero velocity. With
+        :attr:`feedforward_scale`, velocity and acceleration are multiplied by the smaller factor of the interval.
         """
         k_f = (t_s - self.t0_s) / self.dt_s
         n = self.states.shape[0]
@@ -158,6 +162,9 @@ class Plan:
         pos = (1 - a) * s0[POS] + a * s1[POS]
         vel = (1 - a) * s0[VEL] + a * s1[VEL]
         acc = (s1[VEL] - s0[VEL]) / self.dt_s
+        if self.feedforward_scale is not None:
+            c = min(float(self.feedforward_scale[k]), float(self.feedforward_scale[k + 1]))
+            vel, acc = c * vel, c * acc
         yaw0, yaw1 = float(s0[YAW]), float(s1[YAW])
         dyaw = math.remainder(yaw1 - yaw0, math.tau)
         return TrajectorySetpoint(
