@@ -121,6 +121,7 @@ def test_run_notifies_systemd_from_the_loop_and_stops_on_sigterm(tmp_path):
     assert proc.returncode == 0, err[-2000:]
     assert any(m.startswith("STOPPING=1") for _, m in msgs), msgs
     assert "stopped on request" in err
+    assert "stop requested (SIGTERM, #1)" in err  # logged by the loop, not inside the signal handler
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["exit_code"] == 0 and s["phase"] == "DONE" and s["sd_notify"]["errors"] == 0
 

@@ -272,6 +272,8 @@ class OnboardProcess:
         self.clock = MissionClock()
         self.stats = LoopStats(period_s=1.0 / cfg.timing.loop_hz)
         self.stop_requests = 0
+        self._stop_signals: list[str] = []  # appended by the signal handler, logged by the loop
+        self._stop_logged = 0
         self._stop_event = threading.Event()
         self.conn: Any = None
         self.commander: Any = None
@@ -307,10 +309,17 @@ class OnboardProcess:
 
     # -- lifecycle -------------------------------------------------------------------------------------
     def request_stop(self, signum: int | None = None, frame: Any = None) -> None:
-        """SIGTERM/SIGINT handler: the state machine finishes cleanly (hold, then land or hand back)."""
+        """SIGTERM/SIGINT handler: the state machine finishes cleanly (hold, then land or hand back).
+
+        Only counts (an int increment and a list append, no locks): logging here could deadlock when the signal
+        interrupts the main thread inside a logging call. :meth:`_log_stop_requests` logs from the loop."""
+        self._stop_signals.append(signal.Signals(signum).name if signum else "call")
         self.stop_requests += 1
-        logger.warning("stop requested (%s, #%d)", signal.Signals(signum).name if signum else "call",
-                       self.stop_requests)
+
+    def _log_stop_requests(self) -> None:
+        while self._stop_logged < len(self._stop_signals):
+            self._stop_logged += 1
+            logger.warning("stop requested (%s, #%d)", self._stop_signals[self._stop_logged - 1], self._stop_logged)
 
     def install_signal_handlers(self) -> None:
         if threading.current_thread() is threading.main_thread():
@@ -457,6 +466,7 @@ class OnboardProcess:
                 self.cfg.mission.goal_tolerance_m
             limit = self.cfg.mission.time_limit_s or self.mission.time_limit_s
             mission_over = self.clock.now() > limit
+        self._log_stop_requests()
         obs = Observation(
             now_s=now, link_ok=link_ok, telemetry_ok=telemetry_ok, armed=tel.armed, in_air=in_air,
             offboard=tel.mode == FlightMode.OFFBOARD, autopilot_hold=tel.mode in (FlightMode.HOLD, FlightMode.BRAKE),
