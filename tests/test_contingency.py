@@ -103,7 +103,8 @@ def test_fallback_flies_the_previous_plans_states_while_the_vehicle_is_on_them(t
     plan unusable: while the vehicle is on the committed path the fallback is the previous plan's states shifted (the
     path that was verified and is being tracked), not its inputs re-rolled from the measured state (which would
     carry the velocity error into a different path); off it, or after a gap, the inputs are re-rolled."""
-    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False, fallback_tracks_states=tracks))
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False, fallback_tracks_states=tracks,
+                                          fallback_converge=False))
     ref = _straight((0, 0, 1), (0, 40, 1), 10.0)
     s = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
     first = pl.plan(VehicleState(0.0, s[0:3], s[3:6], s[6:9]), ref, [])
@@ -155,3 +156,52 @@ def test_plans_are_accepted_only_with_a_safe_stop_and_the_committed_stop_is_the_
     s0 = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
     first = off.plan(VehicleState(0.0, s0[0:3], s0[3:6], s0[6:9]), ref, wall)
     assert "no safe stop" not in first.message
+
+
+def test_fallback_off_the_committed_path_converges_onto_it() -> None:
+    """fallback_converge (default): 0.5 m/s off the committed path (beyond fallback_track_tol_mps) the fallback is the
+    committed remainder plus the tracking error decaying from the measured offset, which starts at the measured state,
+    ends on the verified path and is itself checked collision-free."""
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False))
+    assert pl.config.fallback_converge
+    ref = _straight((0, 0, 1), (0, 40, 1), 10.0)
+    s = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
+    first = pl.plan(VehicleState(0.0, s[0:3], s[3:6], s[6:9]), ref, [])
+    s1 = first.states[1].copy()
+    s1[3] += 0.5  # measured: drifting east at 0.5 m/s
+    wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, 9.5, 1.0), name="wall")]
+    weak = pl.with_config(sigma=1e-4, max_iterations=1)
+    weak._last_plan, weak._committed = pl._last_plan, pl._committed
+    nxt = weak.plan(VehicleState(0.1, s1[0:3], s1[3:6], s1[6:9]), _straight((0, 0, 1), (0, 40, 1), 4.0), wall)
+    assert nxt.status == PlanStatus.FALLBACK_SHIFTED and "converging from 0.00 m / 0.50 m/s off" in nxt.message, \
+        nxt.message
+    np.testing.assert_allclose(nxt.states[0, 0:6], s1[0:6])
+    path = first.states[1:]
+    err = nxt.states[: path.shape[0], 0:3] - path[:, 0:3]
+    assert err[2, 0] > 0.05  # drifts east first (the velocity error) ...
+    assert np.abs(err[-1]).max() < 0.05 and np.all(np.abs(np.diff(err[4:, 0])) < 0.06)  # ... then settles on it
+    np.testing.assert_allclose(err[:, 1:], 0.0, atol=1e-12)  # only the east axis was off
+    assert _exact_min_alpha(wall, nxt.states) >= 1.0
+
+
+def test_converging_candidate_is_the_second_order_error_response() -> None:
+    """ScaleADMMPlanner._converging: the exact discretisation of e'' = -2 zeta omega e' - omega^2 e (checked against
+    an independent ODE integration), added to the remainder's positions and velocities."""
+    from scipy.integrate import solve_ivp
+
+    pl = ScaleADMMPlanner(ScaleADMMConfig(fallback_converge_omega_radps=3.0, fallback_converge_zeta=0.6))
+    rem = np.zeros((17, 9))
+    rem[:, 1] = 2.0 * 0.1 * np.arange(17)
+    rem[:, 4] = 2.0
+    rem[:, 8] = 0.3
+    s0 = rem[0].copy()
+    s0[0:3] += (0.3, -0.1, 0.05)
+    s0[3:6] += (-0.4, 0.2, 0.0)
+    out = pl._converging(s0, rem)
+    w, z = 3.0, 0.6
+    e0 = np.concatenate([s0[0:3] - rem[0, 0:3], s0[3:6] - rem[0, 3:6]])
+    sol = solve_ivp(lambda t, y: np.concatenate([y[3:], -2 * z * w * y[3:] - w * w * y[:3]]), (0.0, 1.6), e0,
+                    t_eval=0.1 * np.arange(17), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(out[:, 0:3] - rem[:, 0:3], sol.y[:3].T, atol=1e-7)
+    np.testing.assert_allclose(out[:, 3:6] - rem[:, 3:6], sol.y[3:].T, atol=1e-7)
+    np.testing.assert_array_equal(out[:, 6:9], rem[:, 6:9])

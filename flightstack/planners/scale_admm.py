@@ -94,6 +94,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 import torch
 
 from flightstack.collision.dual_qp import DualQPBatch, build_dual_qp
@@ -144,10 +145,12 @@ _CONFIG_RANGES: tuple[tuple[tuple[str, ...], bool, float, bool, str], ...] = (
     (("max_obstacles",), True, 0, False, "an int >= 0"),
     (("dt_s", "sigma", "budget_s", "model_tau_att_s", "model_max_tilt_rad", "model_max_speed_xy_mps",
       "model_max_speed_z_mps", "escape_lag_m", "escape_progress_m",
-      "escape_motion_m", "escape_clearance_m", "escape_max_offset_m", "escape_budget_s", "escape_gain"),
+      "escape_motion_m", "escape_clearance_m", "escape_max_offset_m", "escape_budget_s", "escape_gain",
+      "fallback_converge_omega_radps", "fallback_converge_zeta"),
      False, 0.0, True, "a finite number > 0"),
     (("eps_pri", "eps_dual", "alpha_margin", "safety_margin", "safety_lp_band", "obstacle_inflation_m",
-      "model_drag_per_s", "state_prox", "safety_inflation_m", "fallback_track_tol_m", "fallback_track_tol_mps"),
+      "model_drag_per_s", "state_prox", "safety_inflation_m", "fallback_track_tol_m", "fallback_track_tol_mps",
+      "fallback_converge_max_m", "fallback_converge_max_mps"),
      False, 0.0, False, "a finite number >= 0"),
 )
 
@@ -222,6 +225,16 @@ class ScaleADMMConfig:
     # committed benchmark run (tools/results/bench_paper) predates this guard
     fallback_track_tol_m: float = 0.3
     fallback_track_tol_mps: float = 0.3
+    # off it (but within fallback_converge_max_m / _mps): a candidate that converges onto the remainder as the
+    # autopilot's position loop would (error e'' = -2 zeta omega e' - omega^2 e from the measured offset), checked
+    # like the others; it comes before the re-roll, and counts for the NOT SAFE choice. Measured on paper seeds 0-79
+    # (compute_scale 1, 2 workers): 64/80 reached the goal against 56/80 without it (most of the gain: fewer
+    # collisions on a NOT SAFE braking fallback)
+    fallback_converge: bool = True
+    fallback_converge_omega_radps: float = 2.5
+    fallback_converge_zeta: float = 0.8
+    fallback_converge_max_m: float = 1.0
+    fallback_converge_max_mps: float = 1.5
     dtype: str = "float64"
     device: str = "cpu"
     lemke_fallback: bool = True  # piqp re-solve of uncertified dual QPs inside solve_dual_qps
@@ -1295,6 +1308,7 @@ class ScaleADMMPlanner:
                 return full[0][: T + 1], full[1][:T], PlanStatus.TRUNCATED, rep, msg, full
         hover = self.model.hover_input().numpy()
         shifted = None
+        converging = None  # (states, inputs, report, what): the off-path candidate converging onto the remainder
         rem = None
         tracked = False  # the remainder below is the committed trajectory's
         c = self._committed
@@ -1309,6 +1323,16 @@ class ScaleADMMPlanner:
             if rem is None:
                 shifted_msg = "no committed trajectory" if c is None else "committed trajectory ended"
             elif not cfg.stop_check and not self._on_committed(s0, rem[0][0]):
+                if cfg.fallback_converge and self._near_committed(s0, rem[0][0]):
+                    st_c = self._converging(s0, rem[0])
+                    rep_c = self._timed_check(st_c, geom)
+                    off = (f"{np.linalg.norm(s0[0:3] - rem[0][0, 0:3]):.2f} m / "
+                           f"{np.linalg.norm(s0[3:6] - rem[0][0, 3:6]):.2f} m/s off")
+                    if rep_c.safe:
+                        msg = (f"fallback: previous plan's states shifted by {rem[2]}, converging from {off} "
+                               f"({rep_c.message})")
+                        return st_c[: T + 1], rem[1][:T], PlanStatus.FALLBACK_SHIFTED, rep_c, msg, None
+                    converging = (st_c, rem[1], rep_c, f"previous plan's states converging from {off}")
                 rem = None  # the vehicle is off it: re-roll instead
             tracked = rem is not None
         if not tracked and not cfg.stop_check:  # the previous plan's inputs shifted, re-rolled from the measured state
@@ -1335,20 +1359,25 @@ class ScaleADMMPlanner:
             return full[0][: T + 1], full[1][:T], PlanStatus.FALLBACK_BRAKE, rep, msg, full
         st, u = brake_trajectory(self.model, s0, T + (cfg.stop_steps if cfg.stop_check else 0))
         rep = self._timed_check(st, geom)
-        if not rep.safe and shifted is not None:
 
-            def score(r: SafetyReport) -> tuple[int, float]:
-                bad = np.flatnonzero(r.alpha_steps[1:] < thr)
-                return (int(bad[0]) if bad.size else r.alpha_steps.shape[0], float(r.min_alpha))
+        def score(r: SafetyReport) -> tuple[int, float]:
+            bad = np.flatnonzero(r.alpha_steps[1:] < thr)
+            return (int(bad[0]) if bad.size else r.alpha_steps.shape[0], float(r.min_alpha))
 
-            if score(shifted[2]) > score(rep):
-                st_s, u_s, rep_s, k = shifted
-                msg = (
-                    f"{shifted_msg}; braking trajectory NOT SAFE either ({rep.message}); fallback: {what} {k}, NOT "
-                    "SAFE, its first unsafe step is later"
-                )
-                return (st_s[: T + 1], u_s[:T], PlanStatus.FALLBACK_SHIFTED, rep_s, msg,
-                        self._shifted_full(st_s, u_s, tracked))
+        if not rep.safe and converging is not None and score(converging[2]) > max(
+                score(rep), score(shifted[2]) if shifted is not None else (-1, -math.inf)):
+            st_c, u_c, rep_c, what_c = converging
+            msg = (f"{shifted_msg}; braking trajectory NOT SAFE either ({rep.message}); fallback: {what_c}, NOT SAFE, "
+                   "its first unsafe step is later")
+            return st_c[: T + 1], u_c[:T], PlanStatus.FALLBACK_SHIFTED, rep_c, msg, None
+        if not rep.safe and shifted is not None and score(shifted[2]) > score(rep):
+            st_s, u_s, rep_s, k = shifted
+            msg = (
+                f"{shifted_msg}; braking trajectory NOT SAFE either ({rep.message}); fallback: {what} {k}, NOT "
+                "SAFE, its first unsafe step is later"
+            )
+            return (st_s[: T + 1], u_s[:T], PlanStatus.FALLBACK_SHIFTED, rep_s, msg,
+                    self._shifted_full(st_s, u_s, tracked))
         verdict = "safe" if rep.safe else "NOT SAFE either"
         msg = f"{shifted_msg}; fallback: braking trajectory ({verdict}: {rep.message})"
         return st[: T + 1], u[:T], PlanStatus.FALLBACK_BRAKE, rep, msg, (st, u)
@@ -1364,6 +1393,26 @@ class ScaleADMMPlanner:
         something else than the committed trajectory)."""
         prev = self._last_plan
         return prev is not None and t_s - prev.t0_s <= 2.5 * self.dt_s
+
+    def _near_committed(self, s0: np.ndarray, first: np.ndarray) -> bool:
+        cfg = self.config
+        return (float(np.linalg.norm(s0[0:3] - first[0:3])) <= cfg.fallback_converge_max_m
+                and float(np.linalg.norm(s0[3:6] - first[3:6])) <= cfg.fallback_converge_max_mps)
+
+    def _converging(self, s0: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """``states (K, 9)`` plus the tracking error decaying from ``s0 - states[0]`` (position and velocity) as the
+        autopilot's position loop would: per axis ``e'' = -2 zeta omega e' - omega^2 e``, exactly discretised at ``dt``;
+        the attitude stays the remainder's. Row 0 has ``s0``'s position and velocity."""
+        cfg = self.config
+        w, z = cfg.fallback_converge_omega_radps, cfg.fallback_converge_zeta
+        step = scipy.linalg.expm(np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]) * self.dt_s)
+        e = np.stack([s0[0:3] - states[0, 0:3], s0[3:6] - states[0, 3:6]])  # (2, 3): position, velocity error
+        out = np.array(states, dtype=float, copy=True)
+        for k in range(out.shape[0]):
+            out[k, 0:3] += e[0]
+            out[k, 3:6] += e[1]
+            e = step @ e
+        return out
 
     def _on_committed(self, s0: np.ndarray, first: np.ndarray) -> bool:
         """The measured state ``s0`` is within ``fallback_track_tol_m`` / ``fallback_track_tol_mps`` of the committed
