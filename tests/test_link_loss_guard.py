@@ -95,6 +95,20 @@ def test_motion_along_the_wall_keeps_full_feedforward():
     np.testing.assert_array_equal(sc, 1.0)
 
 
+def test_fast_steps_keep_their_feedforward():
+    """Above DriftModel.max_speed_mps (1.5 m/s) the guard does not judge: at 3 m/s towards the wall nothing is cut;
+    with the limit raised, the same steps are cut."""
+    s = approach_plan(v_max=3.0, y_stop=4.5)
+    obs = ObstaclePack.from_obstacles([WALL])
+    sc = feedforward_scales(PARTS, obs, MODEL, s, DT)
+    fast = np.linalg.norm(s[:, 3:6], axis=1) > 1.5
+    assert fast.sum() > 5
+    np.testing.assert_array_equal(sc[fast], 1.0)
+    sc_all = feedforward_scales(PARTS, obs, MODEL, s, DT, DriftModel(max_speed_mps=10.0))
+    np.testing.assert_array_equal(sc_all[~fast], sc[~fast])  # the slow steps are judged the same either way
+    assert (sc_all[fast] < 1.0).any()
+
+
 def test_no_obstacles_non_finite_and_bad_arguments():
     s = approach_plan()
     np.testing.assert_array_equal(feedforward_scales(PARTS, ObstaclePack.from_obstacles([]), MODEL, s, DT), 1.0)

@@ -134,6 +134,9 @@ class FailsafeConfig:
     link_loss_drift_acc_s2: float = _f(0.5, lo=0.0, hi=10.0, doc="frozen-setpoint drift per m/s^2 of feed-forward")
     link_loss_drift_duration_s: float = _f(2.0, lo=0.0, hi=30.0,
                                            doc="how long the drift lasts (COM_OF_LOSS_T + braking): moving obstacles")
+    link_loss_guard_max_speed_mps: float = _f(1.5, lo=0.0, hi=50.0,
+                                              doc="plan steps faster than this keep their feed-forward (the vehicle "
+                                                  "would trail the plan by ~v/K_p without it)")
 
 
 @dataclass(frozen=True)

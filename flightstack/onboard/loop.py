@@ -632,7 +632,8 @@ class OnboardProcess:
                 if not isinstance(model, QuadrotorModel):
                     model = QuadrotorModel(dt_s=plan.dt_s)
                 drift = DriftModel(vel_s=fc.link_loss_drift_vel_s, acc_s2=fc.link_loss_drift_acc_s2,
-                                   duration_s=fc.link_loss_drift_duration_s)
+                                   duration_s=fc.link_loss_drift_duration_s,
+                                   max_speed_mps=fc.link_loss_guard_max_speed_mps)
                 self._guard_ctx = (PartsPack.from_parts(parts), model, drift)
             pack, model, drift = self._guard_ctx
             w0 = time.perf_counter()

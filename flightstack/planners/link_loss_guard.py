@@ -12,7 +12,8 @@ that the drift ``p_k + f * s * (vel_s * v_k + acc_s2 * a_k)``, ``f`` in ``(0, 1]
 whole body (exact alpha* test, :func:`~flightstack.planners.safety.check_trajectory`). ``s = 0`` (a plain position
 setpoint on the verified plan) is always allowed. The streamer multiplies the feed-forward by it
 (:attr:`Plan.feedforward_scale`), so the tracking loses feed-forward only where the frozen setpoint would be
-unsafe, mostly while the plan flies towards an obstacle.
+unsafe, mostly while the plan flies towards an obstacle. Only steps at or below ``DriftModel.max_speed_mps`` are
+judged: at flight speed a cut makes the vehicle trail the plan by metres, so a link loss at speed is not covered.
 
 Shapes: ``states (T+1, 9)`` model states ``(p, v, roll, pitch, yaw)``; the result is ``(T+1,)``.
 """
@@ -45,9 +46,13 @@ class DriftModel:
     acc_s2: float = 0.5
     duration_s: float = 2.0
     samples: int = 4  # poses checked along each drift segment
+    # steps faster than this keep their feed-forward unchecked: cutting it there makes the vehicle trail the plan by
+    # ~v / K_p (metres at flight speed), which the MPC does not model (measured in the paper world: with no speed
+    # limit the guard cut 350 of 460 plans and over half the plans became fallbacks, against 4 of 278 without it)
+    max_speed_mps: float = 1.5
 
     def __post_init__(self) -> None:
-        for name in ("vel_s", "acc_s2", "duration_s"):
+        for name in ("vel_s", "acc_s2", "duration_s", "max_speed_mps"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"DriftModel.{name}: {v!r}, expected a finite value >= 0")
@@ -103,26 +108,33 @@ def feedforward_scales(
     if obs.m == 0 or not np.all(np.isfinite(states)):
         out[:] = 1.0 if obs.m == 0 else 0.0
         return out
-    d = drift_vectors(states, dt_s, drift)  # (T+1, 3)
+    slow = np.linalg.norm(states[:, 3:6], axis=1) <= drift.max_speed_mps  # (T+1,) the steps the guard judges
+    out[~slow] = 1.0
+    if not slow.any():
+        return out
+    idx = np.flatnonzero(slow)
+    d = drift_vectors(states, dt_s, drift)[idx]  # (K, 3) the judged steps' drifts
+    st = states[idx]  # (K, 9)
+    n_k = idx.size
     f = np.arange(1, drift.samples + 1, dtype=float) / drift.samples  # (S,)
     n_c, n_s = cand.size, f.size
     w = cand[None, :, None] * f[None, None, :]  # (1, C, S) fraction of the full drift
-    poses = np.repeat(np.repeat(states[:, None, None, :], n_c, 1), n_s, 2).copy()  # (T+1, C, S, 9)
+    poses = np.repeat(np.repeat(st[:, None, None, :], n_c, 1), n_s, 2).copy()  # (K, C, S, 9)
     poses[..., 0:3] += w[..., None] * d[:, None, None, :]
     poses[..., 3:6] = 0.0
     poses[..., 6:8] *= (1.0 - f)[None, None, :, None]  # roll/pitch -> level along the drift
     flat = np.concatenate([states[:1], poses.reshape(-1, 9)], 0)  # a leading dummy pose (row 0 is not judged)
     tr = None
     if translations_at is not None:
-        t = t0_s + dt_s * np.arange(n_t)[:, None, None] + f[None, None, :] * drift.duration_s  # (T+1, 1, S)
-        t = np.broadcast_to(t, (n_t, n_c, n_s)).reshape(-1)
+        t = t0_s + dt_s * idx[:, None, None] + f[None, None, :] * drift.duration_s  # (K, 1, S)
+        t = np.broadcast_to(t, (n_k, n_c, n_s)).reshape(-1)
         tr = np.asarray(translations_at(np.concatenate([[t0_s], t])), dtype=float)
     rep = check_trajectory(parts, obs, model, flat, margin=margin, exact_lp=False, refine_below=0.0,
                            translations=tr)
-    ok = (rep.alpha_steps[1:] >= 1.0 + margin).reshape(n_t, n_c, n_s).all(axis=2)  # (T+1, C)
+    ok = (rep.alpha_steps[1:] >= 1.0 + margin).reshape(n_k, n_c, n_s).all(axis=2)  # (K, C)
     ok = np.flip(np.cumprod(np.flip(ok, 1), 1), 1).astype(bool)  # candidate c counts only if all smaller ones do
-    first = np.where(ok.any(axis=1), ok.argmax(axis=1), -1)  # the largest safe candidate per step
-    out[first >= 0] = cand[first[first >= 0]]
+    first = np.where(ok.any(axis=1), ok.argmax(axis=1), -1)  # the largest safe candidate per judged step
+    out[idx] = np.where(first >= 0, cand[np.maximum(first, 0)], 0.0)
     return out
 
 
