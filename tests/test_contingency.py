@@ -205,3 +205,35 @@ def test_converging_candidate_is_the_second_order_error_response() -> None:
     np.testing.assert_allclose(out[:, 0:3] - rem[:, 0:3], sol.y[:3].T, atol=1e-7)
     np.testing.assert_allclose(out[:, 3:6] - rem[:, 3:6], sol.y[3:].T, atol=1e-7)
     np.testing.assert_array_equal(out[:, 6:9], rem[:, 6:9])
+
+
+def test_braking_extension_is_built_once_per_committed_trajectory(monkeypatch) -> None:
+    """A fallback streak on the same committed trajectory reuses its braking extension (one rollout, not one per
+    tick); a new committed trajectory gets its own."""
+    from flightstack.planners import contingency
+
+    calls = []
+    real = contingency.CommittedTrajectory.extended
+
+    def counting(self, model, n):
+        calls.append(n)
+        return real(self, model, n)
+
+    monkeypatch.setattr(contingency.CommittedTrajectory, "extended", counting)
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False))
+    ref = _straight((0, 0, 1), (0, 40, 1), 10.0)
+    s = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
+    first = pl.plan(VehicleState(0.0, s[0:3], s[3:6], s[6:9]), ref, [])
+    wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, 9.5, 1.0), name="wall")]
+    weak = pl.with_config(sigma=1e-4, max_iterations=1)
+    weak._last_plan, weak._committed = pl._last_plan, pl._committed
+    fast = _straight((0, 0, 1), (0, 40, 1), 4.0)
+    for k in (1, 2):
+        sk = first.states[k]
+        nxt = weak.plan(VehicleState(0.1 * k, sk[0:3], sk[3:6], sk[6:9]), fast, wall)
+        assert nxt.status == PlanStatus.FALLBACK_SHIFTED and f"states shifted by {k}" in nxt.message, nxt.message
+    assert len(calls) == 1, calls
+    weak._committed = contingency.CommittedTrajectory(0.2, 0.1, first.states, first.inputs)
+    sk = first.states[3]
+    weak.plan(VehicleState(0.3, sk[0:3], sk[3:6], sk[6:9]), fast, wall)
+    assert len(calls) == 2, calls

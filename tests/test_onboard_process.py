@@ -240,6 +240,7 @@ def test_command_worker_runs_off_thread_dedups_and_survives_errors():
     assert [c for _, c in calls] == [("arm",), ("boom",)]
     assert all(name == "command-worker" for name, _ in calls)
     assert w.n_failed == 1 and "no ack" in w.results[-1][2]
+    assert w.last_result["arm"] == "ACCEPTED" and "no ack" in w.last_result["boom"]
 
 
 def test_mission_roundtrip_and_validation(tmp_path):

@@ -105,6 +105,7 @@ class CommandWorker:
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="command-worker", daemon=True)
         self.results: list[tuple[float, tuple, str]] = []
+        self.last_result: dict[str, str] = {}  # per command name ("takeoff", "arm", ...): its latest result
         self.n_failed = 0
 
     def start(self) -> None:
@@ -140,6 +141,7 @@ class CommandWorker:
             else:
                 logger.info("command %s: %s", cmd, result)
             self.results.append((time.monotonic(), cmd, result))
+            self.last_result[str(cmd[0])] = result
             with self._lock:
                 self._pending.discard(cmd)
 
@@ -481,11 +483,7 @@ class OnboardProcess:
 
     def _takeoff_result(self) -> str:
         """The result of the last takeoff command carried out ("" before any)."""
-        results = self.worker.results if self.worker is not None else []
-        for _, cmd, result in reversed(results):
-            if cmd[0] == "takeoff":
-                return result
-        return ""
+        return self.worker.last_result.get("takeoff", "") if self.worker is not None else ""
 
     # -- decision --------------------------------------------------------------------------------------
     def apply(self, d: Decision, obs: Observation) -> None:

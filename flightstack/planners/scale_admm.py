@@ -494,6 +494,8 @@ class ScaleADMMPlanner:
         self._warm: ADMMState | None = None
         self._last_plan: Plan | None = None
         self._committed: CommittedTrajectory | None = None  # the last trajectory sent, through its stop
+        # (committed, n, committed.extended(model, n)): the braking extension, built once per committed trajectory
+        self._extended_cache: tuple[CommittedTrajectory, int, CommittedTrajectory] | None = None
         self._relax_to: np.ndarray | None = None  # this plan's braking envelope for the state QP's bounds
         self._relax_margin = np.array([0.0] * 3 + [0.2] * 3 + [0.05] * 2 + [0.0])  # m/s, rad
         self.governor = ReferenceGovernor(cfg.reference_lead_s)
@@ -512,6 +514,7 @@ class ScaleADMMPlanner:
         self._warm = None
         self._last_plan = None
         self._committed = None
+        self._extended_cache = None
         self.governor.reset()
         self.last_safety = None
         self.last_iterate = None
@@ -1318,7 +1321,7 @@ class ScaleADMMPlanner:
             what = "the committed trajectory from step" if cfg.stop_check else "previous plan's states shifted by"
             if c is not None and not cfg.stop_check:
                 # not what the autopilot is tracking now (a hold in between): re-roll instead, without the extension
-                c = c.extended(self.model, 2 * T + 1) if self._planned_last_tick(t_s) else None
+                c = self._extended(c, 2 * T + 1) if self._planned_last_tick(t_s) else None
             rem = c.remainder(t_s, T + 1, hover) if c is not None else None
             if rem is None:
                 shifted_msg = "no committed trajectory" if c is None else "committed trajectory ended"
@@ -1387,6 +1390,14 @@ class ScaleADMMPlanner:
         """What a FALLBACK_SHIFTED plan commits: nothing when it is the committed remainder (that one stays), the
         re-rolled plan itself otherwise."""
         return None if (self.config.stop_check or tracked) else (states, inputs)
+
+    def _extended(self, c: CommittedTrajectory, n: int) -> CommittedTrajectory:
+        """``c.extended(model, n)``, computed once per committed trajectory (a fallback streak reuses it)."""
+        hit = self._extended_cache
+        if hit is None or hit[0] is not c or hit[1] != n:
+            hit = (c, n, c.extended(self.model, n))
+            self._extended_cache = hit
+        return hit[2]
 
     def _planned_last_tick(self, t_s: float) -> bool:
         """The planner ran a tick before ``t_s`` (no hold or gap in between, during which the autopilot tracked
