@@ -287,6 +287,7 @@ class OnboardProcess:
         self.bus: BusPublishers | None = None
         self.recorder: Any = None
         self.plan: Plan | None = None
+        self._plan_obstacles: list = []  # the obstacles self.plan was planned among
         self.plan_ok: bool | None = None
         self.plan_records: list[dict[str, Any]] = []
         self.events: list[tuple[float, str]] = []
@@ -516,6 +517,8 @@ class OnboardProcess:
         elif d.stream == "plan" and st.mode != "plan":
             fresh = self.plan is not None and abs(self.clock.now() - self.plan.t0_s) < 1.0
             if fresh:
+                if self.plan.feedforward_scale is None:  # computed during a hold: not guarded yet
+                    self._guard_feedforward(self.plan, self._plan_obstacles)
                 st.set_plan(self.plan, self.clock.at)
             elif obs.pos_enu_m is not None:
                 st.set_hold(TrajectorySetpoint.hold(np.asarray(obs.pos_enu_m), obs.yaw_rad))
@@ -585,8 +588,9 @@ class OnboardProcess:
             status = "REJECTED"
         if problem is None:
             self.plan = plan
-            self._guard_feedforward(plan, obstacles)
-            if send:
+            self._plan_obstacles = obstacles
+            if send:  # the guard is for streamed plans only (in a hold the plans are computed, not sent)
+                self._guard_feedforward(plan, obstacles)
                 self.streamer.set_plan(plan, self.clock.at)
                 if self.bus is not None:
                     self.bus.publish_plan(plan, wall_state)
