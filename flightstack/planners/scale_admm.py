@@ -221,15 +221,14 @@ class ScaleADMMConfig:
     # tracked one had been verified a tick before)
     fallback_tracks_states: bool = True
     # ... while the vehicle is on it: the planner ran a tick before and the measured state is this close to the
-    # remainder's first state; else (a failsafe hold in between, or the vehicle off it) the inputs are re-rolled. The
-    # committed benchmark run (tools/results/bench_paper) predates this guard
+    # remainder's first state; else (a failsafe hold in between, or the vehicle off it) the inputs are re-rolled
     fallback_track_tol_m: float = 0.3
     fallback_track_tol_mps: float = 0.3
     # off it (but within fallback_converge_max_m / _mps): a candidate that converges onto the remainder as the
     # autopilot's position loop would (error e'' = -2 zeta omega e' - omega^2 e from the measured offset), checked
     # like the others; it comes before the re-roll, and counts for the NOT SAFE choice. Measured on paper seeds 0-79
-    # (compute_scale 1, 2 workers): 64/80 reached the goal against 56/80 without it (most of the gain: fewer
-    # collisions on a NOT SAFE braking fallback)
+    # (compute_scale 1, 2 workers): 64/80 reached the goal against 56/80 without it (fewer collisions on a NOT SAFE
+    # braking fallback); over 100 trials (tools/results/bench_paper) 77% against 75% before it: within the noise
     fallback_converge: bool = True
     fallback_converge_omega_radps: float = 2.5
     fallback_converge_zeta: float = 0.8
@@ -496,6 +495,8 @@ class ScaleADMMPlanner:
         self._committed: CommittedTrajectory | None = None  # the last trajectory sent, through its stop
         # (committed, n, committed.extended(model, n)): the braking extension, built once per committed trajectory
         self._extended_cache: tuple[CommittedTrajectory, int, CommittedTrajectory] | None = None
+        w, z = cfg.fallback_converge_omega_radps, cfg.fallback_converge_zeta  # one dt of the converging error model
+        self._converge_step = scipy.linalg.expm(np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]) * cfg.dt_s)
         self._relax_to: np.ndarray | None = None  # this plan's braking envelope for the state QP's bounds
         self._relax_margin = np.array([0.0] * 3 + [0.2] * 3 + [0.05] * 2 + [0.0])  # m/s, rad
         self.governor = ReferenceGovernor(cfg.reference_lead_s)
@@ -1325,12 +1326,14 @@ class ScaleADMMPlanner:
             rem = c.remainder(t_s, T + 1, hover) if c is not None else None
             if rem is None:
                 shifted_msg = "no committed trajectory" if c is None else "committed trajectory ended"
-            elif not cfg.stop_check and not self._on_committed(s0, rem[0][0]):
-                if cfg.fallback_converge and self._near_committed(s0, rem[0][0]):
+            elif not cfg.stop_check and not self._within(s0, rem[0][0], cfg.fallback_track_tol_m,
+                                                         cfg.fallback_track_tol_mps):
+                if cfg.fallback_converge and self._within(s0, rem[0][0], cfg.fallback_converge_max_m,
+                                                          cfg.fallback_converge_max_mps):
                     st_c = self._converging(s0, rem[0])
                     rep_c = self._timed_check(st_c, geom)
-                    off = (f"{np.linalg.norm(s0[0:3] - rem[0][0, 0:3]):.2f} m / "
-                           f"{np.linalg.norm(s0[3:6] - rem[0][0, 3:6]):.2f} m/s off")
+                    dp, dv = self._offset(s0, rem[0][0])
+                    off = f"{dp:.2f} m / {dv:.2f} m/s off"
                     if rep_c.safe:
                         msg = (f"fallback: previous plan's states shifted by {rem[2]}, converging from {off} "
                                f"({rep_c.message})")
@@ -1405,18 +1408,22 @@ class ScaleADMMPlanner:
         prev = self._last_plan
         return prev is not None and t_s - prev.t0_s <= 2.5 * self.dt_s
 
-    def _near_committed(self, s0: np.ndarray, first: np.ndarray) -> bool:
-        cfg = self.config
-        return (float(np.linalg.norm(s0[0:3] - first[0:3])) <= cfg.fallback_converge_max_m
-                and float(np.linalg.norm(s0[3:6] - first[3:6])) <= cfg.fallback_converge_max_mps)
+    @staticmethod
+    def _offset(s0: np.ndarray, first: np.ndarray) -> tuple[float, float]:
+        """How far the measured state ``s0`` is from a path's first state: (position m, velocity m/s)."""
+        return float(np.linalg.norm(s0[0:3] - first[0:3])), float(np.linalg.norm(s0[3:6] - first[3:6]))
+
+    def _within(self, s0: np.ndarray, first: np.ndarray, tol_m: float, tol_mps: float) -> bool:
+        """``s0`` is within ``tol_m`` / ``tol_mps`` of ``first`` (fallback_track_tol_*: the vehicle is flying the
+        committed remainder; fallback_converge_max_*: close enough to converge onto it)."""
+        dp, dv = self._offset(s0, first)
+        return dp <= tol_m and dv <= tol_mps
 
     def _converging(self, s0: np.ndarray, states: np.ndarray) -> np.ndarray:
         """``states (K, 9)`` plus the tracking error decaying from ``s0 - states[0]`` (position and velocity) as the
         autopilot's position loop would: per axis ``e'' = -2 zeta omega e' - omega^2 e``, exactly discretised at ``dt``;
         the attitude stays the remainder's. Row 0 has ``s0``'s position and velocity."""
-        cfg = self.config
-        w, z = cfg.fallback_converge_omega_radps, cfg.fallback_converge_zeta
-        step = scipy.linalg.expm(np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]) * self.dt_s)
+        step = self._converge_step
         e = np.stack([s0[0:3] - states[0, 0:3], s0[3:6] - states[0, 3:6]])  # (2, 3): position, velocity error
         out = np.array(states, dtype=float, copy=True)
         for k in range(out.shape[0]):
@@ -1424,13 +1431,6 @@ class ScaleADMMPlanner:
             out[k, 3:6] += e[1]
             e = step @ e
         return out
-
-    def _on_committed(self, s0: np.ndarray, first: np.ndarray) -> bool:
-        """The measured state ``s0`` is within ``fallback_track_tol_m`` / ``fallback_track_tol_mps`` of the committed
-        remainder's first state ``first``: the vehicle is flying it."""
-        cfg = self.config
-        return (float(np.linalg.norm(s0[0:3] - first[0:3])) <= cfg.fallback_track_tol_m
-                and float(np.linalg.norm(s0[3:6] - first[3:6])) <= cfg.fallback_track_tol_mps)
 
     def with_config(self, **changes: Any) -> ScaleADMMPlanner:
         """A new planner with some settings changed (same parts and model)."""
