@@ -90,3 +90,35 @@ def test_property_bounded_lead_monotone_and_never_ahead_of_real_time(steps) -> N
         # holds it where it already was
         assert tau <= max(y / 4.0 + 0.4 + 0.05, prev if prev is not None else 0.0) + 1e-9
         prev = tau
+
+
+@pytest.mark.parametrize("name", ["scale_admm", "obca", "rda"])
+def test_every_planner_governs_its_reference_by_default_and_can_switch_it_off(name) -> None:
+    """The benchmark's three methods see the same reference: each planner's default governs it (a vehicle still at
+    the start 3 s into the reference is chased from at most DEFAULT_LEAD_S ahead), ``reference_lead_s=None`` is the
+    paper's time-indexed reference, and ``reset()`` forgets the flight."""
+    from flightstack.planners.base import VehicleState
+    from flightstack.planners.reference_governor import DEFAULT_LEAD_S
+    from flightstack.planners.registry import make_planner
+
+    state = VehicleState(t_s=3.0, pos_enu_m=np.array([0.0, 0.0, 1.0]), vel_enu_mps=np.zeros(3), rpy_rad=np.zeros(3))
+    for lead, delay in ((DEFAULT_LEAD_S, 3.0 - DEFAULT_LEAD_S), (None, 0.0)):
+        planner = make_planner(name) if lead == DEFAULT_LEAD_S else make_planner(name, reference_lead_s=None)
+        assert planner.config.reference_lead_s == lead
+        plan = planner.plan(state, REF, [])
+        assert np.all(np.isfinite(plan.states))
+        assert planner.governor.delay_s == pytest.approx(delay, abs=0.06)  # the projection's 0.05 s grid
+        planner.reset()
+        assert planner.governor.delay_s == 0.0
+
+
+@pytest.mark.parametrize("cls_path", ["flightstack.planners.scale_admm.ScaleADMMConfig",
+                                      "flightstack.planners.obca.OBCAConfig", "flightstack.planners.rda.RDAConfig"])
+@pytest.mark.parametrize("bad", [-0.5, math.inf, True, "0.5"])
+def test_planner_configs_reject_a_bad_lead_naming_the_field(cls_path, bad) -> None:
+    import importlib
+
+    mod, cls = cls_path.rsplit(".", 1)
+    config = getattr(importlib.import_module(mod), cls)
+    with pytest.raises(ValueError, match=rf"{cls}\.reference_lead_s: .*expected None or a finite number >= 0"):
+        config(reference_lead_s=bad)

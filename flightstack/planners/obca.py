@@ -39,7 +39,7 @@ from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, Plan
 from flightstack.planners.baseline_setup import config_from_dict, planner_setup
 from flightstack.planners.moving import snapshot_obstacles
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
-from flightstack.planners.reference_governor import reference_window
+from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, check_lead_s, reference_window
 from flightstack.planners.safety import ObstaclePack, brake_trajectory, check_trajectory, shifted_inputs
 
 logger = logging.getLogger(__name__)
@@ -75,10 +75,15 @@ class OBCAConfig:
     warm_start: bool = True
     report_min_alpha: bool = True  # exact alpha* along the sent plan (reporting only, no filter)
     linear_solver: str = "mumps"
+    # the reference governor, as the proposed planner's (same default, so the benchmark's methods see the same
+    # reference): tracked from at most this far ahead of the vehicle's projection; None = time-indexed
+    reference_lead_s: float | None = DEFAULT_LEAD_S
 
     def __post_init__(self) -> None:
         def bad(name: str, expect: str) -> None:
             raise ValueError(f"OBCAConfig.{name}: {getattr(self, name)!r}, expected {expect}")
+
+        check_lead_s("OBCAConfig.reference_lead_s", self.reference_lead_s)
 
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
             bad("horizon", "an int >= 1")
@@ -212,6 +217,7 @@ class OBCAPlanner:
     ) -> None:
         setup = planner_setup(OBCAConfig, config, parts, model)
         self.config = cfg = setup.config
+        self.governor = ReferenceGovernor(cfg.reference_lead_s)
         self.model = setup.model
         self.dt_s = cfg.dt_s
         self.horizon = cfg.horizon
@@ -226,6 +232,7 @@ class OBCAPlanner:
     # ------------------------------------------------------------------ public API
     def reset(self) -> None:
         """Forget warm-start data and the previous plan (built NLPs are kept)."""
+        self.governor.reset()
         self._warm = None
         self._last_plan = None
         self.last_solution = None
@@ -258,7 +265,7 @@ class OBCAPlanner:
         obstacles = snapshot_obstacles(obstacles, state.t_s, self.name)  # moving ones frozen at t_s (see moving.py)
         sel = select_obstacles(obstacles, s0[0:3], cfg.sensing_box_m, cfg.max_obstacles)
         chosen = [obstacles[j] for j in sel.indices]
-        s_ref = reference_window(reference, state.t_s, self.dt_s, T + 1, float(s0[YAW]))
+        s_ref = reference_window(reference, state.t_s, self.dt_s, T + 1, float(s0[YAW]), self.governor, s0[0:3])
         m = len(chosen)
         F = max([cfg.obstacle_faces] + [int(math.ceil(o.n_faces / 4) * 4) for o in chosen])
         info: dict[str, Any] = {"n_obstacles": m, "n_in_box": sel.n_in_box, "obstacle_keys": sel.keys}

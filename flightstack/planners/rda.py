@@ -57,7 +57,7 @@ from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, Plan
 from flightstack.planners.baseline_setup import config_from_dict, planner_setup
 from flightstack.planners.moving import snapshot_obstacles
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
-from flightstack.planners.reference_governor import reference_window
+from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, check_lead_s, reference_window
 from flightstack.planners.safety import ObstaclePack, brake_trajectory, check_trajectory, shifted_inputs
 from flightstack.solvers.state_qp import tracking_cost
 
@@ -93,10 +93,15 @@ class RDAConfig:
     report_min_alpha: bool = True
     qp_eps_abs: float = 1e-7
     qp_eps_rel: float = 1e-8
+    # the reference governor, as the proposed planner's (same default, so the benchmark's methods see the same
+    # reference): tracked from at most this far ahead of the vehicle's projection; None = time-indexed
+    reference_lead_s: float | None = DEFAULT_LEAD_S
 
     def __post_init__(self) -> None:
         def bad(name: str, expect: str) -> None:
             raise ValueError(f"RDAConfig.{name}: {getattr(self, name)!r}, expected {expect}")
+
+        check_lead_s("RDAConfig.reference_lead_s", self.reference_lead_s)
 
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
             bad("horizon", "an int >= 1")
@@ -229,6 +234,7 @@ class RDAPlanner:
     ) -> None:
         setup = planner_setup(RDAConfig, config, parts, model)
         self.config = cfg = setup.config
+        self.governor = ReferenceGovernor(cfg.reference_lead_s)
         self.model = setup.model
         self.dt_s = cfg.dt_s
         self.horizon = cfg.horizon
@@ -254,6 +260,7 @@ class RDAPlanner:
     # ------------------------------------------------------------------ public API
     def reset(self) -> None:
         """Forget warm-start data and the previous plan (compiled SOCPs and the pool are kept)."""
+        self.governor.reset()
         self._warm = None
         self._last_plan = None
         self.last_iterate = None
@@ -287,7 +294,7 @@ class RDAPlanner:
         AB = [_pad(np.asarray(o.A), np.asarray(o.b), F) for o in chosen]
         A = np.stack([a for a, _ in AB]) if M else np.zeros((0, F, 3))
         b = np.stack([v for _, v in AB]) if M else np.zeros((0, F))
-        s_ref = reference_window(reference, state.t_s, self.dt_s, T + 1, float(s0[YAW]))
+        s_ref = reference_window(reference, state.t_s, self.dt_s, T + 1, float(s0[YAW]), self.governor, s0[0:3])
         it = self._initial_iterate(s0, state.t_s, M, F, sel.keys)
         dual_s = state_s = mult_s = 0.0
         n_socps = 0

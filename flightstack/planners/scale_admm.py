@@ -63,12 +63,12 @@ stays selectable; measured on closed-loop lockstep flights with the rotorpy plan
   committed, and when a later tick has no usable plan the fallback is the committed trajectory's remainder (its
   states, re-checked against the obstacles seen since) rather than braking from scratch. Measured before: in the
   paper world most collisions happened while braking from scratch, with that braking trajectory itself unsafe.
-- opt-in, reference governor (``reference_lead_s``, :mod:`flightstack.planners.reference_governor`): the time-indexed
-  reference is tracked from at most ``reference_lead_s`` ahead of the vehicle's projection onto it, so a vehicle
-  that fell behind (detour, fallback, escape) does not sprint to catch up (measured before: 9-14 m/s against a
-  4 m/s reference, with most collisions at those speeds; most of that speed turned out to be the plant's motor
-  mixer, since fixed in ``sim.plant``). These three did not raise the paper-world success rate (see
-  ``stop_check``'s comment for the measurement), so the defaults stay as benchmarked.
+- reference governor (``reference_lead_s``, default 0.5 s, :mod:`flightstack.planners.reference_governor`): the
+  time-indexed reference is tracked from at most ``reference_lead_s`` ahead of the vehicle's projection onto it, so a
+  vehicle that fell behind (detour, fallback, escape) does not sprint to catch up (measured with the time-indexed
+  reference: 7-10 m/s in the dense half against a 4 m/s reference). Opt-in until the converging fallback, on since
+  (see the field's comment for the measurement). ``stop_check`` and ``relax_bounds_to_brake`` stay off: they did not
+  raise the paper-world success rate (see ``stop_check``'s comment).
 - opt-in, ``relax_bounds_to_brake``: a measured state outside the model's speed/tilt box makes the hard-bounded
   state QP infeasible (every such tick was a fallback replaying old inputs); the bounds are widened per step to
   contain the braking rollout from the measured state.
@@ -114,7 +114,7 @@ from flightstack.planners.base import (
 from flightstack.planners.baseline_setup import config_from_dict
 from flightstack.planners.contingency import CommittedTrajectory, with_stop
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
-from flightstack.planners.reference_governor import ReferenceGovernor, reference_window
+from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, check_lead_s, reference_window
 from flightstack.planners.safety import (
     ObstaclePack,
     PartsPack,
@@ -274,8 +274,10 @@ class ScaleADMMConfig:
     model_thrust_acc_range_mps2: tuple[float, float] = (0.3 * 9.80665, 2.0 * 9.80665)  # mass-normalised thrust
     # reference governor (beyond the paper, :mod:`flightstack.planners.reference_governor`): the reference is
     # tracked from at most this far (s, reference time) ahead of the vehicle's projection onto it, so a vehicle that
-    # fell behind does not sprint to catch up; None = the paper's time-indexed reference
-    reference_lead_s: float | None = None
+    # fell behind does not sprint to catch up; None = the paper's time-indexed reference. On by default since the
+    # converging fallback: paper seeds 0-79 (compute_scale 1, 2 workers) 68/80 reached the goal against 64/80
+    # without it, max speed median 5.4 against 6.1 m/s, mean navigation time 26.4 against 25.0 s
+    reference_lead_s: float | None = DEFAULT_LEAD_S
 
     def __post_init__(self) -> None:
         def bad(name: str, expect: str) -> None:
@@ -307,10 +309,7 @@ class ScaleADMMConfig:
         if not (len(thr) == 2 and all(isinstance(x, int | float) and math.isfinite(x) for x in thr)
                 and 0 <= thr[0] < 9.80665 < thr[1]):
             bad("model_thrust_acc_range_mps2", "(min, max) m/s^2 with 0 <= min < g < max")
-        lead = self.reference_lead_s
-        if lead is not None and (isinstance(lead, bool) or not isinstance(lead, int | float) or not math.isfinite(lead)
-                                 or lead < 0):
-            bad("reference_lead_s", "None or a finite number >= 0")
+        check_lead_s("ScaleADMMConfig.reference_lead_s", self.reference_lead_s)
 
     @classmethod
     def paper_exact(cls, **changes: Any) -> ScaleADMMConfig:
