@@ -416,3 +416,29 @@ def test_unsafe_plan_is_truncated_to_its_safe_part_with_a_braking_tail() -> None
     off = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0))
     _, _, status_off, _, msg_off, _ = off._fallback(s0, 0.0, off._geometry(wall), (states, u, report))
     assert status_off == PlanStatus.FALLBACK_BRAKE and "the new plan for" not in msg_off, msg_off
+
+
+def _fly_past(planner: ScaleADMMPlanner, obstacles: list[Polytope], ref: Reference, ticks: int):
+    """Perfect tracking (the next state is the plan's first step); returns the last plan."""
+    s = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    plan = None
+    for k in range(ticks):
+        plan = planner.plan(VehicleState(0.1 * k, s[0:3], s[3:6], s[6:9]), ref, obstacles)
+        s = plan.states[1].copy()
+    return plan
+
+
+def test_active_set_exit_drops_the_triples_of_an_obstacle_left_behind() -> None:
+    """With ``active_exit_alpha`` the triples of an obstacle flown past leave the active set (their multipliers
+    reset) once alpha* is well above the entry threshold; without it they stay while the obstacle is selected."""
+    ref = _straight((0, 0, 1), (0, 12, 1), 4.0)
+    post = [Polytope.box((0.5, 0.5, 1.5), (0.85, 4.0, 1.5), name="post")]  # 0.35 m beside the path
+    stay = _fly_past(make_planner("scale_admm", budget_s=1.0), post, ref, 70)
+    gone = _fly_past(make_planner("scale_admm", budget_s=1.0, active_exit_alpha=1.0), post, ref, 70)
+    for plan in (stay, gone):  # both passed the post safely and are now > 6 m beyond it
+        assert plan.states[0, 1] > 10.0 and plan.min_alpha >= 1.0
+    assert stay.info["n_active_triples"] > 0  # stale: the post is 6 m behind
+    assert gone.info["n_active_triples"] == 0
+    np.testing.assert_allclose(gone.states[-1, 0:3], [0.0, 12.0, 1.0], atol=0.05)
+    with pytest.raises(ValueError, match=r"active_exit_alpha: -1.0, expected None or a finite number >= 0"):
+        ScaleADMMConfig(active_exit_alpha=-1.0)

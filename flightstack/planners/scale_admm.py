@@ -242,6 +242,14 @@ class ScaleADMMConfig:
     # iterate enter the dual update and the state QP (an active set; hysteresis keeps a triple once it entered)
     active_alpha: float | None = 0.05
     active_hysteresis: bool = True
+    # hysteresis exit: a triple whose alpha* (a certified lower bound) at the iterate is above the entry threshold plus
+    # this leaves the active set, its multipliers reset to 0; None = once in, it stays (while the obstacle is
+    # selected). Measured: with None, the triples of obstacles passed long ago stay active with frozen multipliers,
+    # and those bias the converged plans (a planner that flew the paper world hovered 0.6-0.8 m from an open goal,
+    # 80 active triples of obstacles >= 5 m away, where a fresh planner's plan ends at the goal). Opt-in: 1.0 on
+    # paper seeds 0-79 (compute_scale 1, 2 workers) gave 68/80 with no timeout against 68/80 with 3 timeouts, but
+    # twice the fallback plans (3.1 % against 1.5 % of the ticks)
+    active_exit_alpha: float | None = None
     qp_eps_abs: float = 1e-7
     qp_eps_rel: float = 1e-8
     # local-minimum escape (beyond the paper; see ScaleADMMPlanner._escape): after ``escape_after`` consecutive
@@ -310,6 +318,10 @@ class ScaleADMMConfig:
                 and 0 <= thr[0] < 9.80665 < thr[1]):
             bad("model_thrust_acc_range_mps2", "(min, max) m/s^2 with 0 <= min < g < max")
         check_lead_s("ScaleADMMConfig.reference_lead_s", self.reference_lead_s)
+        ex = self.active_exit_alpha
+        if ex is not None and (isinstance(ex, bool) or not isinstance(ex, int | float) or not math.isfinite(ex)
+                               or ex < 0):
+            bad("active_exit_alpha", "None or a finite number >= 0")
 
     @classmethod
     def paper_exact(cls, **changes: Any) -> ScaleADMMConfig:
@@ -892,7 +904,11 @@ class ScaleADMMPlanner:
                 )
             near = torch.as_tensor((alpha < thr).reshape(-1), device=self.device)
             if cfg.active_hysteresis and it.active_mask is not None and it.active_mask.shape == near.shape:
-                near = near | it.active_mask
+                kept = it.active_mask
+                if cfg.active_exit_alpha is not None:  # far from the obstacle again: leaves the set
+                    kept = kept & torch.as_tensor((alpha <= thr + cfg.active_exit_alpha).reshape(-1),
+                                                  device=self.device)
+                near = near | kept
             it.active_mask = near
             return near.nonzero().squeeze(1)
         return torch.arange(N * M * T, device=self.device)
