@@ -219,3 +219,14 @@ def test_bus_hub_busy_port_and_bad_port_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="--zenoh-port: got 70000"):
         run_sitl("wall", 0, planner="scale_admm", planner_options={}, overrides={}, faults=[], work=tmp_path,
                  timeout_s=5.0, autopilot_args=[], zenoh_port=70000)
+
+
+@pytest.mark.parametrize("item", ["reference_lead_s=null", "Q_terminal=[1, null]", "x={\"a\": null}"])
+def test_a_null_planner_option_is_a_clear_cli_error(item, capsys):
+    """The onboard config is TOML (no null): a JSON null used to be written as invalid TOML and the onboard process
+    refused its config after start-up; now the CLI rejects it, naming the item."""
+    from flightstack.commands.sitl import _kv
+
+    with pytest.raises(ValueError, match=r"--planner-option .*null is not allowed .*TOML"):
+        _kv([item], "--planner-option")
+    assert _kv(["reference_lead_s=1e9", "name=abc"], "--planner-option") == {"reference_lead_s": 1e9, "name": "abc"}

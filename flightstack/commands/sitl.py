@@ -171,8 +171,22 @@ def _kv(items: list[str], what: str) -> dict[str, Any]:
         key, eq, val = item.partition("=")
         if not eq or not key:
             raise ValueError(f"{what} {item!r}: expected KEY=VALUE")
-        out[key.strip()] = _parse_value(val)
+        value = _parse_value(val)
+        if _has_null(value):
+            raise ValueError(f"{what} {item!r}: null is not allowed (the onboard config is TOML, which has no null); "
+                             "give a value, e.g. reference_lead_s=1e9 for the time-indexed reference")
+        out[key.strip()] = value
     return out
+
+
+def _has_null(value: Any) -> bool:
+    if value is None:
+        return True
+    if isinstance(value, list):
+        return any(_has_null(v) for v in value)
+    if isinstance(value, dict):
+        return any(_has_null(v) for v in value.values())
+    return False
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
