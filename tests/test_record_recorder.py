@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import logging
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -257,6 +260,33 @@ def test_unreachable_viewer_does_not_stop_the_file(tmp_path) -> None:
     assert len(column(data["/metrics/x"], "Scalars:scalars")) == 10
 
 
+def _group_alive(pgid: int) -> bool:
+    """A live (not zombie) process in group ``pgid`` (Linux /proc; zombies are left to whoever reaps orphans)."""
+    for stat in glob.glob("/proc/[0-9]*/stat"):
+        try:
+            with open(stat) as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            return True
+    return False
+
+
+def _stop_group(proc: subprocess.Popen) -> None:
+    """SIGTERM to the whole process group (then SIGKILL after 10 s); waits for the launcher and the group."""
+    for sig, wait_s in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 10.0)):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, sig)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=wait_s)
+        deadline = time.monotonic() + wait_s
+        while _group_alive(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if proc.poll() is not None and not _group_alive(proc.pid):
+            return
+
+
 def test_streams_to_a_real_rerun_server(tmp_path) -> None:
     """connect_url: a real `rerun --save` process on 127.0.0.1 receives the stream and writes it out."""
     exe = os.path.join(os.path.dirname(sys.executable), "rerun")
@@ -264,8 +294,11 @@ def test_streams_to_a_real_rerun_server(tmp_path) -> None:
         pytest.skip("rerun CLI not installed next to the interpreter")
     port = _free_port()
     out = tmp_path / "server.rrd"
+    # its own process group: `rerun` is a Python launcher whose child is the server binary, and terminating only
+    # the launcher left the server running after the test (found as idle `rerun_cli/rerun --save` processes)
     proc = subprocess.Popen([exe, "--save", str(out), "--port", str(port), "--bind", "127.0.0.1"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ),
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 20.0
         while time.monotonic() < deadline:
@@ -286,12 +319,8 @@ def test_streams_to_a_real_rerun_server(tmp_path) -> None:
             time.sleep(0.05)
         time.sleep(0.5)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        _stop_group(proc)
+    assert not _group_alive(proc.pid)  # the server binary is gone too
     import warnings
 
     with warnings.catch_warnings():
