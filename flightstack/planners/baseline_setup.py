@@ -1,8 +1,10 @@
 """What the baseline planners (OBCA, RDA) share when they are built: config coercion, the model, the parts and the
-cost weights, so that both read their settings the same way."""
+cost weights, so that both read their settings the same way; ``check_optional_nonnegative`` also validates the
+proposed planner's and the reference governor's optional settings."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -13,9 +15,17 @@ from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorModel
 from flightstack.planners.safety import PartsPack
 
-__all__ = ["PlannerSetup", "config_from_dict", "planner_setup"]
+__all__ = ["PlannerSetup", "check_optional_nonnegative", "config_from_dict", "planner_setup"]
 
 C = TypeVar("C")
+
+
+def check_optional_nonnegative(owner: str, value: object) -> None:
+    """Raise ``ValueError`` naming ``owner`` (e.g. ``"RDAConfig.reference_lead_s"``) unless ``value`` is None or a
+    finite number >= 0 (bools refused)."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
+                              or not math.isfinite(value) or value < 0):
+        raise ValueError(f"{owner}: {value!r}, expected None or a finite number >= 0")
 
 
 def config_from_dict(cls: type[C], d: dict[str, Any]) -> C:

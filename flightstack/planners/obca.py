@@ -36,10 +36,10 @@ from scipy.optimize import nnls
 from flightstack.geometry import Polytope
 from flightstack.models import QuadrotorModel
 from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, PlanStatus, Reference, VehicleState
-from flightstack.planners.baseline_setup import config_from_dict, planner_setup
+from flightstack.planners.baseline_setup import check_optional_nonnegative, config_from_dict, planner_setup
 from flightstack.planners.moving import snapshot_obstacles
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
-from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, check_lead_s, reference_window
+from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, reference_window
 from flightstack.planners.safety import ObstaclePack, brake_trajectory, check_trajectory, shifted_inputs
 
 logger = logging.getLogger(__name__)
@@ -83,7 +83,7 @@ class OBCAConfig:
         def bad(name: str, expect: str) -> None:
             raise ValueError(f"OBCAConfig.{name}: {getattr(self, name)!r}, expected {expect}")
 
-        check_lead_s("OBCAConfig.reference_lead_s", self.reference_lead_s)
+        check_optional_nonnegative("OBCAConfig.reference_lead_s", self.reference_lead_s)
 
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
             bad("horizon", "an int >= 1")

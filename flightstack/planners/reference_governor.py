@@ -18,20 +18,13 @@ import math
 import numpy as np
 
 from flightstack.planners.base import YAW, Reference
+from flightstack.planners.baseline_setup import check_optional_nonnegative
 
-__all__ = ["DEFAULT_LEAD_S", "ReferenceGovernor", "check_lead_s", "reference_window"]
+__all__ = ["DEFAULT_LEAD_S", "ReferenceGovernor", "reference_window"]
 
 # the planners' default (reference_lead_s): measured on paper seeds 0-79 (compute_scale 1, 2 workers), 68/80
 # flights reached the goal against 64/80 with the time-indexed reference, max speed median 5.4 against 6.1 m/s
 DEFAULT_LEAD_S = 0.5
-
-
-def check_lead_s(owner: str, lead_s: object) -> None:
-    """Raise ``ValueError`` naming ``owner`` (e.g. ``"RDAConfig.reference_lead_s"``) unless ``lead_s`` is None or a
-    finite number >= 0."""
-    if lead_s is not None and (isinstance(lead_s, bool) or not isinstance(lead_s, int | float)
-                               or not math.isfinite(lead_s) or lead_s < 0):
-        raise ValueError(f"{owner}: {lead_s!r}, expected None or a finite number >= 0")
 
 
 
@@ -47,7 +40,7 @@ class ReferenceGovernor:
     """
 
     def __init__(self, lead_s: float | None = 0.5, search_back_s: float = 2.0, step_s: float = 0.05) -> None:
-        check_lead_s("ReferenceGovernor.lead_s", lead_s)
+        check_optional_nonnegative("ReferenceGovernor.lead_s", lead_s)
         for name, v in (("search_back_s", search_back_s), ("step_s", step_s)):
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ReferenceGovernor.{name}: {v!r}, expected a finite number > 0")

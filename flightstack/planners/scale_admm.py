@@ -111,10 +111,10 @@ from flightstack.planners.base import (
     VehicleState,
     obstacle_snapshot,
 )
-from flightstack.planners.baseline_setup import config_from_dict
+from flightstack.planners.baseline_setup import check_optional_nonnegative, config_from_dict
 from flightstack.planners.contingency import CommittedTrajectory, with_stop
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
-from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, check_lead_s, reference_window
+from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, reference_window
 from flightstack.planners.safety import (
     ObstaclePack,
     PartsPack,
@@ -317,11 +317,8 @@ class ScaleADMMConfig:
         if not (len(thr) == 2 and all(isinstance(x, int | float) and math.isfinite(x) for x in thr)
                 and 0 <= thr[0] < 9.80665 < thr[1]):
             bad("model_thrust_acc_range_mps2", "(min, max) m/s^2 with 0 <= min < g < max")
-        check_lead_s("ScaleADMMConfig.reference_lead_s", self.reference_lead_s)
-        ex = self.active_exit_alpha
-        if ex is not None and (isinstance(ex, bool) or not isinstance(ex, int | float) or not math.isfinite(ex)
-                               or ex < 0):
-            bad("active_exit_alpha", "None or a finite number >= 0")
+        for name in ("reference_lead_s", "active_exit_alpha"):
+            check_optional_nonnegative(f"ScaleADMMConfig.{name}", getattr(self, name))
 
     @classmethod
     def paper_exact(cls, **changes: Any) -> ScaleADMMConfig:
