@@ -429,12 +429,14 @@ def _fly_past(planner: ScaleADMMPlanner, obstacles: list[Polytope], ref: Referen
 
 
 def test_active_set_exit_drops_the_triples_of_an_obstacle_left_behind() -> None:
-    """With ``active_exit_alpha`` the triples of an obstacle flown past leave the active set (their multipliers
-    reset) once alpha* is well above the entry threshold; without it they stay while the obstacle is selected."""
+    """With ``active_exit_alpha`` (default 1.0) the triples of an obstacle flown past leave the active set (their
+    multipliers reset) once alpha* is well above the entry threshold; without it they stay while the obstacle is
+    selected."""
     ref = _straight((0, 0, 1), (0, 12, 1), 4.0)
     post = [Polytope.box((0.5, 0.5, 1.5), (0.85, 4.0, 1.5), name="post")]  # 0.35 m beside the path
-    stay = _fly_past(make_planner("scale_admm", budget_s=1.0), post, ref, 70)
-    gone = _fly_past(make_planner("scale_admm", budget_s=1.0, active_exit_alpha=1.0), post, ref, 70)
+    stay = _fly_past(make_planner("scale_admm", budget_s=1.0, active_exit_alpha=None), post, ref, 70)
+    gone = _fly_past(make_planner("scale_admm", budget_s=1.0), post, ref, 70)
+    assert ScaleADMMConfig().active_exit_alpha == 1.0  # the default
     for plan in (stay, gone):  # both passed the post safely and are now > 6 m beyond it
         assert plan.states[0, 1] > 10.0 and plan.min_alpha >= 1.0
     assert stay.info["n_active_triples"] > 0  # stale: the post is 6 m behind

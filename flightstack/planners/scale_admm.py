@@ -42,7 +42,8 @@ stays selectable; measured on closed-loop lockstep flights with the rotorpy plan
   part's size; a metric clearance covers the autopilot's tracking error, measured median 1.3 cm, p95 4 cm, max
   16-20 cm). The safety check uses the true obstacles (``safety_inflation_m`` can grow them too). 0.1 m is the
   largest value that still threads the ``gap`` scenario's 0.30 m slot (0.08 m thick body).
-- ``R_du``: input-rate weights. Without them the unconverged iterates chattered between the input bounds (roll and
+- ``R_du``: input-rate weights (8x the first choice since the paper benchmark showed the latency step, see the
+  config). Without them the unconverged iterates chattered between the input bounds (roll and
   pitch at +-35 deg, yaw rate at its limit, thrust at 0.3 g / 2 g in alternate plans) and the autopilot overshot
   to 58 deg of roll before colliding in the paper world (seed 0).
 - ``safety_substeps=2``: the exact check also tests the pose halfway between samples (linear interpolation, as
@@ -170,8 +171,13 @@ class ScaleADMMConfig:
     Q_u: tuple[float, ...] = (0.5, 0.5, 0.2, 0.05)
     Q_terminal: tuple[float, ...] | None = None
     # input-rate weights (beyond the paper's cost): without them the unconverged iterates chatter between the input
-    # bounds and the autopilot's attitude overshoots (measured 58 deg roll on a 35 deg plan in the paper world)
-    R_du: tuple[float, ...] | None = (1.0, 1.0, 0.5, 0.02)
+    # bounds and the autopilot's attitude overshoots (measured 58 deg roll on a 35 deg plan in the paper world). 8x
+    # the first choice (1, 1, 0.5, 0.02): a plan takes effect after its compute time, while the vehicle flies the
+    # previous one, so the setpoint steps where consecutive plans differ, and the tracking error that step causes
+    # (10-30 cm after DEADLINE plans at high acceleration; with zero latency, compute_scale 0, paper seeds 0-39
+    # reached the goal 39/40) is what the thin plans could not absorb; smoother consecutive plans step less. Paper
+    # seeds 0-79 (compute_scale 1, 2 workers, with active_exit_alpha 1.0): 73/80 reached the goal against 68/80
+    R_du: tuple[float, ...] | None = (8.0, 8.0, 4.0, 0.16)
     max_iterations: int = 25
     min_iterations: int = 1
     eps_pri: float = 1e-4  # paper's primal criterion (sum over all i, j, t)
@@ -242,14 +248,16 @@ class ScaleADMMConfig:
     # iterate enter the dual update and the state QP (an active set; hysteresis keeps a triple once it entered)
     active_alpha: float | None = 0.05
     active_hysteresis: bool = True
-    # hysteresis exit: a triple whose alpha* (a certified lower bound) at the iterate is above the entry threshold plus
-    # this leaves the active set, its multipliers reset to 0; None = once in, it stays (while the obstacle is
+    # hysteresis exit: at the start of a plan() call, a triple of the warm start's active set whose alpha* (a
+    # certified lower bound) at the shifted iterate is above the entry threshold plus this leaves the set, its
+    # multipliers reset to 0 (within one call the set only grows: exits between iterations made a cold start with the
+    # 8x R_du swing around a box ahead, unsafe after 25 iterations); None = once in, it stays (while the obstacle is
     # selected). Measured: with None, the triples of obstacles passed long ago stay active with frozen multipliers,
     # and those bias the converged plans (a planner that flew the paper world hovered 0.6-0.8 m from an open goal,
-    # 80 active triples of obstacles >= 5 m away, where a fresh planner's plan ends at the goal). Opt-in: 1.0 on
-    # paper seeds 0-79 (compute_scale 1, 2 workers) gave 68/80 with no timeout against 68/80 with 3 timeouts, but
-    # twice the fallback plans (3.1 % against 1.5 % of the ticks)
-    active_exit_alpha: float | None = None
+    # 80 active triples of obstacles >= 5 m away, where a fresh planner's plan ends at the goal). 1.0 on paper seeds
+    # 0-79 (compute_scale 1, 2 workers) with the first R_du gave 68/80 with no timeout against 68/80 with 3 timeouts,
+    # with twice the fallback plans (3.1 % against 1.5 % of the ticks); with the 8x R_du, 73/80 and no timeout
+    active_exit_alpha: float | None = 1.0
     qp_eps_abs: float = 1e-7
     qp_eps_rel: float = 1e-8
     # local-minimum escape (beyond the paper; see ScaleADMMPlanner._escape): after ``escape_after`` consecutive
@@ -363,6 +371,7 @@ class ADMMState:
     t0_s: float = 0.0
     active: torch.Tensor | None = None  # flat indices of the triples in the ADMM (last dual update)
     active_mask: torch.Tensor | None = None  # (N*M*T,) bool, the hysteresis of the active set
+    exit_pending: bool = True  # active_exit_alpha is applied once per plan() call, to the warm start's active set
     # per-iteration caches (the same states and active set serve the dual update and the penalty terms): the states
     # tensor they were computed for and its (R (T, 3, 3), rho (T, N, 3)); the active index tensor and its gathers
     pose_cache: tuple[Any, ...] | None = field(default=None, repr=False)
@@ -902,10 +911,11 @@ class ScaleADMMPlanner:
             near = torch.as_tensor((alpha < thr).reshape(-1), device=self.device)
             if cfg.active_hysteresis and it.active_mask is not None and it.active_mask.shape == near.shape:
                 kept = it.active_mask
-                if cfg.active_exit_alpha is not None:  # far from the obstacle again: leaves the set
+                if cfg.active_exit_alpha is not None and it.exit_pending:  # far from the obstacle again: leaves
                     kept = kept & torch.as_tensor((alpha <= thr + cfg.active_exit_alpha).reshape(-1),
                                                   device=self.device)
                 near = near | kept
+            it.exit_pending = False
             it.active_mask = near
             return near.nonzero().squeeze(1)
         return torch.arange(N * M * T, device=self.device)
