@@ -444,3 +444,25 @@ def test_active_set_exit_drops_the_triples_of_an_obstacle_left_behind() -> None:
     np.testing.assert_allclose(gone.states[-1, 0:3], [0.0, 12.0, 1.0], atol=0.05)
     with pytest.raises(ValueError, match=r"active_exit_alpha: -1.0, expected None or a finite number >= 0"):
         ScaleADMMConfig(active_exit_alpha=-1.0)
+
+
+def test_convergence_needs_the_active_set_to_cover_the_final_states() -> None:
+    """The ADMM residuals cover the active triples only: an iterate whose states run into an obstacle that no active
+    triple covers has not converged (_active_set_grows), and a converged plan is safe where a warm start met a new
+    obstacle at the end of its horizon."""
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0))
+    geom = pl._geometry(BOX_AHEAD)
+    it = pl._cold_iterate(torch.as_tensor(START.as_vector()), geom, ("box",))  # straight through the box
+    it.active_mask = torch.zeros(geom.N * geom.M * pl.horizon, dtype=torch.bool)
+    assert pl._active_set_grows(it, geom)  # the box's triples enter
+    assert not pl._active_set_grows(it, geom)  # now they are in: nothing new
+    assert not ScaleADMMPlanner(ScaleADMMConfig(active_alpha=None))._active_set_grows(it, geom)  # all triples in
+    # a flight: the box comes into the horizon's end after a converged plan without obstacles
+    ref = _straight((0, 0, 1), (0, 10, 1), 5.0)
+    s = START.as_vector()
+    far = [Polytope.box((0.3, 0.1, 0.3), (0.0, 4.4, 1.0), name="box")]
+    for k in range(6):
+        plan = pl.plan(VehicleState(0.1 * k, s[0:3], s[3:6], s[6:9]), ref, far if k >= 1 else [])
+        if plan.status == PlanStatus.CONVERGED:
+            assert plan.min_alpha >= 1.0, plan.message
+        s = plan.states[1].copy()

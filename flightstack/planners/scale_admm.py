@@ -727,7 +727,8 @@ class ScaleADMMPlanner:
                 dt_it = time.perf_counter() - t_it
                 if self.qp.n_updates > 0:  # not the iteration that set piqp up (one-off cost)
                     self._iter_times.append(dt_it)
-                if k_done >= cfg.min_iterations and r_pri <= cfg.eps_pri and r_dual <= cfg.eps_dual:
+                if (k_done >= cfg.min_iterations and r_pri <= cfg.eps_pri and r_dual <= cfg.eps_dual
+                        and not self._active_set_grows(it, geom)):
                     status = PlanStatus.CONVERGED
                     break
                 # time for one more iteration (this one, or the recent median if that is larger) plus the check
@@ -919,6 +920,17 @@ class ScaleADMMPlanner:
             it.active_mask = near
             return near.nonzero().squeeze(1)
         return torch.arange(N * M * T, device=self.device)
+
+    def _active_set_grows(self, it: ADMMState, geom: _Geometry) -> bool:
+        """The residuals cover only the active triples: at the states the last iteration produced, do triples that
+        were not active come near (they would enter at the next dual update)? Then the iterate has not converged
+        (measured in a SITL flight: a warm-started plan "converged" after 1 iteration while its last steps ran into an
+        obstacle that no active triple covered, ten ticks in a row, and the vehicle held in FAILSAFE)."""
+        if self.config.active_alpha is None or it.active_mask is None:
+            return False
+        before = it.active_mask.clone()
+        self.active_triples(it, geom)  # the set at the current states (what the next dual update would use)
+        return bool((it.active_mask & ~before).any())
 
     def _pose(self, it: ADMMState, geom: _Geometry, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``R (T, 3, 3)`` and the part centres ``rho (T, N, 3)`` of the states ``s (T, 9)``, cached on ``it``."""
