@@ -16,6 +16,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from flightstack.commands.sitl import (  # noqa: E402
     BusHub,
+    Child,
     MavlinkRelay,
     autopilot_t0_monotonic,
     cost_weights_of,
@@ -230,3 +231,37 @@ def test_a_null_planner_option_is_a_clear_cli_error(item, capsys):
     with pytest.raises(ValueError, match=r"--planner-option .*null is not allowed .*TOML"):
         _kv([item], "--planner-option")
     assert _kv(["reference_lead_s=1e9", "name=abc"], "--planner-option") == {"reference_lead_s": 1e9, "name": "abc"}
+
+
+def _alive(pid: int) -> bool:
+    """A live process (a zombie, exited but not yet reaped by its parent, counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("stubborn", [False, True])
+def test_child_stop_reaches_the_processes_it_started(tmp_path, stubborn):
+    """terminate() and the kill after wait()'s timeout signal the child's process group, not only the child: a
+    grandchild (here a sleep the shell started) stops too. ``stubborn`` ignores SIGTERM, so wait() has to kill."""
+    trap = "trap '' TERM; " if stubborn else ""
+    script = f"{trap}sleep 300 & echo grandchild $!; wait"
+    c = Child("probe", ["bash", "-c", script], dict(os.environ), tmp_path / "probe.log")
+    grandchild = None
+    for _ in range(100):  # bounded: up to 5 s for the shell to start its sleep
+        text = (tmp_path / "probe.log").read_text() if (tmp_path / "probe.log").exists() else ""
+        if "grandchild" in text:
+            grandchild = int(text.split("grandchild", 1)[1].split()[0])
+            break
+        time.sleep(0.05)
+    assert grandchild is not None and _alive(grandchild)
+    c.terminate()
+    rc = c.wait(0.5 if stubborn else 10.0)
+    assert rc != 0
+    for _ in range(100):  # the grandchild is re-parented when the shell dies; give init time to reap it
+        if not _alive(grandchild):
+            break
+        time.sleep(0.05)
+    assert not _alive(grandchild)

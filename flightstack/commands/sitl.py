@@ -393,16 +393,22 @@ class Child:
             if self.watch2 is not None and self.matched2_at is None and self.watch2.search(line):
                 self.matched2_at = time.monotonic()
 
+    def _signal_group(self, sig: int) -> None:
+        """Signal the child's whole process group (it leads its own: ``start_new_session``), so that processes it
+        started stop with it."""
+        with contextlib.suppress(ProcessLookupError, PermissionError):  # the group is gone already
+            os.killpg(self.proc.pid, sig)
+
     def terminate(self) -> None:
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
+            self._signal_group(signal.SIGTERM)
 
     def wait(self, timeout_s: float) -> int:
         try:
             rc = self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            logger.warning("%s did not exit within %.0f s: killing it", self.name, timeout_s)
-            self.proc.kill()
+            logger.warning("%s did not exit within %.0f s: killing its process group", self.name, timeout_s)
+            self._signal_group(signal.SIGKILL)
             rc = self.proc.wait(timeout=5.0)
         self._reader.join(2.0)
         self._log.close()
