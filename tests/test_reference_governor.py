@@ -47,6 +47,22 @@ def test_a_stuck_vehicle_keeps_the_reference_at_most_lead_ahead_and_never_backwa
     assert np.allclose(w[:, 4], 4.0)
 
 
+def test_no_delay_is_reported_for_the_time_spent_at_the_reference_end() -> None:
+    """A vehicle that flew the reference on time and hovers at its end has lost no time (the real-time reference
+    stops there too); one that is still behind when the reference ends reports what it has left to catch up."""
+    g = ReferenceGovernor(lead_s=0.5)
+    end = REF.pos_enu_m[-1]
+    for k in range(260):  # 26 s: on time to the end (20 s), then 6 s at the end
+        t = 0.1 * k
+        g.time_for(REF, t, np.array([0.0, 4.0 * min(t, 20.0), 1.0]) if t < 20.0 else end)
+    assert g.delay_s == pytest.approx(0.0, abs=1e-9)
+    late = ReferenceGovernor(lead_s=0.5)
+    for k in range(260):  # held at y = 40 m (reference t = 10 s) from t = 10 s on
+        t = 0.1 * k
+        late.time_for(REF, t, np.array([0.0, 4.0 * min(t, 10.0), 1.0]))
+    assert late.delay_s == pytest.approx(20.0 - 10.5, abs=0.06)  # the end minus (projection + lead)
+
+
 def test_off_time_restart_and_a_new_reference_start_fresh() -> None:
     g = ReferenceGovernor(lead_s=0.5)
     g.time_for(REF, 5.0, np.array([0.0, 2.0, 1.0]))

@@ -53,12 +53,16 @@ class ReferenceGovernor:
         """Forget the reference time (a new flight)."""
         self._tau: float | None = None
         self._t: float | None = None
+        self._t_end: float = math.inf
         self._ref_id: int | None = None
 
     @property
     def delay_s(self) -> float:
-        """Reference time lost so far (real time minus reference time at the last call; 0 before any)."""
-        return 0.0 if self._tau is None or self._t is None else max(0.0, self._t - self._tau)
+        """Reference time lost so far: at the last call, the real time (capped at the reference's end, where the
+        real-time reference stops too) minus the reference time; 0 before any call."""
+        if self._tau is None or self._t is None:
+            return 0.0
+        return max(0.0, min(self._t, self._t_end) - self._tau)
 
     def time_for(self, reference: Reference, t_s: float, pos_enu_m: np.ndarray) -> float:
         """The reference time to track from at real time ``t_s`` with the vehicle at ``pos_enu_m (3,)``."""
@@ -77,6 +81,7 @@ class ReferenceGovernor:
         tau = min(nominal, tau_proj + self.lead_s)
         tau = max(tau, tau_prev) if not fresh else tau  # never runs backwards
         self._tau, self._t, self._ref_id = tau, t_s, id(reference)
+        self._t_end = float(reference.t_s[-1])
         return tau
 
 
