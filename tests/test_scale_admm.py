@@ -13,6 +13,7 @@ import torch
 from flightstack.collision.dual_qp import build_dual_qp, constraint_residuals
 from flightstack.collision.scale import min_scale
 from flightstack.geometry import Polytope
+from flightstack.planners import scale_admm as scale_admm_module
 from flightstack.planners.base import PlanStatus, Reference, VehicleState
 from flightstack.planners.reference_nlp import solve_reference_nlp
 from flightstack.planners.registry import make_planner, planner_names, resolve_name
@@ -446,7 +447,7 @@ def test_active_set_exit_drops_the_triples_of_an_obstacle_left_behind() -> None:
         ScaleADMMConfig(active_exit_alpha=-1.0)
 
 
-def test_convergence_needs_the_active_set_to_cover_the_final_states() -> None:
+def test_convergence_needs_the_active_set_to_cover_the_final_states(monkeypatch) -> None:
     """The ADMM residuals cover the active triples only: an iterate whose states run into an obstacle that no active
     triple covers has not converged (_active_set_grows), and a converged plan is safe where a warm start met a new
     obstacle at the end of its horizon."""
@@ -455,6 +456,16 @@ def test_convergence_needs_the_active_set_to_cover_the_final_states() -> None:
     it = pl._cold_iterate(torch.as_tensor(START.as_vector()), geom, ("box",))  # straight through the box
     it.active_mask = torch.zeros(geom.N * geom.M * pl.horizon, dtype=torch.bool)
     assert pl._active_set_grows(it, geom)  # the box's triples enter
+    # the next dual update reuses the set computed at these states; new states compute it again
+    calls = []
+    real = scale_admm_module.scale_lower_bound
+    monkeypatch.setattr(scale_admm_module, "scale_lower_bound", lambda *a, **k: calls.append(1) or real(*a, **k))
+    np.testing.assert_array_equal(pl.active_triples(it, geom).numpy(), it.active_mask.nonzero().squeeze(1).numpy())
+    assert calls == []
+    it.states = it.states.clone()
+    pl.active_triples(it, geom)
+    assert calls == [1]
+    monkeypatch.undo()
     assert not pl._active_set_grows(it, geom)  # now they are in: nothing new
     assert not ScaleADMMPlanner(ScaleADMMConfig(active_alpha=None))._active_set_grows(it, geom)  # all triples in
     # a flight: the box comes into the horizon's end after a converged plan without obstacles

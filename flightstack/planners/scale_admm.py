@@ -376,6 +376,7 @@ class ADMMState:
     # tensor they were computed for and its (R (T, 3, 3), rho (T, N, 3)); the active index tensor and its gathers
     pose_cache: tuple[Any, ...] | None = field(default=None, repr=False)
     flat_cache: tuple[Any, ...] | None = field(default=None, repr=False)
+    active_for: torch.Tensor | None = field(default=None, repr=False)  # the states active_mask was computed at
 
 
 @dataclass
@@ -898,6 +899,8 @@ class ScaleADMMPlanner:
         N, M, T = geom.N, geom.M, self.horizon
         cfg = self.config
         if cfg.active_alpha is not None:
+            if it.active_for is it.states and it.active_mask is not None and not it.exit_pending:
+                return it.active_mask.nonzero().squeeze(1)  # already computed at these states (_active_set_grows)
             st = it.states.detach().cpu().numpy()
             R = self._pose(it, geom, it.states[1:])[0].detach().cpu().numpy()
             p = st[1:, 0:3]
@@ -918,6 +921,7 @@ class ScaleADMMPlanner:
                 near = near | kept
             it.exit_pending = False
             it.active_mask = near
+            it.active_for = it.states
             return near.nonzero().squeeze(1)
         return torch.arange(N * M * T, device=self.device)
 
