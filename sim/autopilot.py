@@ -118,6 +118,7 @@ class AutopilotConfig:
     seed: int = 0
     wind_enu_mps: tuple[float, float, float] | None = None
     gust_std_mps: float = 0.0
+    max_tilt_deg: float = 45.0  # MPC_TILTMAX_AIR (ArduCopter: ANGLE_MAX / 100)
     start_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start_yaw_rad: float = 0.0
     home_lat_deg: float = 47.397742  # PX4 SITL default home
@@ -151,6 +152,8 @@ class AutopilotConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise AutopilotConfigError(f"{name}: {v}, expected a finite number >= 0")
+        if not (math.isfinite(self.max_tilt_deg) and 0.0 < self.max_tilt_deg < 90.0):
+            raise AutopilotConfigError(f"max_tilt_deg: {self.max_tilt_deg}, expected 0 < max_tilt_deg < 90")
         if not 0.05 <= self.hover_thrust <= 0.95:
             raise AutopilotConfigError(f"hover_thrust: {self.hover_thrust}, expected 0.05..0.95")
         if self.personality not in PERSONALITIES:
@@ -186,7 +189,8 @@ class MockAutopilot:
             from sim.plant import RotorpyPlant
 
             plant = RotorpyPlant(seed=self.cfg.seed, wind=self.cfg.wind_enu_mps, rate_hz=self.cfg.plant_rate_hz,
-                                 gust_std_mps=self.cfg.gust_std_mps, record=False)
+                                 gust_std_mps=self.cfg.gust_std_mps, max_tilt_rad=math.radians(self.cfg.max_tilt_deg),
+                                 record=False)
         self.plant = plant
         self.dt_s = 1.0 / self.cfg.plant_rate_hz
         self.plant.reset(np.asarray(self.cfg.start_enu_m, float), self.cfg.start_yaw_rad, armed=False)

@@ -16,7 +16,10 @@ Setpoints follow PX4's trajectory-setpoint semantics (NaN = not set, per axis):
   the yaw target is integrated at that rate.
 
 The tracking controller is rotorpy's ``SE3Control`` (geometric controller, Lee et al. 2010) with the
-position error saturated (like PX4's velocity/tilt limits) so large steps do not flip the vehicle.
+position error saturated (like PX4's velocity limits) so large steps do not flip the vehicle, and the thrust
+direction kept within ``max_tilt_rad`` of vertical (PX4's ``MPC_TILTMAX_AIR``, 45 deg by default): where the
+controller's total acceleration command would tilt further, its horizontal part is cut, the vertical part kept
+(PX4 prioritises vertical control the same way), and the velocity integral is frozen meanwhile.
 Integration: fixed-step RK4 of rotorpy's ``Multirotor._s_dot_fn`` (rotor dynamics, parasitic and rotor
 drag, translational lift; by default a lean re-implementation of the same equations, see ``_LeanModel``)
 with the controller's motor command held over each step (as rotorpy's ``simulate`` does), substepped so
@@ -309,6 +312,8 @@ class RotorpyPlant:
         gust_tau_s: gust correlation time.
         quad_params: rotorpy parameter dict (default: rotorpy's hummingbird, 0.5 kg, 0.34 m motor to motor).
         max_pos_err_xy_m, max_pos_err_z_m: saturation of the position error fed to the controller.
+        max_tilt_rad: largest angle between the commanded thrust and vertical in trajectory mode (PX4's
+            ``MPC_TILTMAX_AIR``, default 45 deg); ``None``: no limit (rotorpy's SE3 controller as it is).
         ki_vel: integral gain on the velocity-loop error (PX4-like; removes the drag/wind offset),
             its acceleration contribution saturated at ``max_integral_acc_mps2``; frozen on the ground and
             while the position error is saturated (anti-windup). Defaults: PX4's MPC_XY/Z_VEL_I_ACC.
@@ -330,6 +335,7 @@ class RotorpyPlant:
         quad_params: dict | None = None,
         max_pos_err_xy_m: float = 1.5,
         max_pos_err_z_m: float = 1.0,
+        max_tilt_rad: float | None = math.radians(45.0),
         ki_vel: Sequence[float] = (0.4, 0.4, 2.0),
         max_integral_acc_mps2: float = 3.0,
         max_integration_step_s: float = 0.0025,
@@ -371,6 +377,15 @@ class RotorpyPlant:
                                     / self.mass_kg)
         self._n_sub = max(1, math.ceil(self.dt_s / max_integration_step_s - 1e-9))
         self._max_err = np.array([max_pos_err_xy_m, max_pos_err_z_m])
+        if max_tilt_rad is None:
+            self._tan_tilt = None
+        else:
+            tilt = _scalar("max_tilt_rad", max_tilt_rad, allow_nan=False)
+            if not 0.0 < tilt < math.pi / 2:
+                raise PlantError(f"max_tilt_rad: expected 0 < max_tilt_rad < pi/2 (or None), got {tilt}")
+            self._tan_tilt = math.tan(tilt)
+        self.max_tilt_rad = max_tilt_rad
+        self._tilt_limited = False
         self._ki = _vec("ki_vel", ki_vel, 3, allow_nan=False)
         self._max_int = float(max_integral_acc_mps2)
         self._kp = np.asarray(self._controller.kp_pos, dtype=float)
@@ -534,8 +549,38 @@ class RotorpyPlant:
         v_des = np.where(vel_set, tr.vel, np.where(~pos_set & acc_set, s["v"], 0.0))
         a_des = np.where(acc_set, tr.acc, 0.0) + self._int_acc
         yaw_rate = 0.0 if math.isnan(tr.yaw_rate) else tr.yaw_rate
-        return {"x": x_des, "x_dot": v_des, "x_ddot": a_des, "x_dddot": np.zeros(3), "x_ddddot": np.zeros(3),
-                "yaw": self._yaw_target, "yaw_dot": yaw_rate}
+        fo = {"x": x_des, "x_dot": v_des, "x_ddot": a_des, "x_dddot": np.zeros(3), "x_ddddot": np.zeros(3),
+              "yaw": self._yaw_target, "yaw_dot": yaw_rate}
+        self._tilt_limited = False
+        if self._tan_tilt is not None:
+            self._limit_tilt(fo)
+        return fo
+
+    def _limit_tilt(self, fo: dict[str, Any]) -> None:
+        """Keep the SE3 controller's thrust direction within ``max_tilt_rad`` of vertical (in place).
+
+        The controller's force is ``m (kp e_x + kd e_v + a_des + g z)``. Where that tilts beyond the limit, the
+        horizontal part is scaled down to ``tan(max_tilt) * vertical`` and the result is handed to the controller
+        as a pure feed-forward (position and velocity targets at the current state), so the same controller
+        (lean or rotorpy's) turns it into thrust and attitude; the velocity integral is frozen while limited."""
+        s = self._s
+        e_x, e_v = fo["x"] - s["x"], fo["x_dot"] - s["v"]
+        f = self._kp * e_x + self._kd * e_v + fo["x_ddot"]
+        f_z = float(f[2]) + GRAVITY_MPS2
+        f_xy = math.hypot(float(f[0]), float(f[1]))
+        f_z_min = 0.1 * GRAVITY_MPS2  # below this the thrust direction is ill-defined: hold a small upward thrust
+        if f_xy <= self._tan_tilt * max(f_z, f_z_min) and f_z >= f_z_min:
+            return
+        f_z = max(f_z, f_z_min)
+        scale = min(1.0, self._tan_tilt * f_z / f_xy) if f_xy > 0.0 else 1.0
+        fo["x"], fo["x_dot"] = s["x"].copy(), s["v"].copy()
+        fo["x_ddot"] = np.array([f[0] * scale, f[1] * scale, f_z - GRAVITY_MPS2])
+        self._tilt_limited = True
+
+    @property
+    def tilt_limited(self) -> bool:
+        """Whether the last controller update cut the commanded tilt to ``max_tilt_rad``."""
+        return self._tilt_limited
 
     def _integrate(self, h: float, fo: dict[str, Any] | None) -> None:
         """Integral action on the velocity-loop error ``kp/kd * e_pos + e_vel`` (trajectory mode)."""
@@ -543,7 +588,7 @@ class RotorpyPlant:
             return
         if fo is None:
             fo = self._flat_output()
-        if self._saturated:
+        if self._saturated or self._tilt_limited:
             return
         tr = self._traj
         fb = ~np.isnan(tr.pos) | ~np.isnan(tr.vel) | np.isnan(tr.acc)  # axes with velocity feedback

@@ -20,7 +20,7 @@ from flightstack.link.commander import Commander, MavResult
 from flightstack.link.connection import MavlinkConnection
 from flightstack.link.profiles import FlightMode
 from flightstack.planners.base import TrajectorySetpoint
-from sim.autopilot import AutopilotConfig, MockAutopilot
+from sim.autopilot import AutopilotConfig, AutopilotConfigError, MockAutopilot
 from sim.autopilot_faults import DelayLine, FaultConfig, FaultConfigError
 
 pytestmark = pytest.mark.sitl
@@ -138,10 +138,22 @@ def test_pilot_mode_change_and_deny_arm():
         assert not cmd.telemetry().armed
 
 
+def test_tilt_limit_option_reaches_the_plant_and_is_validated():
+    ap = MockAutopilot(AutopilotConfig(max_tilt_deg=30.0))
+    assert ap.plant.max_tilt_rad == pytest.approx(np.radians(30.0))
+    assert MockAutopilot().plant.max_tilt_rad == pytest.approx(np.radians(45.0))  # PX4's MPC_TILTMAX_AIR
+    for bad in (0.0, 90.0, float("nan")):
+        with pytest.raises(AutopilotConfigError, match="max_tilt_deg"):
+            AutopilotConfig(max_tilt_deg=bad)
+
+
 def test_cli_rejects_bad_options_and_handles_sigint(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "flightstack.cli", "sim-autopilot", "--drop-rate", "1.5"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "drop_rate" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "flightstack.cli", "sim-autopilot", "--max-tilt", "95"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "max_tilt_deg" in bad.stderr
     bad = subprocess.run([sys.executable, "-m", "flightstack.cli", "sim-autopilot", "--start", "1,2"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--start" in bad.stderr

@@ -284,3 +284,68 @@ def test_yaw_step_at_hover_does_not_launch_the_vehicle(mixer):
         assert max(z) > 1.1
     with pytest.raises(PlantError, match="mixer"):
         RotorpyPlant(mixer="fancy")
+
+
+def _tilt_deg(quat_wxyz: np.ndarray) -> float:
+    R = Rotation.from_quat(np.roll(quat_wxyz, -1)).as_matrix()
+    return math.degrees(math.acos(float(np.clip(R[2, 2], -1.0, 1.0))))
+
+
+def test_tilt_limit_caps_a_large_horizontal_demand_and_keeps_altitude():
+    """PX4's MPC_TILTMAX_AIR (45 deg by default): a 20 m/s^2 eastward acceleration feed-forward would tilt the
+    SE3 controller's thrust 64 deg; with the limit the vehicle stays within the limit (plus the attitude loop's
+    overshoot), holds its altitude and accelerates at about g tan(45 deg); without it, it tilts past 60 deg."""
+    sp = TrajectorySetpoint(pos_enu_m=(math.nan, math.nan, 2.0), vel_enu_mps=(math.nan, math.nan, 0.0),
+                            acc_enu_mps2=(20.0, 0.0, 0.0), yaw_rad=0.0)
+    runs = {}
+    for name, tilt in (("limited", math.radians(45.0)), ("unlimited", None)):
+        p = RotorpyPlant(seed=0, aero=False, max_tilt_rad=tilt)
+        p.reset([0.0, 0.0, 2.0])
+        p.set_setpoint(sp)
+        states = [p.step(0.005) for _ in range(100)]
+        runs[name] = (p, states)
+    p, states = runs["limited"]
+    assert p.max_tilt_rad == pytest.approx(math.radians(45.0))
+    assert p.tilt_limited
+    assert max(_tilt_deg(s.quat_wxyz) for s in states) < 47.0
+    assert max(abs(s.pos_enu_m[2] - 2.0) for s in states) < 0.05
+    late = [s.acc_enu_mps2[0] for s in states[60:]]
+    assert np.mean(late) == pytest.approx(9.81, rel=0.08)
+    _, free = runs["unlimited"]
+    assert max(_tilt_deg(s.quat_wxyz) for s in free) > 60.0
+
+
+def test_tilt_limit_changes_nothing_below_the_limit():
+    """A gentle position step never reaches 45 deg: the limited and the unlimited plant fly identically."""
+    out = []
+    for tilt in (math.radians(45.0), None):
+        p = RotorpyPlant(seed=0, max_tilt_rad=tilt, wind=(0.5, 0.0, 0.0))
+        p.reset([0.0, 0.0, 1.0])
+        p.set_setpoint(TrajectorySetpoint(pos_enu_m=(0.5, 0.3, 1.2), yaw_rad=0.3))
+        states = [p.step(0.01) for _ in range(100)]
+        assert max(_tilt_deg(s.quat_wxyz) for s in states) < 30.0
+        assert not p.tilt_limited
+        out.append(states[-1])
+    np.testing.assert_array_equal(out[0].pos_enu_m, out[1].pos_enu_m)
+    np.testing.assert_array_equal(out[0].quat_wxyz, out[1].quat_wxyz)
+
+
+def test_tilt_limit_keeps_the_thrust_up_under_a_dive_demand():
+    """A demand to accelerate down faster than gravity points the SE3 force downwards; the limited controller
+    holds a small upward thrust (0.1 g) within the tilt limit instead, so the vehicle stays upright while it
+    drops."""
+    sp = TrajectorySetpoint(pos_enu_m=(math.nan, math.nan, math.nan), vel_enu_mps=(math.nan, math.nan, math.nan),
+                            acc_enu_mps2=(3.0, 0.0, -15.0), yaw_rad=0.0)
+    p = RotorpyPlant(seed=0, aero=False)
+    p.reset([0.0, 0.0, 20.0])
+    p.set_setpoint(sp)
+    states = [p.step(0.005) for _ in range(60)]
+    assert max(_tilt_deg(s.quat_wxyz) for s in states) < 47.0
+    assert states[-1].vel_enu_mps[2] < -2.0  # it does drop
+    assert p.tilt_limited
+
+
+@pytest.mark.parametrize("tilt", [0.0, -0.1, math.pi / 2, math.nan])
+def test_tilt_limit_rejects_bad_values(tilt):
+    with pytest.raises(PlantError, match="max_tilt_rad"):
+        RotorpyPlant(max_tilt_rad=tilt)

@@ -34,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wind", nargs="+", default=None, metavar="E N U",
                         help="constant wind, ENU m/s; 'E N U' or 'E,N,U'")
     parser.add_argument("--gust-std", type=float, default=0.0, help="seeded gusts, m/s standard deviation")
+    parser.add_argument("--max-tilt", type=float, default=45.0,
+                        help="tilt limit of the position controller, deg (PX4 MPC_TILTMAX_AIR)")
     parser.add_argument("--offboard-loss-timeout", type=float, default=1.0, help="COM_OF_LOSS_T, s")
     parser.add_argument("--failsafe-hold", type=float, default=5.0, help="hold before the failsafe landing, s")
     parser.add_argument("--takeoff-alt", type=float, default=2.5, help="MIS_TAKEOFF_ALT, m")
@@ -87,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = AutopilotConfig(listen_port=args.listen_port, send_port=args.send_port, system_id=args.system_id,
                               plant_rate_hz=args.rate_hz, seed=args.seed, start_enu_m=_vec3("start", args.start),
                               start_yaw_rad=args.start_yaw, wind_enu_mps=_vec3("wind", args.wind),
-                              gust_std_mps=args.gust_std, offboard_loss_timeout_s=args.offboard_loss_timeout,
+                              gust_std_mps=args.gust_std, max_tilt_deg=args.max_tilt,
+                              offboard_loss_timeout_s=args.offboard_loss_timeout,
                               failsafe_hold_s=args.failsafe_hold, takeoff_alt_m=args.takeoff_alt,
                               disarm_after_land_s=args.disarm_after_land, disarm_preflight_s=args.disarm_preflight,
                               personality=args.personality)
