@@ -19,7 +19,8 @@ The tracking controller is rotorpy's ``SE3Control`` (geometric controller, Lee e
 position error saturated (like PX4's velocity limits) so large steps do not flip the vehicle, and the thrust
 direction kept within ``max_tilt_rad`` of vertical (PX4's ``MPC_TILTMAX_AIR``, 45 deg by default): where the
 controller's total acceleration command would tilt further, its horizontal part is cut, the vertical part kept
-(PX4 prioritises vertical control the same way), and the velocity integral is frozen meanwhile.
+(PX4 prioritises vertical control the same way), and the velocity integral is frozen meanwhile; under a strong
+descent demand the attitude is built against g / 2, as PX4 builds it against g (see ``_limit_tilt``).
 Integration: fixed-step RK4 of rotorpy's ``Multirotor._s_dot_fn`` (rotor dynamics, parasitic and rotor
 drag, translational lift; by default a lean re-implementation of the same equations, see ``_LeanModel``)
 with the controller's motor command held over each step (as rotorpy's ``simulate`` does), substepped so
@@ -559,22 +560,30 @@ class RotorpyPlant:
     def _limit_tilt(self, fo: dict[str, Any]) -> None:
         """Keep the SE3 controller's thrust direction within ``max_tilt_rad`` of vertical (in place).
 
-        The controller's force is ``m (kp e_x + kd e_v + a_des + g z)``. Where that tilts beyond the limit, the
-        horizontal part is scaled down to ``tan(max_tilt) * vertical`` and the result is handed to the controller
-        as a pure feed-forward (position and velocity targets at the current state), so the same controller
-        (lean or rotorpy's) turns it into thrust and attitude; the velocity integral is frozen while limited."""
+        The controller's force is ``m f`` with ``f = kp e_x + kd e_v + a_des + g z``. Where ``f`` tilts beyond the
+        limit, its horizontal part is cut to ``tan(max_tilt) f_z`` (the vertical part is kept, as PX4 prioritises
+        vertical control). Under a strong descent demand (``f_z < g / 2``) the tilt is taken from the horizontal
+        demand against ``g / 2`` rather than against the small ``f_z`` (PX4 builds its attitude against ``g``):
+        otherwise a few tenths of m/s^2 of horizontal demand would swing the attitude to the limit and back, and
+        the allocator would raise the collective to make those moments (the vehicle could not descend). The
+        vertical part is then ``max(f_z, 0.1 g)`` and the horizontal part shrinks with it; the result is
+        continuous with the unlimited command at ``f_z = g / 2``. The command is handed to the controller as a
+        pure feed-forward (position and velocity targets at the current state), so the same controller (lean
+        or rotorpy's) turns it into thrust and attitude; the velocity integral is frozen while limited."""
         s = self._s
         e_x, e_v = fo["x"] - s["x"], fo["x_dot"] - s["v"]
         f = self._kp * e_x + self._kd * e_v + fo["x_ddot"]
         f_z = float(f[2]) + GRAVITY_MPS2
         f_xy = math.hypot(float(f[0]), float(f[1]))
-        f_z_min = 0.1 * GRAVITY_MPS2  # below this the thrust direction is ill-defined: hold a small upward thrust
-        if f_xy <= self._tan_tilt * max(f_z, f_z_min) and f_z >= f_z_min:
+        z_att = 0.5 * GRAVITY_MPS2  # below this vertical demand the attitude is built against it
+        if f_z >= z_att and f_xy <= self._tan_tilt * f_z:
             return
-        f_z = max(f_z, f_z_min)
-        scale = min(1.0, self._tan_tilt * f_z / f_xy) if f_xy > 0.0 else 1.0
+        z_ref = max(f_z, z_att)
+        tan_t = min(f_xy / z_ref, self._tan_tilt)
+        f_z_out = max(f_z, 0.1 * GRAVITY_MPS2)
+        scale = tan_t * f_z_out / f_xy if f_xy > 0.0 else 0.0
         fo["x"], fo["x_dot"] = s["x"].copy(), s["v"].copy()
-        fo["x_ddot"] = np.array([f[0] * scale, f[1] * scale, f_z - GRAVITY_MPS2])
+        fo["x_ddot"] = np.array([f[0] * scale, f[1] * scale, f_z_out - GRAVITY_MPS2])
         self._tilt_limited = True
 
     @property

@@ -349,3 +349,30 @@ def test_tilt_limit_keeps_the_thrust_up_under_a_dive_demand():
 def test_tilt_limit_rejects_bad_values(tilt):
     with pytest.raises(PlantError, match="max_tilt_rad"):
         RotorpyPlant(max_tilt_rad=tilt)
+
+
+def test_tilt_limit_lets_a_climbing_vehicle_descend_under_noisy_horizontal_demands():
+    """Regression (SITL paper seeds 1, 4, 7 climbed to 40-50 m): a vehicle climbing at 3 m/s told to slow its
+    climb (velocity setpoint 1 m/s below its own, 7.8 m/s^2 down) with a horizontal demand of 2 m/s^2 whose sign
+    flips every 0.1 s. Tilting against the small vertical demand swung the attitude to the limit and back, the
+    allocator raised the collective to make those moments, and the vehicle hovered 1.5 m up instead of
+    descending. Built against g / 2, the attitude stays near 20 deg and the vehicle descends."""
+    rng = np.random.default_rng(0)
+    p = RotorpyPlant(seed=0)
+    p.reset([0.0, 0.0, 3.0])
+    p._s["v"] = np.array([0.0, 0.0, 3.0])
+    zs, tilts = [], []
+    for _ in range(20):
+        st = p.state
+        v = st.vel_enu_mps.copy()
+        v[2] -= 1.0
+        a = (float(rng.choice([-2.0, 2.0])), float(rng.choice([-2.0, 2.0])), -7.8)
+        p.set_setpoint(TrajectorySetpoint(pos_enu_m=tuple(st.pos_enu_m + 0.1 * v), vel_enu_mps=tuple(v),
+                                          acc_enu_mps2=a, yaw_rad=st.yaw_rad, yaw_rate_radps=0.0))
+        for _ in range(20):
+            st = p.step(0.005)
+            tilts.append(_tilt_deg(st.quat_wxyz))
+        zs.append(st.pos_enu_m[2])
+    assert max(zs) < 4.3  # the climb stops within about 0.5 s
+    assert zs[14] < 3.0 and zs[-1] < zs[10] - 0.5  # and it descends
+    assert max(tilts) < 47.0
