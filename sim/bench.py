@@ -149,9 +149,9 @@ def _run_trial_kw(kw: dict[str, Any]) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------------ results
-def load_results(out_dir: str | Path) -> list[dict[str, Any]]:
-    """Records of ``results.jsonl`` (a torn last line from a crash is skipped with a warning)."""
-    path = Path(out_dir) / RESULTS_FILE
+def load_results(out_dir: str | Path, filename: str = RESULTS_FILE) -> list[dict[str, Any]]:
+    """Records of ``results.jsonl`` (or ``filename``; a torn last line from a crash is skipped with a warning)."""
+    path = Path(out_dir) / filename
     if not path.exists():
         return []
     out = []
@@ -165,7 +165,8 @@ def load_results(out_dir: str | Path) -> list[dict[str, Any]]:
     return out
 
 
-def _append(path: Path, rec: dict[str, Any]) -> None:
+def append_record(path: Path, rec: dict[str, Any]) -> None:
+    """Append ``rec`` as one JSON line to ``path`` and fsync it (a crash loses at most the line being written)."""
     with path.open("a") as f:
         f.write(json.dumps(rec, allow_nan=False, default=_json_default) + "\n")
         f.flush()
@@ -180,7 +181,8 @@ def _json_default(x: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
-def _sanitize(rec: dict[str, Any]) -> dict[str, Any]:
+def sanitize_record(rec: dict[str, Any]) -> dict[str, Any]:
+    """``rec`` with every non-finite float (at any depth of dicts and lists) replaced by None (strict JSON)."""
     def fix(v: Any) -> Any:
         if isinstance(v, float) and not math.isfinite(v):
             return None
@@ -270,8 +272,8 @@ def run_benchmark(
     new: list[dict[str, Any]] = []
 
     def finish(rec: dict[str, Any]) -> None:
-        rec = _sanitize(rec)
-        _append(path, rec)
+        rec = sanitize_record(rec)
+        append_record(path, rec)
         new.append(rec)
         if on_record is not None:
             on_record(rec)
@@ -376,7 +378,8 @@ def table_markdown(summary: dict[str, Any], title: str = "Benchmark comparison o
     return "\n".join(lines) + "\n"
 
 
-def _metadata() -> dict[str, Any]:
+def machine_metadata() -> dict[str, Any]:
+    """Machine and version metadata (``tools/_benchmeta.py`` where the source tree has it, else the platform)."""
     tools = Path(__file__).resolve().parents[1] / "tools"
     if (tools / "_benchmeta.py").exists():
         sys.path.insert(0, str(tools))
@@ -433,10 +436,10 @@ def write_outputs(out_dir: str | Path, methods: Sequence[str] | None = None, not
     summary["run"] = run
     if recheck and any(r.get("saved") for r in recs):
         summary["collision_recheck"] = recheck_saved(out, recs)
-    summary["machine"] = _metadata()
+    summary["machine"] = machine_metadata()
     if note:
         summary["note"] = note
-    (out / "summary.json").write_text(json.dumps(_sanitize(summary), indent=2, default=_json_default))
+    (out / "summary.json").write_text(json.dumps(sanitize_record(summary), indent=2, default=_json_default))
     rc = summary.get("collision_recheck")
     rc_line = (f"Collision truth re-checked from the saved trajectories: {rc['agree']} of {rc['checked']} trials "
                "agree.\n\n") if rc else ""

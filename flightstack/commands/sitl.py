@@ -77,7 +77,12 @@ SITL_BUDGET_S = 0.06  # scale_admm compute budget per plan in SITL (its default 
 # ---------------------------------------------------------------------------------------------- arguments
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="wall", help="world to fly (sim.world: paper, wall, gap, corridor)")
-    parser.add_argument("--seed", type=int, default=0, help="scenario seed")
+    parser.add_argument("--seed", type=int, default=None, help="scenario seed (default 0)")
+    parser.add_argument("--seeds", default=None, metavar="A-B[,C,...]",
+                        help="a batch: one flight per seed (e.g. 0-49 or 1,4,9-12), one after another, into --save "
+                        "DIR (flightstack.commands.sitl_batch: batch.jsonl, batch_summary.json, batch.md)")
+    parser.add_argument("--resume", action="store_true", help="with --seeds: continue the batch in --save DIR "
+                        "(fly only the seeds it has no record of)")
     parser.add_argument("--planner", default="scale_admm", help="planner name (flightstack.planners.registry)")
     parser.add_argument("--planner-option", action="append", default=[], metavar="KEY=VALUE",
                         help="planner option (VALUE parsed as JSON, else a string); repeatable. Default for "
@@ -892,19 +897,36 @@ def run(args: argparse.Namespace) -> int:
 
         if args.scenario not in list_scenarios():
             raise ValueError(f"--scenario {args.scenario!r}: expected one of {', '.join(list_scenarios())}")
+        if args.seed is not None and args.seed < 0:
+            raise ValueError(f"--seed: expected an integer >= 0, got {args.seed}")
+        seeds = None
+        if args.seeds is not None:
+            from flightstack.commands.sitl_batch import parse_seeds
+
+            seeds = parse_seeds(args.seeds)
+            for bad, why in ((args.seed is not None, "--seed"), (not args.save, "no --save DIR"),
+                             (args.fleet is not None, "--fleet")):
+                if bad:
+                    raise ValueError(f"--seeds: a batch needs --save DIR (its folder) and takes no --seed or "
+                                     f"--fleet; got {why}")
+        elif args.resume:
+            raise ValueError("--resume: only with --seeds (a batch)")
     except ValueError as exc:
         sys.stderr.write(f"flightstack sitl: error: {exc}\n")
         return EXIT_USAGE
+    seed = 0 if args.seed is None else args.seed
     def _interrupt(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt(f"signal {signum}")
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _interrupt)  # children are stopped by run_sitl's cleanup
     if args.fleet is not None:
-        return _run_fleet(args, planner_options, overrides)
+        return _run_fleet(args, planner_options, overrides, seed)
+    if seeds is not None:
+        return _run_batch(args, seeds, planner_options, overrides, faults)
     work, tmp = _work_dir(args, "sitl")
     try:
-        result = run_sitl(args.scenario, args.seed, planner=args.planner, planner_options=planner_options,
+        result = run_sitl(args.scenario, seed, planner=args.planner, planner_options=planner_options,
                           overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
                           autopilot_args=list(args.autopilot_arg), pilot_start=args.pilot_start,
                           nice=args.nice, perception_args=list(args.perception_arg), vehicle=args.vehicle,
@@ -969,7 +991,49 @@ def stop_children(children: list[Child], hub: BusHub | None) -> dict[str, Any] |
     return seen
 
 
-def _run_fleet(args: argparse.Namespace, planner_options: dict[str, Any], overrides: dict[str, Any]) -> int:
+def _run_batch(args: argparse.Namespace, seeds: list[int], planner_options: dict[str, Any],
+               overrides: dict[str, Any], faults: list[Fault]) -> int:
+    """``--seeds``: one flight per seed into ``--save DIR`` (flightstack.commands.sitl_batch)."""
+    from flightstack.commands.sitl_batch import run_batch
+
+    options = {"scenario": args.scenario, "planner": args.planner, "planner_options": planner_options,
+               "overrides": overrides, "faults": [f.__dict__ for f in faults], "autopilot": args.autopilot,
+               "autopilot_args": list(args.autopilot_arg), "perception_args": list(args.perception_arg),
+               "pilot_start": bool(args.pilot_start), "seeds": seeds}
+
+    def fly(seed: int, work: Path) -> dict[str, Any]:
+        return run_sitl(args.scenario, seed, planner=args.planner, planner_options=planner_options,
+                        overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
+                        autopilot_args=list(args.autopilot_arg), pilot_start=args.pilot_start, nice=args.nice,
+                        perception_args=list(args.perception_arg), vehicle=args.vehicle,
+                        zenoh_port=args.zenoh_port, autopilot=args.autopilot)
+
+    def save(flight_dir: Path, result: dict[str, Any]) -> None:
+        scenario = result.pop("_scenario_obj")
+        ob_summary = result.pop("_ob_summary")
+        traj = result.pop("_traj")
+        if len(traj["t"]):
+            save_flight_dir(flight_dir, scenario, args.planner, result, ob_summary, traj,
+                            {"wall_s": result["wall_s"], "faults": [f.__dict__ for f in faults]})
+
+    try:
+        summary, interrupted = run_batch(Path(args.save), seeds, resume=args.resume, fly=fly, save=save,
+                                         options=options, progress=print)
+    except ValueError as exc:
+        sys.stderr.write(f"flightstack sitl: error: {exc}\n")
+        return EXIT_USAGE
+    if args.result_json:
+        Path(args.result_json).write_text(json.dumps(summary, indent=1, default=_json_default))
+    if args.json:
+        print(json.dumps(summary, default=_json_default))
+    else:
+        print((Path(args.save) / "batch.md").read_text())
+    return EXIT_SUCCESS if (not interrupted and summary["flights"] == len(seeds)
+                            and summary["successes"] == len(seeds)) else EXIT_FAILURE
+
+
+def _run_fleet(args: argparse.Namespace, planner_options: dict[str, Any], overrides: dict[str, Any],
+               seed: int) -> int:
     """``--fleet NAME``: the two-vehicle SITL (flightstack.commands.sitl_fleet)."""
     from flightstack.commands.sitl_fleet import fleet_summary_text, run_sitl_fleet
 
@@ -978,7 +1042,7 @@ def _run_fleet(args: argparse.Namespace, planner_options: dict[str, Any], overri
     try:
         result = run_sitl_fleet(args.fleet, work=work, planner=args.planner, planner_options=planner_options,
                                 avoid_vehicles=avoid, overrides=overrides, timeout_s=args.timeout, nice=args.nice,
-                                zenoh_port=args.zenoh_port, seed=args.seed)
+                                zenoh_port=args.zenoh_port, seed=seed)
     except ValueError as exc:
         sys.stderr.write(f"flightstack sitl: error: {exc}\n")
         return EXIT_USAGE
