@@ -915,6 +915,7 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"flightstack sitl: error: {exc}\n")
         return EXIT_USAGE
     seed = 0 if args.seed is None else args.seed
+
     def _interrupt(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt(f"signal {signum}")
 
