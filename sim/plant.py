@@ -575,7 +575,7 @@ class RotorpyPlant:
         f = self._kp * e_x + self._kd * e_v + fo["x_ddot"]
         f_z = float(f[2]) + GRAVITY_MPS2
         f_xy = math.hypot(float(f[0]), float(f[1]))
-        z_att = 0.5 * GRAVITY_MPS2  # below this vertical demand the attitude is built against it
+        z_att = 0.5 * GRAVITY_MPS2  # the tilt is taken against max(f_z, z_att)
         if f_z >= z_att and f_xy <= self._tan_tilt * f_z:
             return
         z_ref = max(f_z, z_att)
@@ -588,7 +588,8 @@ class RotorpyPlant:
 
     @property
     def tilt_limited(self) -> bool:
-        """Whether the last controller update cut the commanded tilt to ``max_tilt_rad``."""
+        """Whether the last controller update changed the command: its tilt cut to ``max_tilt_rad``, or its attitude
+        built against ``g / 2`` under a strong descent demand (see ``_limit_tilt``)."""
         return self._tilt_limited
 
     def _integrate(self, h: float, fo: dict[str, Any] | None) -> None:

@@ -211,8 +211,8 @@ def run_batch(out: Path, seeds: Sequence[int], *, resume: bool, fly: Callable[[i
     todo = [s for s in seeds if s not in done]
     say = progress or logger.info
     if done:
-        say("sitl batch: %d of %d seeds already flown in %s; flying %d", len(seeds) - len(todo),
-                    len(seeds), out, len(todo))
+        say(f"sitl batch: {len(seeds) - len(todo)} of {len(seeds)} seeds already flown in {out}; "
+            f"flying {len(todo)}")
     interrupted = False
     write_batch_outputs(out, options, records)
     try:
