@@ -306,7 +306,8 @@ def run_benchmark(
 
 
 # ------------------------------------------------------------------------------------------ summary
-def _mmm(x: list[float]) -> dict[str, float | None]:
+def min_max_mean(x: list[float]) -> dict[str, float | None]:
+    """``{"min", "max", "mean"}`` of ``x`` (all None when it is empty)."""
     if not x:
         return {"min": None, "max": None, "mean": None}
     return {"min": float(min(x)), "max": float(max(x)), "mean": float(np.mean(x))}
@@ -336,8 +337,8 @@ def summarize(records: Sequence[dict[str, Any]], methods: Sequence[str] | None =
             "collisions": sum(bool(r.get("collision")) for r in rs),
             "timeouts": sum(bool(r.get("timeout")) for r in rs),
             "errors": len(errs),
-            "nav_time_s": _mmm([float(r["nav_time_s"]) for r in ok if r.get("nav_time_s") is not None]),
-            "cost": _mmm([float(r["cost"]) for r in ok if r.get("cost") is not None]),
+            "nav_time_s": min_max_mean([float(r["nav_time_s"]) for r in ok if r.get("nav_time_s") is not None]),
+            "cost": min_max_mean([float(r["cost"]) for r in ok if r.get("cost") is not None]),
             "compute_per_loop": _stats(st),
             "deadline_overruns": int(sum(r.get("deadline_overruns", 0) for r in rs)),
             "plans": int(sum(r.get("n_plans", 0) for r in rs)),

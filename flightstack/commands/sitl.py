@@ -927,25 +927,38 @@ def run(args: argparse.Namespace) -> int:
         return _run_batch(args, seeds, planner_options, overrides, faults)
     work, tmp = _work_dir(args, "sitl")
     try:
-        result = run_sitl(args.scenario, seed, planner=args.planner, planner_options=planner_options,
-                          overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
-                          autopilot_args=list(args.autopilot_arg), pilot_start=args.pilot_start,
-                          nice=args.nice, perception_args=list(args.perception_arg), vehicle=args.vehicle,
-                          zenoh_port=args.zenoh_port, autopilot=args.autopilot)
+        result = _fly_one(args, seed, work, planner_options, overrides, faults)
     except ValueError as exc:
         sys.stderr.write(f"flightstack sitl: error: {exc}\n")
         return EXIT_USAGE
-    scenario = result.pop("_scenario_obj")
-    ob_summary = result.pop("_ob_summary")
-    traj = result.pop("_traj")
-    if args.save and len(traj["t"]):
-        save_flight_dir(Path(args.save), scenario, args.planner, result, ob_summary, traj,
-                        {"wall_s": result["wall_s"], "faults": [f.__dict__ for f in faults]})
+    scenario = _save_result(Path(args.save) if args.save else None, args.planner, result, faults)
     saved = f"  saved: {args.save} (flight.json, trajectory.npz, world.json; logs in {work})" if args.save else ""
     _print_result(args, result, summary_text(scenario, args.planner, result), saved)
     if not args.headless and (work / "flight.rrd").exists():
         _open_viewer(work / "flight.rrd")
     return _finish(tmp, result["success"])
+
+
+def _fly_one(args: argparse.Namespace, seed: int, work: Path, planner_options: dict[str, Any],
+             overrides: dict[str, Any], faults: list[Fault]) -> dict[str, Any]:
+    """One SITL flight of ``seed`` with the command line's options (:func:`run_sitl`)."""
+    return run_sitl(args.scenario, seed, planner=args.planner, planner_options=planner_options,
+                    overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
+                    autopilot_args=list(args.autopilot_arg), pilot_start=args.pilot_start, nice=args.nice,
+                    perception_args=list(args.perception_arg), vehicle=args.vehicle,
+                    zenoh_port=args.zenoh_port, autopilot=args.autopilot)
+
+
+def _save_result(out: Path | None, planner: str, result: dict[str, Any], faults: list[Fault]) -> Any:
+    """Take the in-memory parts off ``result`` (they are not JSON), write the flight folder ``out`` (if given and
+    the autopilot recorded a trajectory) and return the scenario."""
+    scenario = result.pop("_scenario_obj")
+    ob_summary = result.pop("_ob_summary")
+    traj = result.pop("_traj")
+    if out is not None and len(traj["t"]):
+        save_flight_dir(out, scenario, planner, result, ob_summary, traj,
+                        {"wall_s": result["wall_s"], "faults": [f.__dict__ for f in faults]})
+    return scenario
 
 
 def _work_dir(args: argparse.Namespace, name: str) -> tuple[Path, str | None]:
@@ -1003,19 +1016,10 @@ def _run_batch(args: argparse.Namespace, seeds: list[int], planner_options: dict
                "pilot_start": bool(args.pilot_start), "seeds": seeds}
 
     def fly(seed: int, work: Path) -> dict[str, Any]:
-        return run_sitl(args.scenario, seed, planner=args.planner, planner_options=planner_options,
-                        overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
-                        autopilot_args=list(args.autopilot_arg), pilot_start=args.pilot_start, nice=args.nice,
-                        perception_args=list(args.perception_arg), vehicle=args.vehicle,
-                        zenoh_port=args.zenoh_port, autopilot=args.autopilot)
+        return _fly_one(args, seed, work, planner_options, overrides, faults)
 
     def save(flight_dir: Path, result: dict[str, Any]) -> None:
-        scenario = result.pop("_scenario_obj")
-        ob_summary = result.pop("_ob_summary")
-        traj = result.pop("_traj")
-        if len(traj["t"]):
-            save_flight_dir(flight_dir, scenario, args.planner, result, ob_summary, traj,
-                            {"wall_s": result["wall_s"], "faults": [f.__dict__ for f in faults]})
+        _save_result(flight_dir, args.planner, result, faults)
 
     try:
         summary, interrupted = run_batch(Path(args.save), seeds, resume=args.resume, fly=fly, save=save,

@@ -23,8 +23,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 logger = logging.getLogger(__name__)
 
 BATCH_FILE = "batch.jsonl"
@@ -100,14 +98,10 @@ def flight_record(seed: int, result: dict[str, Any], flight_dir: Path) -> dict[s
     }
 
 
-def _mmm(x: list[float]) -> dict[str, float | None]:
-    if not x:
-        return {"min": None, "max": None, "mean": None}
-    return {"min": float(min(x)), "max": float(max(x)), "mean": float(np.mean(x))}
-
-
 def summarize_batch(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Totals over the batch's flight records (navigation time and cost over the successful flights only)."""
+    from sim.bench import min_max_mean
+
     ok = [r for r in records if r["success"]]
     n = len(records)
     ticks = sum(int(r.get("loop_iterations") or 0) for r in records)
@@ -122,8 +116,8 @@ def summarize_batch(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "goal_not_reached": sum(not r["reached_goal"] for r in records),
         "not_landed": sum(not r["landed"] for r in records),
         "failed_seeds": [r["seed"] for r in records if not r["success"]],
-        "nav_time_s": _mmm([float(r["nav_time_s"]) for r in ok if r.get("nav_time_s") is not None]),
-        "cost": _mmm([float(r["cost"]) for r in ok if r.get("cost") is not None]),
+        "nav_time_s": min_max_mean([float(r["nav_time_s"]) for r in ok if r.get("nav_time_s") is not None]),
+        "cost": min_max_mean([float(r["cost"]) for r in ok if r.get("cost") is not None]),
         "loop_ticks": ticks,
         "deadline_misses": misses,
         "deadline_miss_fraction": misses / ticks if ticks else None,
@@ -159,14 +153,14 @@ def batch_markdown(summary: dict[str, Any], records: Sequence[dict[str, Any]], t
     return "\n".join(lines) + "\n"
 
 
-def write_batch_outputs(out: Path, options: dict[str, Any], records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def write_batch_outputs(out: Path, options: dict[str, Any], records: Sequence[dict[str, Any]],
+                        machine: dict[str, Any]) -> dict[str, Any]:
     """``batch_summary.json`` and ``batch.md`` from ``records`` (ordered by seed); returns the summary."""
-    from sim.bench import machine_metadata, sanitize_record
+    from sim.bench import sanitize_record
 
     recs = sorted(records, key=lambda r: r["seed"])
     summary = summarize_batch(recs)
-    doc = {"schema": "flightstack.sitl_batch/1", "summary": summary, "options": options,
-           "machine": machine_metadata()}
+    doc = {"schema": "flightstack.sitl_batch/1", "summary": summary, "options": options, "machine": machine}
     (out / SUMMARY_FILE).write_text(json.dumps(sanitize_record(doc), indent=2, default=str))
     title = (f"SITL batch: {options.get('scenario')} world, planner {options.get('planner')}, "
              f"{summary['flights']} seeds")
@@ -186,7 +180,7 @@ def run_batch(out: Path, seeds: Sequence[int], *, resume: bool, fly: Callable[[i
     Raises:
         ValueError: ``out`` already holds records and ``resume`` is False, or it holds a different batch.
     """
-    from sim.bench import append_record, load_results, sanitize_record
+    from sim.bench import append_record, load_results, machine_metadata, sanitize_record
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / BATCH_FILE
@@ -214,7 +208,8 @@ def run_batch(out: Path, seeds: Sequence[int], *, resume: bool, fly: Callable[[i
         say(f"sitl batch: {len(seeds) - len(todo)} of {len(seeds)} seeds already flown in {out}; "
             f"flying {len(todo)}")
     interrupted = False
-    write_batch_outputs(out, options, records)
+    machine = machine_metadata()  # once per batch (git and version queries)
+    summary = write_batch_outputs(out, options, records, machine)
     try:
         for seed in todo:
             flight_dir = out / f"seed_{seed:04d}"
@@ -224,13 +219,14 @@ def run_batch(out: Path, seeds: Sequence[int], *, resume: bool, fly: Callable[[i
             rec = sanitize_record(flight_record(seed, result, flight_dir))
             append_record(path, rec)
             records.append(rec)
-            write_batch_outputs(out, options, records)
+            summary = write_batch_outputs(out, options, records, machine)
             ok = sum(r["success"] for r in records)
             outcome = "success" if rec["success"] else f"FAILED: {rec['failure']}"
             say(f"sitl batch: seed {seed} {outcome} ({len(records)}/{len(seeds)} flown, {ok} successes, "
                 f"{time.monotonic() - t0:.0f} s)")
     except KeyboardInterrupt:
         interrupted = True
+        summary = write_batch_outputs(out, options, records, machine)  # an interrupt can land before the write
         say(f"sitl batch: interrupted; {len(records)} of {len(seeds)} flights are kept in {out} "
             "(--resume continues)")
-    return write_batch_outputs(out, options, records), interrupted
+    return summary, interrupted
