@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightstack.onboard.config import OnboardConfig, config_from_dict
+from flightstack.onboard.config import ConfigError, OnboardConfig, config_from_dict
 from flightstack.onboard.state_machine import (
     EXIT_HANDED_BACK,
     EXIT_MISSION_FAILED,
@@ -368,6 +368,79 @@ def test_sigterm_in_track_holds_then_lands():
     assert ("land",) in s.commands
     d = s.step(in_air=False, armed=False)
     assert d.exit_code == EXIT_OK and "stop request" in s.sm.outcome
+
+
+def test_sigterm_at_speed_brakes_on_the_planner_then_holds_where_it_stopped_then_lands():
+    """At speed a bare hold overshoots (SITL: 1.3 m from 2.9 m/s, into the wall): the planner keeps running with a
+    hold reference at the request's position until the vehicle is slow; the hold then starts where it is."""
+    s = Sim(cfg(failsafe={"sigterm_hold_s": 1.0}))
+    s.fly_to_track()
+    s.set(pos_enu_m=(0.0, 3.5, 1.6), speed_mps=2.9, plan_ok=True)
+    d = s.step(stop_requests=1)
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.STOP_REQUESTED
+    assert d.stream == "plan" and d.run_planner and d.clock_running and d.setpoint is None
+    assert d.hold_reference.pos_enu_m == (0.0, 3.5, 1.6) and d.hold_reference.vel_enu_mps == (0.0, 0.0, 0.0)
+    assert "brake on the planner back to (0.00, 3.50, 1.60) from 2.9 m/s" in s.sm.transitions[-1][3]
+    for k, v in enumerate((2.0, 1.2, 0.6, 0.3)):  # braking, past the request's position and back
+        d = s.step(pos_enu_m=(0.0, 3.9 + 0.1 * k, 1.8), speed_mps=v)
+        assert d.stream == "plan" and d.hold_reference.pos_enu_m == (0.0, 3.5, 1.6), (k, d)
+    assert ("land",) not in s.commands
+    d = s.step(pos_enu_m=(0.0, 4.1, 1.8), speed_mps=0.1)
+    assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 4.1, 1.8) and not d.run_planner
+    assert d.hold_reference is None and any("braking ended after 0.5 s (0.10 m/s); holding at (0.00, 4.10, 1.80)"
+                                            in e for e in d.events), d.events
+    d = s.step(9)  # the 1 s hold counts from the stop, not from the request
+    assert d.phase == Phase.FAILSAFE and d.stream == "hold" and ("land",) not in s.commands
+    d = s.run_until(Phase.LAND)
+    s.respond(s.step())
+    assert ("land",) in s.commands
+    d = s.step(in_air=False, armed=False)
+    assert d.exit_code == EXIT_OK and "stop request" in s.sm.outcome
+
+
+@pytest.mark.parametrize("case", ["slow", "off", "timeout", "telemetry", "bad_plans", "second_stop"])
+def test_sigterm_braking_ends_or_is_skipped(case):
+    fs = {"sigterm_hold_s": 1.0, "stop_brake_timeout_s": 1.0 if case == "timeout" else 4.0}
+    if case == "off":
+        fs["stop_brake"] = False
+    s = Sim(cfg(failsafe=fs))
+    s.fly_to_track()
+    s.set(pos_enu_m=(0.0, 3.5, 1.6), speed_mps=0.4 if case == "slow" else 2.0, plan_ok=True)
+    d = s.step(stop_requests=1)
+    if case in ("slow", "off"):  # below stop_brake_min_speed_mps (0.5), or switched off: the bare hold at once
+        assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 3.5, 1.6) and d.hold_reference is None
+        return
+    assert d.stream == "plan" and d.hold_reference is not None
+    if case == "timeout":
+        d = s.step(10, pos_enu_m=(0.0, 3.7, 1.6), speed_mps=1.0)
+        assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 3.7, 1.6)
+        assert any("still 1.00 m/s after 1 s" in e for x in s.decisions for e in x.events)
+    elif case == "telemetry":
+        d = s.step(pos_enu_m=(0.0, 3.7, 1.6), telemetry_ok=False)
+        assert d.stream == "hold" and any("link or telemetry lost" in e for e in d.events)
+    elif case == "bad_plans":
+        n = s.sm.cfg.planner.max_fallback_plans
+        for _ in range(n - 1):
+            assert s.step(plan_ok=False).stream == "plan"
+        d = s.step(plan_ok=False)
+        assert d.stream == "hold" and any(f"{n} consecutive fallback or unsafe plans" in e for e in d.events)
+    else:  # a second request hands back at once, braking or not
+        d = s.step(stop_requests=2)
+        s.respond(d)
+        assert d.stream == "hold" and ("set_mode", "hold") in s.commands
+        d = s.run_until(Phase.DONE)
+        assert d.exit_code == EXIT_OK and ("land",) not in s.commands
+        return
+    assert not s.step().run_planner  # holding from here on
+    d = s.run_until(Phase.LAND)
+    assert d.phase == Phase.LAND
+
+
+def test_stop_brake_config_needs_settle_below_min_speed():
+    with pytest.raises(ConfigError, match=r"failsafe.stop_brake_settle_speed_mps: 0.5 must be below "
+                                          r"failsafe.stop_brake_min_speed_mps \(0.5\)"):
+        cfg(failsafe={"stop_brake_settle_speed_mps": 0.5})
+    assert cfg(failsafe={"stop_brake": False, "stop_brake_settle_speed_mps": 0.5}).failsafe.stop_brake is False
 
 
 def test_sigterm_handback_sets_hold_mode_and_exits():

@@ -55,7 +55,11 @@ def assert_safe_end(r: dict) -> None:
     if final["landed_state"] != "ON_GROUND":
         assert final["mode"] in ("HOLD", "POSCTL", "OFFBOARD", "LAND"), final
         assert final["pos_enu_m"][2] > 0.3, final
-    assert r["collision"] is False, r["collision_event"]
+    # a string, not the dict: pytest cuts a dict's repr at ~240 characters, and the position and phase matter
+    assert r["collision"] is False, (
+        f"collision {json.dumps(r['collision_event'])}; tracking started at autopilot t = "
+        f"{r['track_start_autopilot_t_s']} s; faults {json.dumps(r['faults'])}; autopilot modes "
+        f"{[(e['t_s'], e['new']) for e in r['autopilot_events'] if e['event'] == 'mode']}")
 
 
 def _onboard_log(r: dict, name: str = "onboard.log") -> str:
@@ -207,8 +211,19 @@ def test_sitl_pilot_start_then_pilot_mode_change_stops_commanding(tmp_path):
 
 
 def test_sitl_crash_restart_in_air_resumes_without_rearming_then_sigterm_lands(tmp_path):
-    # SIGTERM 1.5 s after the restarted process resumed tracking (a fault after "restart" counts from there)
-    r = fly(tmp_path, "restart@3", "sigterm@1.5", overrides={"failsafe.on_restart_in_air": "resume"},
+    """A crash 1.5 s into tracking (about 0.7 m along at about 1 m/s, 4 m short of the wall), a restart that
+    resumes in the air, and SIGTERM 1.5 s after the restarted process resumed tracking (a fault after "restart"
+    counts from there).
+
+    The crash is early on purpose. Until its offboard-loss failsafe (COM_OF_LOSS_T, 1 s) PX4 flies the last
+    setpoint, feed-forward included, and the link-loss guard trims the feed-forward only on plan steps at or below
+    1.5 m/s (README). The crash at 3 s used before came about 2 m short of the wall at 1.6-1.8 m/s, above that
+    limit: the vehicle ran on 0.7-1.25 m past the last setpoint (22 runs here: it stopped about 0.5 m short of the
+    wall or drifted up over it), and one CI run hit the wall at autopilot t = 8.3 s, inside that crash window
+    (its output does not show on which side of the crash). That is the documented uncovered case, a link loss at
+    flight speed, not the restart logic this test is about.
+    """
+    r = fly(tmp_path, "restart@1.5", "sigterm@1.5", overrides={"failsafe.on_restart_in_air": "resume"},
             autopilot_args=["--failsafe-hold", "30"])
     log2 = _onboard_log(r, "onboard2.log")
     assert "already in the air" in log2 and "resumed tracking after restart" in log2, log2[-2000:]

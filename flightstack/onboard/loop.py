@@ -40,7 +40,14 @@ from flightstack.onboard.sdnotify import SdNotifier
 from flightstack.onboard.state_machine import Decision, MissionStateMachine, Observation, Phase
 from flightstack.onboard.streamer import SetpointStreamer
 from flightstack.onboard.timing import LoopStats, MissionClock, PeriodicSchedule
-from flightstack.planners.base import Plan, PlanStatus, TrajectorySetpoint, VehicleState, obstacle_snapshot
+from flightstack.planners.base import (
+    Plan,
+    PlanStatus,
+    Reference,
+    TrajectorySetpoint,
+    VehicleState,
+    obstacle_snapshot,
+)
 from flightstack.planners.landing import LandingSearch, LandingSpot, find_landing_spot
 from flightstack.planners.link_loss_guard import DriftModel, plan_feedforward_scales
 from flightstack.planners.safety import PartsPack
@@ -556,8 +563,11 @@ class OnboardProcess:
         return spot
 
     # -- planning --------------------------------------------------------------------------------------
-    def run_planner(self, tel: Any, *, send: bool = True) -> None:
-        """Plan from the latest state; hand a usable plan to the streamer when ``send``."""
+    def run_planner(self, tel: Any, *, send: bool = True, hold_at: TrajectorySetpoint | None = None) -> None:
+        """Plan from the latest state; hand a usable plan to the streamer when ``send``.
+
+        ``hold_at``: plan towards holding there (its position and yaw, zero velocity) instead of following the
+        mission's reference (braking after a stop request)."""
         if not (np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz))):
             return
         t_state = self.clock.at(tel.stamp_s if math.isfinite(tel.stamp_s) else time.monotonic())
@@ -570,7 +580,8 @@ class OnboardProcess:
         w0 = time.perf_counter()
         plan, err = None, ""
         try:
-            plan = self.planner.plan(state, self.mission.reference, obstacles)
+            reference = self.mission.reference if hold_at is None else hold_reference(hold_at, t_state)
+            plan = self.planner.plan(state, reference, obstacles)
         except Exception as exc:  # noqa: BLE001 - the loop never dies on a planner exception
             err = f"{type(exc).__name__}: {exc}"
             self.n_planner_errors += 1
@@ -710,7 +721,7 @@ class OnboardProcess:
         d = self.sm.step(obs)
         self.apply(d, obs)
         if d.run_planner and d.exit_code is None:
-            self.run_planner(tel, send=d.stream == "plan")
+            self.run_planner(tel, send=d.stream == "plan", hold_at=d.hold_reference)
         ended = time.monotonic()
         if self.sm.phase in (Phase.TRACK, Phase.FAILSAFE, Phase.TAKEOFF, Phase.LAND):
             self.stats.record(scheduled, started, ended)
@@ -799,6 +810,15 @@ class OnboardProcess:
             tmp.replace(p)
         except OSError as exc:
             logger.warning("cannot write the summary to %s: %s", path, exc)
+
+
+def hold_reference(at: TrajectorySetpoint, t_s: float) -> Reference:
+    """A reference that holds ``at``'s position and yaw at zero velocity from mission time ``t_s`` on."""
+    pos = np.asarray(at.pos_enu_m, dtype=float).reshape(1, 3)
+    if not np.all(np.isfinite(pos)):
+        raise ValueError(f"hold_reference: position {at.pos_enu_m!r}, expected three finite numbers")
+    yaw = float(at.yaw_rad) if math.isfinite(at.yaw_rad) else 0.0
+    return Reference(t_s=np.array([float(t_s)]), pos_enu_m=pos, vel_enu_mps=np.zeros((1, 3)), yaw_rad=np.array([yaw]))
 
 
 def _planner_config(planner: Any) -> dict[str, Any] | None:

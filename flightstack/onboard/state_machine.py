@@ -12,7 +12,10 @@ Rules it enforces:
   flies resumes tracking (if configured and the vehicle is in OFFBOARD or the autopilot's hold) or holds.
 - Transient faults (telemetry timeout, planner fallbacks, stale obstacles, link loss) hold position and,
   if configured, resume tracking once the fault has been clear for ``recover_after_s``.
-- A stop request (SIGTERM) in the air holds for ``sigterm_hold_s``, then lands or hands back.
+- A stop request (SIGTERM) in the air holds for ``sigterm_hold_s``, then lands or hands back. At speed
+  (``stop_brake``) it first keeps the planner running with a hold reference at the position where the request
+  came (``Decision.hold_reference``): the MPC brakes around the obstacles, and the hold starts where the vehicle
+  is once it is slow. A bare position hold at speed overshoots by metres and can meet what the plan avoided.
 - Landing descends straight down: when a ``landing_spot`` function is given (the loop passes
   :func:`flightstack.planners.landing.find_landing_spot` over the current obstacles) and the column below is
   blocked, the vehicle first moves at its altitude to the clear spot it returns, then lands there.
@@ -104,6 +107,8 @@ class Decision:
     stream: str = "none"  # "none" | "hold" | "plan"
     setpoint: TrajectorySetpoint | None = None  # for stream == "hold"
     run_planner: bool = False
+    # for run_planner: plan towards holding here (position, yaw; zero velocity) instead of the mission's reference
+    hold_reference: TrajectorySetpoint | None = None
     clock_running: bool = False
     mission_start: str | None = None  # "zero" | "nearest": (re)start the mission clock
     commands: list[tuple] = field(default_factory=list)  # ("set_mode", "offboard"|"hold"|"land"), ("arm",),
@@ -127,6 +132,9 @@ class MissionStateMachine:
         self.exit_code: int | None = None
         self.transitions: list[tuple[float, str, str, str]] = []  # (t, from, to, reason)
         self._hold_sp: TrajectorySetpoint | None = None
+        self._brake_ref: TrajectorySetpoint | None = None  # braking on the planner after a stop request at speed
+        self._brake_since = 0.0
+        self._brake_bad_plans = 0
         self._last_cmd_s: dict[str, float] = {}
         self._own_offboard = False  # we put (or found and kept) the vehicle in OFFBOARD
         self._bad_plans = 0
@@ -169,6 +177,37 @@ class MissionStateMachine:
         if obs.pos_enu_m is None:
             return self._hold_sp
         return TrajectorySetpoint.hold(obs.pos_enu_m, obs.yaw_rad)
+
+    def _braking(self, d: Decision, obs: Observation) -> bool:
+        """After a stop request at speed: plan towards holding at ``_brake_ref`` (the MPC brakes around the
+        obstacles) until the vehicle is slow, the braking times out, or the link, telemetry or plans fail; then
+        the ``sigterm_hold_s`` hold starts where the vehicle is. True while braking (``d`` is set up for it)."""
+        fs = self.cfg.failsafe
+        if obs.plan_ok is True:
+            self._brake_bad_plans = 0
+        elif obs.plan_ok is False:
+            self._brake_bad_plans += 1
+        elapsed = obs.now_s - self._brake_since
+        why = ""
+        if not (obs.link_ok and obs.telemetry_ok and obs.in_air and obs.pos_enu_m is not None):
+            why = "link or telemetry lost"
+        elif obs.speed_mps is not None and obs.speed_mps < fs.stop_brake_settle_speed_mps:
+            why = f"{obs.speed_mps:.2f} m/s"
+        elif elapsed >= fs.stop_brake_timeout_s:
+            why = f"still {obs.speed_mps:.2f} m/s after {fs.stop_brake_timeout_s:g} s" if obs.speed_mps is not None \
+                else f"{fs.stop_brake_timeout_s:g} s"
+        elif self._brake_bad_plans >= self.cfg.planner.max_fallback_plans:
+            why = f"{self._brake_bad_plans} consecutive fallback or unsafe plans"
+        if not why:
+            d.stream, d.run_planner, d.clock_running = "plan", True, True
+            d.hold_reference = self._brake_ref
+            return True
+        self._brake_ref = None
+        self._hold_sp = self._hold_here(obs)
+        self.entered_s = obs.now_s  # the sigterm_hold_s hold counts from here
+        where = "" if obs.pos_enu_m is None else f" at ({', '.join(f'{v:.2f}' for v in obs.pos_enu_m)})"
+        d.events.append(f"stop request: braking ended after {elapsed:.1f} s ({why}); holding{where}")
+        return False
 
     def _elapsed(self, obs: Observation) -> float:
         return obs.now_s - (self.entered_s if self.entered_s is not None else obs.now_s)
@@ -269,9 +308,17 @@ class MissionStateMachine:
             self._stop_stage = "land"
             d.events.append("stop requested while landing: finishing the landing")
             return
+        fs = self.cfg.failsafe
         self._hold_sp = self._hold_here(obs)
-        self._go(d, obs, Phase.FAILSAFE, f"stop requested: hold {self.cfg.failsafe.sigterm_hold_s:.1f} s, then "
-                 f"{self.cfg.failsafe.on_sigterm}", Fault.STOP_REQUESTED)
+        braking = (fs.stop_brake and self.phase == Phase.TRACK and obs.telemetry_ok and obs.link_ok
+                   and obs.pos_enu_m is not None and obs.speed_mps is not None
+                   and obs.speed_mps >= fs.stop_brake_min_speed_mps)
+        first = (f"brake on the planner back to ({', '.join(f'{v:.2f}' for v in obs.pos_enu_m)}) from "
+                 f"{obs.speed_mps:.1f} m/s, then " if braking else "")
+        self._go(d, obs, Phase.FAILSAFE, f"stop requested: {first}hold {fs.sigterm_hold_s:.1f} s, then "
+                 f"{fs.on_sigterm}", Fault.STOP_REQUESTED)
+        if braking:  # the FAILSAFE handler, run next in this step, sets up the braking
+            self._brake_ref, self._brake_since, self._brake_bad_plans = self._hold_sp, obs.now_s, 0
 
     # -- phases ---------------------------------------------------------------------------------------
     def _phase_wait_link(self, d: Decision, obs: Observation) -> None:
@@ -524,6 +571,9 @@ class MissionStateMachine:
                 self._finish(d, obs, EXIT_HANDED_BACK, "vehicle landed and disarmed under pilot/autopilot control")
             return
         if self.fault == Fault.STOP_REQUESTED or self._stop_stage == "handback":
+            if self._stop_stage == "hold" and self._brake_ref is not None and self._braking(d, obs):
+                return
+            self._brake_ref = None
             self._stream_hold(d)
             if self._stop_stage == "handback" or (self._elapsed(obs) >= fs.sigterm_hold_s and fs.on_sigterm ==
                                                   "handback"):
