@@ -398,7 +398,7 @@ def test_sigterm_at_speed_brakes_on_the_planner_then_holds_where_it_stopped_then
     assert d.exit_code == EXIT_OK and "stop request" in s.sm.outcome
 
 
-@pytest.mark.parametrize("case", ["slow", "off", "timeout", "telemetry", "bad_plans", "second_stop"])
+@pytest.mark.parametrize("case", ["slow", "off", "timeout", "telemetry", "bad_plans", "second_stop", "pilot"])
 def test_sigterm_braking_ends_or_is_skipped(case):
     fs = {"sigterm_hold_s": 1.0, "stop_brake_timeout_s": 1.0 if case == "timeout" else 4.0}
     if case == "off":
@@ -424,6 +424,11 @@ def test_sigterm_braking_ends_or_is_skipped(case):
             assert s.step(plan_ok=False).stream == "plan"
         d = s.step(plan_ok=False)
         assert d.stream == "hold" and any(f"{n} consecutive fallback or unsafe plans" in e for e in d.events)
+    elif case == "pilot":  # the pilot takes over while we brake: stop commanding and end, as asked
+        d = s.step(offboard=False, mode="posctl")
+        assert d.exit_code == EXIT_OK and d.stream == "none" and "pilot has control" in s.sm.outcome
+        assert "mode changed to posctl while braking" in s.sm.outcome
+        return
     else:  # a second request hands back at once, braking or not
         d = s.step(stop_requests=2)
         s.respond(d)

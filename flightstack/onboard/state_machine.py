@@ -181,8 +181,15 @@ class MissionStateMachine:
     def _braking(self, d: Decision, obs: Observation) -> bool:
         """After a stop request at speed: plan towards holding at ``_brake_ref`` (the MPC brakes around the
         obstacles) until the vehicle is slow, the braking times out, or the link, telemetry or plans fail; then
-        the ``sigterm_hold_s`` hold starts where the vehicle is. True while braking (``d`` is set up for it)."""
+        the ``sigterm_hold_s`` hold starts where the vehicle is. True while braking (``d`` is set up for it) or when
+        the pilot took over meanwhile (the process ends: the request was to stop)."""
         fs = self.cfg.failsafe
+        if obs.link_ok and self._own_offboard and not obs.offboard:  # the pilot took over: stop as asked
+            self._brake_ref = None
+            self._own_offboard = False
+            self._finish(d, obs, EXIT_OK, f"stopped on request (mode changed to {obs.mode or '?'} while braking: "
+                         "pilot has control)")
+            return True
         if obs.plan_ok is True:
             self._brake_bad_plans = 0
         elif obs.plan_ok is False:
