@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from flightstack.onboard.config import OnboardConfig
+
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "jetson"
 UNIT = DEPLOY / "flightstack.service"
 DROPIN = DEPLOY / "flightstack.service.d" / "10-realtime.conf.example"
@@ -29,8 +31,12 @@ def test_unit_is_type_notify_with_watchdog_and_clean_stop():
     assert svc["WatchdogSec"].endswith("s") and float(svc["WatchdogSec"][:-1]) >= 1.0
     assert svc["KillSignal"] == "SIGTERM" and svc["Restart"] == "on-failure"
     assert "flightstack run --config /etc/flightstack/flightstack.toml" in svc["ExecStart"]
-    # stop timeout must cover the SIGTERM hold + landing (defaults: 1 s + up to 30 s)
-    assert float(svc["TimeoutStopSec"][:-1]) > 31
+    # the stop timeout covers the longest clean stop with the default config: braking on the planner, the SIGTERM
+    # hold, moving to a clear landing spot, the hold there and the landing
+    c = OnboardConfig()
+    longest = (c.failsafe.stop_brake_timeout_s + c.failsafe.sigterm_hold_s + c.mission.land_relocate_timeout_s
+               + c.mission.land_hold_s + c.mission.land_timeout_s)
+    assert float(svc["TimeoutStopSec"][:-1]) > longest, longest
     assert cp["Install"]["WantedBy"] == "multi-user.target"
 
 

@@ -222,6 +222,10 @@ def test_sitl_crash_restart_in_air_resumes_without_rearming_then_sigterm_lands(t
     wall or drifted up over it), and one CI run hit the wall at autopilot t = 8.3 s, inside that crash window
     (its output does not show on which side of the crash). That is the documented uncovered case, a link loss at
     flight speed, not the restart logic this test is about.
+
+    The SIGTERM comes while the resumed flight speeds towards the wall (1.0-4.6 m/s in 16 runs), so it also
+    covers the stop request's braking on the planner: with the bare hold it had before, the vehicle overshot
+    into the wall in 2 of 5 runs.
     """
     r = fly(tmp_path, "restart@1.5", "sigterm@1.5", overrides={"failsafe.on_restart_in_air": "resume"},
             autopilot_args=["--failsafe-hold", "30"])
