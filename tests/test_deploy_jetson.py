@@ -34,7 +34,7 @@ def test_unit_is_type_notify_with_watchdog_and_clean_stop():
     # the stop timeout covers the longest clean stop with the default config: braking on the planner, the SIGTERM
     # hold, moving to a clear landing spot, the hold there and the landing
     c = OnboardConfig()
-    longest = (c.failsafe.stop_brake_timeout_s + c.failsafe.sigterm_hold_s + c.mission.land_relocate_timeout_s
+    longest = (c.failsafe.brake_timeout_s + c.failsafe.sigterm_hold_s + c.mission.land_relocate_timeout_s
                + c.mission.land_hold_s + c.mission.land_timeout_s)
     assert float(svc["TimeoutStopSec"][:-1]) > longest, longest
     assert cp["Install"]["WantedBy"] == "multi-user.target"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 from hypothesis import given, settings
@@ -372,18 +373,21 @@ def test_sigterm_in_track_holds_then_lands():
 
 def test_sigterm_at_speed_brakes_on_the_planner_then_holds_where_it_stopped_then_lands():
     """At speed a bare hold overshoots (SITL: 1.3 m from 2.9 m/s, into the wall): the planner keeps running with a
-    hold reference at the request's position until the vehicle is slow; the hold then starts where it is."""
+    reference that holds the vehicle's current position (re-anchored every tick, at the request's yaw) until the
+    vehicle is slow; the hold then starts where it is."""
     s = Sim(cfg(failsafe={"sigterm_hold_s": 1.0}))
     s.fly_to_track()
-    s.set(pos_enu_m=(0.0, 3.5, 1.6), speed_mps=2.9, plan_ok=True)
+    s.set(pos_enu_m=(0.0, 3.5, 1.6), speed_mps=2.9, plan_ok=True, yaw_rad=0.3)
     d = s.step(stop_requests=1)
     assert d.phase == Phase.FAILSAFE and d.fault == Fault.STOP_REQUESTED
     assert d.stream == "plan" and d.run_planner and d.clock_running and d.setpoint is None
     assert d.hold_reference.pos_enu_m == (0.0, 3.5, 1.6) and d.hold_reference.vel_enu_mps == (0.0, 0.0, 0.0)
-    assert "brake on the planner back to (0.00, 3.50, 1.60) from 2.9 m/s" in s.sm.transitions[-1][3]
-    for k, v in enumerate((2.0, 1.2, 0.6, 0.3)):  # braking, past the request's position and back
-        d = s.step(pos_enu_m=(0.0, 3.9 + 0.1 * k, 1.8), speed_mps=v)
-        assert d.stream == "plan" and d.hold_reference.pos_enu_m == (0.0, 3.5, 1.6), (k, d)
+    assert d.hold_reference.yaw_rad == 0.3
+    assert "brake on the planner from 2.9 m/s at (0.00, 3.50, 1.60)" in s.sm.transitions[-1][3]
+    for k, v in enumerate((2.0, 1.2, 0.6, 0.3)):  # braking: the reference follows the vehicle, the yaw stays
+        d = s.step(pos_enu_m=(0.0, 3.9 + 0.1 * k, 1.8), speed_mps=v, yaw_rad=0.5)
+        assert d.stream == "plan" and d.hold_reference.pos_enu_m == (0.0, 3.9 + 0.1 * k, 1.8), (k, d)
+        assert d.hold_reference.yaw_rad == 0.3
     assert ("land",) not in s.commands
     d = s.step(pos_enu_m=(0.0, 4.1, 1.8), speed_mps=0.1)
     assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 4.1, 1.8) and not d.run_planner
@@ -400,17 +404,17 @@ def test_sigterm_at_speed_brakes_on_the_planner_then_holds_where_it_stopped_then
 
 @pytest.mark.parametrize("case", ["slow", "off", "timeout", "telemetry", "bad_plans", "second_stop", "pilot"])
 def test_sigterm_braking_ends_or_is_skipped(case):
-    fs = {"sigterm_hold_s": 1.0, "stop_brake_timeout_s": 1.0 if case == "timeout" else 4.0}
+    fs = {"sigterm_hold_s": 1.0, "brake_timeout_s": 1.0 if case == "timeout" else 4.0}
     if case == "off":
-        fs["stop_brake"] = False
+        fs["brake_on_stop"] = False
     s = Sim(cfg(failsafe=fs))
     s.fly_to_track()
     s.set(pos_enu_m=(0.0, 3.5, 1.6), speed_mps=0.4 if case == "slow" else 2.0, plan_ok=True)
     d = s.step(stop_requests=1)
-    if case in ("slow", "off"):  # below stop_brake_min_speed_mps (0.5), or switched off: the bare hold at once
+    if case in ("slow", "off"):  # below brake_min_speed_mps (0.5), or switched off: the bare hold at once
         assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 3.5, 1.6) and d.hold_reference is None
         return
-    assert d.stream == "plan" and d.hold_reference is not None
+    assert d.stream == "plan" and d.hold_reference is not None and not d.freeze_obstacles  # the data is fresh
     if case == "timeout":
         d = s.step(10, pos_enu_m=(0.0, 3.7, 1.6), speed_mps=1.0)
         assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 3.7, 1.6)
@@ -441,11 +445,67 @@ def test_sigterm_braking_ends_or_is_skipped(case):
     assert d.phase == Phase.LAND
 
 
-def test_stop_brake_config_needs_settle_below_min_speed():
-    with pytest.raises(ConfigError, match=r"failsafe.stop_brake_settle_speed_mps: 0.5 must be below "
-                                          r"failsafe.stop_brake_min_speed_mps \(0.5\)"):
-        cfg(failsafe={"stop_brake_settle_speed_mps": 0.5})
-    assert cfg(failsafe={"stop_brake": False, "stop_brake_settle_speed_mps": 0.5}).failsafe.stop_brake is False
+@pytest.mark.parametrize("case", ["back", "settle", "off", "pilot", "link", "land"])
+def test_stale_obstacles_at_speed_brake_among_the_last_obstacles_then_hold_and_recover(case):
+    fs = {"recover_after_s": 1.0}
+    if case == "off":
+        fs["brake_on_stale_obstacles"] = False
+    if case == "land":
+        fs["action"] = "land"
+    s = Sim(cfg(failsafe=fs))
+    s.fly_to_track()
+    s.set(pos_enu_m=(0.0, 4.6, 2.3), speed_mps=2.6, plan_ok=True)
+    d = s.step(obstacles_ok=False)
+    if case == "land":  # failsafe.action = 'land' lands at once (checked spot, held first), no braking
+        assert d.phase == Phase.LAND and d.stream == "hold" and d.hold_reference is None
+        return
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.STALE_OBSTACLES
+    if case == "off":
+        assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 4.6, 2.3) and not d.freeze_obstacles
+        return
+    assert d.stream == "plan" and d.run_planner and d.freeze_obstacles and d.clock_running
+    assert d.hold_reference.pos_enu_m == (0.0, 4.6, 2.3)
+    assert "stale: brake on the planner from 2.6 m/s at (0.00, 4.60, 2.30) among the last plan's obstacles" \
+        in s.sm.transitions[-1][3]
+    d = s.step(2, pos_enu_m=(0.0, 4.9, 2.4), speed_mps=1.0)
+    assert d.stream == "plan" and d.freeze_obstacles
+    if case == "pilot":  # the pilot takes over: we stop commanding, but a stale feed does not end the process
+        d = s.step(offboard=False, mode="posctl")
+        assert d.fault == Fault.PILOT_OVERRIDE and d.stream == "none" and d.exit_code is None
+        return
+    if case == "link":  # (a stop request meanwhile keeps braking, among the last obstacles)
+        d = s.step(stop_requests=1)
+        assert d.fault == Fault.STOP_REQUESTED and d.stream == "plan" and d.freeze_obstacles
+        assert d.hold_reference.pos_enu_m == (0.0, 4.9, 2.4)
+        d = s.step(link_ok=False)
+        assert d.stream == "hold" and not d.run_planner and d.hold_reference is None
+        assert any("braking ended" in e and "link or telemetry lost" in e for e in d.events), d.events
+        return
+    if case == "back":  # the data is back: braking goes on until slow, among the source's obstacles again
+        d = s.step(obstacles_ok=True, pos_enu_m=(0.0, 5.0, 2.4), speed_mps=0.6)
+        assert d.stream == "plan" and d.hold_reference is not None and not d.freeze_obstacles
+        d = s.step(speed_mps=0.1)
+        assert any("stale_obstacles: braking ended after 0.4 s (0.10 m/s); holding at (0.00, 5.00, 2.40)"
+                   in e for e in d.events), d.events
+    else:
+        d = s.step(pos_enu_m=(0.0, 5.0, 2.4), speed_mps=0.1)
+        assert any("(0.10 m/s); holding at" in e for e in d.events), d.events
+        d = s.step(5)
+        assert d.phase == Phase.FAILSAFE and d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 5.0, 2.4)
+        d = s.step(obstacles_ok=True)
+    assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 5.0, 2.4) and d.hold_reference is None
+    d = s.step(12)  # cleared for recover_after_s: tracking again
+    assert d.phase == Phase.TRACK and d.stream == "plan" and d.hold_reference is None and not d.freeze_obstacles
+
+
+def test_brake_config_needs_settle_below_min_speed():
+    with pytest.raises(ConfigError, match=r"failsafe.brake_settle_speed_mps: 0.5 must be below "
+                                          r"failsafe.brake_min_speed_mps \(0.5\)"):
+        cfg(failsafe={"brake_settle_speed_mps": 0.5})
+    with pytest.raises(ConfigError, match="brake_settle_speed_mps"):  # either braking needs it
+        cfg(failsafe={"brake_on_stop": False, "brake_settle_speed_mps": 0.5})
+    off = cfg(failsafe={"brake_on_stop": False, "brake_on_stale_obstacles": False, "brake_settle_speed_mps": 0.5})
+    assert off.failsafe.brake_on_stop is False and off.failsafe.brake_on_stale_obstacles is False
 
 
 def test_sigterm_handback_sets_hold_mode_and_exits():
@@ -510,7 +570,7 @@ obs_strategy = st.fixed_dictionaries({
     "offboard": st.booleans(), "autopilot_hold": st.booleans(), "landing": st.booleans(),
     "obstacles_ok": st.booleans(), "plan_ok": st.sampled_from([None, True, False]),
     "goal_reached": st.booleans(), "stop_requests": st.sampled_from([0, 0, 0, 0, 1, 2]),
-    "z": st.floats(0.0, 3.0),
+    "z": st.floats(0.0, 3.0), "speed_mps": st.sampled_from([None, 0.0, 0.1, 1.0, 3.0]),
 })
 
 
@@ -543,12 +603,18 @@ def test_invariants_under_random_observations(seq, start, restart):
             assert d.stream in ("none", "hold", "plan")
             if d.stream == "hold":
                 assert d.setpoint is not None
+            if d.hold_reference is not None:  # braking: planning, streaming the plans, towards a finite hold
+                assert d.stream == "plan" and d.run_planner and d.phase == Phase.FAILSAFE
+                assert d.fault in (Fault.STOP_REQUESTED, Fault.STALE_OBSTACLES), d.fault
+                assert all(math.isfinite(v) for v in d.hold_reference.pos_enu_m)
+            assert not d.freeze_obstacles or d.hold_reference is not None
             if d.exit_code is not None:
                 assert sm.phase == Phase.DONE
                 return
     if stop_seen is not None:
         # a stop request finishes within hold + handback/land budget (when it keeps being observed)
-        assert t - stop_seen <= 1.0 + 3.0 + 30.0 + 3.5 + 1.0 or sm.phase == Phase.DONE
+        # (plus braking on the planner first, at most brake_timeout_s)
+        assert t - stop_seen <= 4.0 + 1.0 + 3.0 + 30.0 + 3.5 + 1.0 or sm.phase == Phase.DONE
 
 
 def test_never_arms_when_telemetry_is_stale_or_the_vehicle_reports_airborne():

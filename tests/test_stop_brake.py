@@ -28,17 +28,18 @@ def test_hold_reference_holds_position_and_yaw_at_zero_velocity():
 
 def test_planner_brakes_to_the_hold_reference_in_front_of_the_wall_without_touching_it():
     """The SITL case: 2.9 m/s north and 2 m/s up, 1.4 m in front of the wall's face (y 4.85, top at 2 m). Flying the
-    planner's own model in receding horizon towards holding at the request's position, every plan and the flown
-    path stay clear of the wall, the vehicle stops and ends near that position."""
+    planner's own model in receding horizon towards holding where it is (as the loop does), every plan and the flown
+    path stay clear of the wall and the vehicle stops where the braking took it (measured: 1.1 m on, at 2.4 m,
+    within 1 s)."""
     sc = make_scenario("wall", 0)
     planner = make_planner("scale_admm", budget_s=30.0)
     p0 = np.array([0.0, 3.45, 1.58])
-    ref = hold_reference(TrajectorySetpoint.hold(p0, 0.0), 0.0)
     s = np.zeros(9)
     s[0:3], s[3:6] = p0, (0.0, 2.9, 2.0)
     parts = quadrotor_body()
     flown, t = [s.copy()], 0.0
-    for _ in range(30):
+    for _ in range(30):  # the onboard loop's reference: hold where the vehicle is now (re-anchored every tick)
+        ref = hold_reference(TrajectorySetpoint.hold(s[0:3], 0.0), t)
         plan = planner.plan(VehicleState(t, s[0:3].copy(), s[3:6].copy(), s[6:9].copy()), ref, sc.obstacles)
         assert np.isfinite(plan.min_alpha) and plan.min_alpha >= 1.0, plan.message
         s = planner.model.step(torch.tensor(s), torch.tensor(plan.inputs[0])).numpy()
@@ -49,5 +50,34 @@ def test_planner_brakes_to_the_hold_reference_in_front_of_the_wall_without_touch
     alpha = min_scale_batch(parts, list(sc.obstacles), R, flown[:, 0:3])
     assert alpha.min() >= 1.0, alpha.min()
     assert np.linalg.norm(flown[-1, 3:6]) < 0.2, flown[-1]
-    assert np.linalg.norm(flown[-1, 0:3] - p0) < 0.5, flown[-1]
     assert flown[:, 1].max() < 4.85 - 0.2  # it never passed the wall's face (nor went over it)
+    assert flown[:, 1].max() - flown[-1, 1] < 0.1  # it stopped where braking took it, it did not fly back
+    assert np.linalg.norm(flown[-1, 0:3] - p0) < 1.5, flown[-1]
+
+
+def test_run_planner_brakes_among_the_last_plans_obstacles_when_the_data_is_stale():
+    """``freeze_obstacles``: the source may have dropped obstacles (an expired ``ttl_s``), so braking under stale
+    data plans among the obstacles of the last applied plan; with fresh data it asks the source again."""
+    import time
+
+    from flightstack.link.commander import VehicleTelemetry
+    from flightstack.onboard.config import config_from_dict
+    from flightstack.onboard.loop import OnboardProcess, StaticObstacles
+    from flightstack.onboard.mission import mission_from_scenario
+
+    sc = make_scenario("wall", 0)
+    proc = OnboardProcess(config_from_dict({"mission": {"start": "auto"}}), mission=mission_from_scenario(sc),
+                          planner=make_planner("scale_admm", budget_s=30.0))
+    proc.obstacle_source = StaticObstacles(list(sc.obstacles))
+    tel = VehicleTelemetry(stamp_s=time.monotonic(), pos_enu_m=np.array([0.0, 3.45, 1.58]),
+                           vel_enu_mps=np.array([0.0, 2.9, 2.0]), quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]))
+    proc.clock.start(0.0)
+    proc.run_planner(tel, send=False)
+    assert proc.plan is not None and len(proc._plan_obstacles) == len(sc.obstacles) == 1
+    proc.obstacle_source = StaticObstacles([])  # the wall dropped out of the (stale) data
+    hold = TrajectorySetpoint.hold(np.array([0.0, 3.45, 1.58]), 0.0)
+    proc.run_planner(tel, send=False, hold_at=hold, freeze_obstacles=True)
+    assert proc.plan_records[-1]["applied"] and len(proc._plan_obstacles) == 1  # still planned around the wall
+    assert proc.plan.min_alpha >= 1.0 and np.all(proc.plan.states[:, 1] < 4.85 - 0.2)
+    proc.run_planner(tel, send=False, hold_at=hold)
+    assert proc.plan_records[-1]["applied"] and proc._plan_obstacles == []  # fresh data: the source's (none)

@@ -127,13 +127,15 @@ class FailsafeConfig:
                                 doc="process started while the vehicle flies: never re-arm or take off")
     on_sigterm: str = _f("land", choices=("land", "handback"))
     sigterm_hold_s: float = _f(1.0, lo=0.0)
-    stop_brake: bool = _f(True, doc="a stop request at speed brakes on the planner (around obstacles) back to where it "
-                                    "came, then holds; a bare hold there overshoots (SITL: 1.3 m from 2.9 m/s)")
-    stop_brake_min_speed_mps: float = _f(0.5, lo=0.0, hi=50.0, doc="brake on the planner from this speed up")
-    stop_brake_settle_speed_mps: float = _f(0.2, lo=0.0, lo_open=True, hi=50.0,
-                                            doc="braking ends below this speed: hold where the vehicle is")
-    stop_brake_timeout_s: float = _f(4.0, lo=0.0, lo_open=True, hi=60.0,
-                                     doc="braking ends after this long at the latest: hold where the vehicle is")
+    brake_on_stop: bool = _f(True, doc="a stop request at speed brakes on the planner (around obstacles) back to where "
+                                       "it came, then holds; a bare hold there overshoots (SITL: 1.3 m from 2.9 m/s)")
+    brake_on_stale_obstacles: bool = _f(True, doc="stale obstacle data at speed: the same braking, among the obstacles "
+                                                  "of the last plan")
+    brake_min_speed_mps: float = _f(0.5, lo=0.0, hi=50.0, doc="brake on the planner from this speed up")
+    brake_settle_speed_mps: float = _f(0.2, lo=0.0, lo_open=True, hi=50.0,
+                                       doc="braking ends below this speed: hold where the vehicle is")
+    brake_timeout_s: float = _f(4.0, lo=0.0, lo_open=True, hi=60.0,
+                                doc="braking ends after this long at the latest: hold where the vehicle is")
     link_loss_guard: bool = _f(True, doc="cut the setpoints' velocity/acceleration feed-forward where the autopilot, "
                                          "flying the last setpoint after a link loss, would drift into an obstacle")
     link_loss_drift_vel_s: float = _f(1.0, lo=0.0, hi=10.0,
@@ -251,9 +253,9 @@ def _validate_cross(cfg: OnboardConfig) -> None:
         if not ep.startswith(("tcp/", "udp/", "unixsock-stream/")):
             raise ConfigError(f"obstacles endpoints: {ep!r} is not a Zenoh endpoint (expected e.g. tcp/127.0.0.1:7447)")
     fs = cfg.failsafe
-    if fs.stop_brake and fs.stop_brake_settle_speed_mps >= fs.stop_brake_min_speed_mps:
-        raise ConfigError(f"failsafe.stop_brake_settle_speed_mps: {fs.stop_brake_settle_speed_mps} must be below "
-                          f"failsafe.stop_brake_min_speed_mps ({fs.stop_brake_min_speed_mps})")
+    if (fs.brake_on_stop or fs.brake_on_stale_obstacles) and fs.brake_settle_speed_mps >= fs.brake_min_speed_mps:
+        raise ConfigError(f"failsafe.brake_settle_speed_mps: {fs.brake_settle_speed_mps} must be below "
+                          f"failsafe.brake_min_speed_mps ({fs.brake_min_speed_mps})")
     if not cfg.vehicle.name or "/" in cfg.vehicle.name or "*" in cfg.vehicle.name:
         raise ConfigError(f"vehicle.name: {cfg.vehicle.name!r}: expected a non-empty name without '/' or '*'")
 

@@ -563,11 +563,14 @@ class OnboardProcess:
         return spot
 
     # -- planning --------------------------------------------------------------------------------------
-    def run_planner(self, tel: Any, *, send: bool = True, hold_at: TrajectorySetpoint | None = None) -> None:
+    def run_planner(self, tel: Any, *, send: bool = True, hold_at: TrajectorySetpoint | None = None,
+                    freeze_obstacles: bool = False) -> None:
         """Plan from the latest state; hand a usable plan to the streamer when ``send``.
 
         ``hold_at``: plan towards holding there (its position and yaw, zero velocity) instead of following the
-        mission's reference (braking after a stop request)."""
+        mission's reference (braking after a stop request or stale obstacle data). ``freeze_obstacles``: plan among
+        the obstacles of the last applied plan (stale data: the source may have dropped expired ones) instead of
+        the source's current ones."""
         if not (np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz))):
             return
         t_state = self.clock.at(tel.stamp_s if math.isfinite(tel.stamp_s) else time.monotonic())
@@ -576,7 +579,8 @@ class OnboardProcess:
                              rpy_rad=rpy_from_quat_wxyz(tel.quat_wxyz))
         # bus (wall) time of the state: other vehicles' plans are placed on our planner time axis by it
         wall_state = time.time() - (time.monotonic() - tel.stamp_s) if math.isfinite(tel.stamp_s) else time.time()
-        obstacles = self.planner_obstacles(t_state, wall_state)
+        frozen = freeze_obstacles and self.plan is not None
+        obstacles = list(self._plan_obstacles) if frozen else self.planner_obstacles(t_state, wall_state)
         w0 = time.perf_counter()
         plan, err = None, ""
         try:
@@ -721,7 +725,8 @@ class OnboardProcess:
         d = self.sm.step(obs)
         self.apply(d, obs)
         if d.run_planner and d.exit_code is None:
-            self.run_planner(tel, send=d.stream == "plan", hold_at=d.hold_reference)
+            self.run_planner(tel, send=d.stream == "plan", hold_at=d.hold_reference,
+                             freeze_obstacles=d.freeze_obstacles)
         ended = time.monotonic()
         if self.sm.phase in (Phase.TRACK, Phase.FAILSAFE, Phase.TAKEOFF, Phase.LAND):
             self.stats.record(scheduled, started, ended)

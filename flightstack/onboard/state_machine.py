@@ -13,9 +13,11 @@ Rules it enforces:
 - Transient faults (telemetry timeout, planner fallbacks, stale obstacles, link loss) hold position and,
   if configured, resume tracking once the fault has been clear for ``recover_after_s``.
 - A stop request (SIGTERM) in the air holds for ``sigterm_hold_s``, then lands or hands back. At speed
-  (``stop_brake``) it first keeps the planner running with a hold reference at the position where the request
-  came (``Decision.hold_reference``): the MPC brakes around the obstacles, and the hold starts where the vehicle
-  is once it is slow. A bare position hold at speed overshoots by metres and can meet what the plan avoided.
+  (``brake_on_stop``) it first keeps the planner running with a reference that holds the vehicle's current
+  position (``Decision.hold_reference``, re-anchored every tick): the MPC brakes around the obstacles, and the
+  hold starts where the vehicle is once it is slow. A bare position hold at speed overshoots by metres and can
+  meet what the plan avoided. Stale obstacle data at speed (``brake_on_stale_obstacles``) brakes the same way,
+  among the last plan's obstacles (``Decision.freeze_obstacles``), before its hold.
 - Landing descends straight down: when a ``landing_spot`` function is given (the loop passes
   :func:`flightstack.planners.landing.find_landing_spot` over the current obstacles) and the column below is
   blocked, the vehicle first moves at its altitude to the clear spot it returns, then lands there.
@@ -109,12 +111,18 @@ class Decision:
     run_planner: bool = False
     # for run_planner: plan towards holding here (position, yaw; zero velocity) instead of the mission's reference
     hold_reference: TrajectorySetpoint | None = None
+    freeze_obstacles: bool = False  # for run_planner: plan among the obstacles of the last applied plan (stale data)
     clock_running: bool = False
     mission_start: str | None = None  # "zero" | "nearest": (re)start the mission clock
     commands: list[tuple] = field(default_factory=list)  # ("set_mode", "offboard"|"hold"|"land"), ("arm",),
     #                                                    ("takeoff", alt_m), ("land",)
     events: list[str] = field(default_factory=list)
     exit_code: int | None = None  # set: the process should exit now
+
+
+def _brake_text(obs: Observation) -> str:
+    p = obs.pos_enu_m or (math.nan, math.nan, math.nan)
+    return f"brake on the planner from {obs.speed_mps or 0.0:.1f} m/s at ({', '.join(f'{v:.2f}' for v in p)})"
 
 
 class MissionStateMachine:
@@ -178,17 +186,33 @@ class MissionStateMachine:
             return self._hold_sp
         return TrajectorySetpoint.hold(obs.pos_enu_m, obs.yaw_rad)
 
+    def _can_brake(self, obs: Observation, enabled: bool) -> bool:
+        """Braking on the planner applies: switched on, from TRACK, link and telemetry up, at speed."""
+        return (enabled and self.phase == Phase.TRACK and obs.telemetry_ok and obs.link_ok
+                and obs.pos_enu_m is not None and obs.speed_mps is not None
+                and obs.speed_mps >= self.cfg.failsafe.brake_min_speed_mps)
+
+    def _start_braking(self, obs: Observation) -> None:
+        """Brake on the planner towards holding at the current hold setpoint (set by the caller)."""
+        self._brake_ref, self._brake_since, self._brake_bad_plans = self._hold_sp, obs.now_s, 0
+
     def _braking(self, d: Decision, obs: Observation) -> bool:
-        """After a stop request at speed: plan towards holding at ``_brake_ref`` (the MPC brakes around the
-        obstacles) until the vehicle is slow, the braking times out, or the link, telemetry or plans fail; then
-        the ``sigterm_hold_s`` hold starts where the vehicle is. True while braking (``d`` is set up for it) or when
-        the pilot took over meanwhile (the process ends: the request was to stop)."""
+        """After a stop request or stale obstacle data at speed: plan towards holding where the vehicle is (the MPC
+        brakes around the obstacles; while the data is stale among the last plan's obstacles) until the vehicle is
+        slow, the braking times out, or the link, telemetry or plans fail; then the fault's usual hold starts where
+        the vehicle is (its timers, and a recovery's ``recover_after_s``, count from there). True while braking
+        (``d`` is set up for it) or when the pilot took over meanwhile (a stop request then ends the process, as
+        asked)."""
         fs = self.cfg.failsafe
-        if obs.link_ok and self._own_offboard and not obs.offboard:  # the pilot took over: stop as asked
+        stop = self.fault == Fault.STOP_REQUESTED
+        if obs.link_ok and self._own_offboard and not obs.offboard:  # the pilot took over
             self._brake_ref = None
-            self._own_offboard = False
-            self._finish(d, obs, EXIT_OK, f"stopped on request (mode changed to {obs.mode or '?'} while braking: "
-                         "pilot has control)")
+            if stop:
+                self._own_offboard = False
+                self._finish(d, obs, EXIT_OK, f"stopped on request (mode changed to {obs.mode or '?'} while "
+                             "braking: pilot has control)")
+            else:
+                self._pilot_check(d, obs)
             return True
         if obs.plan_ok is True:
             self._brake_bad_plans = 0
@@ -198,22 +222,27 @@ class MissionStateMachine:
         why = ""
         if not (obs.link_ok and obs.telemetry_ok and obs.in_air and obs.pos_enu_m is not None):
             why = "link or telemetry lost"
-        elif obs.speed_mps is not None and obs.speed_mps < fs.stop_brake_settle_speed_mps:
+        elif obs.speed_mps is not None and obs.speed_mps < fs.brake_settle_speed_mps:
             why = f"{obs.speed_mps:.2f} m/s"
-        elif elapsed >= fs.stop_brake_timeout_s:
-            why = f"still {obs.speed_mps:.2f} m/s after {fs.stop_brake_timeout_s:g} s" if obs.speed_mps is not None \
-                else f"{fs.stop_brake_timeout_s:g} s"
+        elif elapsed >= fs.brake_timeout_s:
+            why = f"still {obs.speed_mps:.2f} m/s after {fs.brake_timeout_s:g} s" if obs.speed_mps is not None \
+                else f"{fs.brake_timeout_s:g} s"
         elif self._brake_bad_plans >= self.cfg.planner.max_fallback_plans:
             why = f"{self._brake_bad_plans} consecutive fallback or unsafe plans"
         if not why:
             d.stream, d.run_planner, d.clock_running = "plan", True, True
-            d.hold_reference = self._brake_ref
+            # stop where it is now, at the request's yaw: re-anchored every tick, so the plan never flies back to
+            # where braking began (with a fixed anchor it flew back over the wall it had just crossed)
+            d.hold_reference = TrajectorySetpoint.hold(obs.pos_enu_m, self._brake_ref.yaw_rad)
+            d.freeze_obstacles = not obs.obstacles_ok  # stale data: the source may have dropped expired ones
             return True
         self._brake_ref = None
         self._hold_sp = self._hold_here(obs)
-        self.entered_s = obs.now_s  # the sigterm_hold_s hold counts from here
+        self.entered_s = obs.now_s  # the hold (sigterm_hold_s, hold_timeout_s) counts from here
+        self._clear_since = None
         where = "" if obs.pos_enu_m is None else f" at ({', '.join(f'{v:.2f}' for v in obs.pos_enu_m)})"
-        d.events.append(f"stop request: braking ended after {elapsed:.1f} s ({why}); holding{where}")
+        d.events.append(f"{'stop request' if stop else self.fault.value}: braking ended after {elapsed:.1f} s "
+                        f"({why}); holding{where}")
         return False
 
     def _elapsed(self, obs: Observation) -> float:
@@ -227,6 +256,7 @@ class MissionStateMachine:
         d.exit_code = code
 
     def _enter_failsafe(self, d: Decision, obs: Observation, fault: Fault, reason: str) -> None:
+        self._brake_ref = None  # a new fault ends any braking (the caller may start it again)
         keep_hold = fault in (Fault.LINK_LOST, Fault.TELEMETRY_TIMEOUT) and self.phase == Phase.FAILSAFE
         sp = self._hold_sp if (keep_hold and self._hold_sp is not None) else None
         self._hold_sp = sp or self._hold_here(obs)
@@ -236,6 +266,7 @@ class MissionStateMachine:
             self._start_land(d, obs, f"failsafe action 'land' ({fault.value})")
 
     def _start_land(self, d: Decision, obs: Observation, reason: str) -> None:
+        self._brake_ref = None
         self._hold_sp = self._hold_here(obs)
         self._land_cmd_s = None
         self._landed_since = None
@@ -317,15 +348,12 @@ class MissionStateMachine:
             return
         fs = self.cfg.failsafe
         self._hold_sp = self._hold_here(obs)
-        braking = (fs.stop_brake and self.phase == Phase.TRACK and obs.telemetry_ok and obs.link_ok
-                   and obs.pos_enu_m is not None and obs.speed_mps is not None
-                   and obs.speed_mps >= fs.stop_brake_min_speed_mps)
-        first = (f"brake on the planner back to ({', '.join(f'{v:.2f}' for v in obs.pos_enu_m)}) from "
-                 f"{obs.speed_mps:.1f} m/s, then " if braking else "")
+        braking = self._can_brake(obs, fs.brake_on_stop)
+        first = f"{_brake_text(obs)}, then " if braking else ""
         self._go(d, obs, Phase.FAILSAFE, f"stop requested: {first}hold {fs.sigterm_hold_s:.1f} s, then "
                  f"{fs.on_sigterm}", Fault.STOP_REQUESTED)
         if braking:  # the FAILSAFE handler, run next in this step, sets up the braking
-            self._brake_ref, self._brake_since, self._brake_bad_plans = self._hold_sp, obs.now_s, 0
+            self._start_braking(obs)
 
     # -- phases ---------------------------------------------------------------------------------------
     def _phase_wait_link(self, d: Decision, obs: Observation) -> None:
@@ -495,7 +523,13 @@ class MissionStateMachine:
         if self._common_faults(d, obs):
             return
         if not obs.obstacles_ok:
-            self._enter_failsafe(d, obs, Fault.STALE_OBSTACLES, "obstacle data is stale")
+            braking = self._can_brake(obs, self.cfg.failsafe.brake_on_stale_obstacles)
+            self._enter_failsafe(d, obs, Fault.STALE_OBSTACLES, "obstacle data is stale"
+                                 + (f": {_brake_text(obs)} among the last plan's obstacles" if braking else ""))
+            if braking and self.phase == Phase.FAILSAFE:  # (failsafe.action = 'land' went to LAND instead)
+                self._start_braking(obs)
+                if self._braking(d, obs):
+                    return
             self._stream_hold(d)
             return
         if obs.plan_ok is True:
@@ -606,6 +640,8 @@ class MissionStateMachine:
             self._enter_failsafe(d, obs, Fault.TELEMETRY_TIMEOUT, f"position telemetry timed out (during "
                                  f"{self.fault.value})")
         if self.phase != Phase.FAILSAFE:
+            return
+        if self._brake_ref is not None and self.fault == Fault.STALE_OBSTACLES and self._braking(d, obs):
             return
         self._stream_hold(d)
         if self.fault != Fault.LINK_LOST and self._pilot_check(d, obs):
