@@ -447,9 +447,7 @@ def test_sigterm_braking_ends_or_is_skipped(case):
 
 @pytest.mark.parametrize("case", ["back", "settle", "off", "pilot", "link", "land"])
 def test_stale_obstacles_at_speed_brake_among_the_last_obstacles_then_hold_and_recover(case):
-    fs = {"recover_after_s": 1.0}
-    if case == "off":
-        fs["brake_on_stale_obstacles"] = False
+    fs = {"recover_after_s": 1.0, "brake_on_stale_obstacles": case != "off"}  # opt-in
     if case == "land":
         fs["action"] = "land"
     s = Sim(cfg(failsafe=fs))
@@ -503,7 +501,7 @@ def test_brake_config_needs_settle_below_min_speed():
                                           r"failsafe.brake_min_speed_mps \(0.5\)"):
         cfg(failsafe={"brake_settle_speed_mps": 0.5})
     with pytest.raises(ConfigError, match="brake_settle_speed_mps"):  # either braking needs it
-        cfg(failsafe={"brake_on_stop": False, "brake_settle_speed_mps": 0.5})
+        cfg(failsafe={"brake_on_stop": False, "brake_on_stale_obstacles": True, "brake_settle_speed_mps": 0.5})
     off = cfg(failsafe={"brake_on_stop": False, "brake_on_stale_obstacles": False, "brake_settle_speed_mps": 0.5})
     assert off.failsafe.brake_on_stop is False and off.failsafe.brake_on_stale_obstacles is False
 
@@ -576,10 +574,12 @@ obs_strategy = st.fixed_dictionaries({
 
 @settings(max_examples=60, deadline=None)
 @given(seq=st.lists(st.tuples(obs_strategy, st.integers(1, 15)), min_size=1, max_size=25),
-       start=st.sampled_from(["auto", "pilot"]), restart=st.sampled_from(["resume", "hold"]))
-def test_invariants_under_random_observations(seq, start, restart):
+       start=st.sampled_from(["auto", "pilot"]), restart=st.sampled_from(["resume", "hold"]),
+       stale_brake=st.booleans())
+def test_invariants_under_random_observations(seq, start, restart, stale_brake):
     """Never arm or take off in the air; after a pilot override never command again; stop requests end."""
-    sm = MissionStateMachine(cfg(mission={"start": start}, failsafe={"on_restart_in_air": restart}))
+    sm = MissionStateMachine(cfg(mission={"start": start}, failsafe={"on_restart_in_air": restart,
+                                                                     "brake_on_stale_obstacles": stale_brake}))
     t = 0.0
     overridden = False
     stop_seen = None

@@ -129,8 +129,8 @@ class FailsafeConfig:
     sigterm_hold_s: float = _f(1.0, lo=0.0)
     brake_on_stop: bool = _f(True, doc="a stop request at speed brakes on the planner (around obstacles) back to where "
                                        "it came, then holds; a bare hold there overshoots (SITL: 1.3 m from 2.9 m/s)")
-    brake_on_stale_obstacles: bool = _f(True, doc="stale obstacle data at speed: the same braking, among the obstacles "
-                                                  "of the last plan")
+    brake_on_stale_obstacles: bool = _f(False, doc="stale obstacle data at speed: the same braking, among the obstacles"
+                                                   " of the last plan (opt-in: see the README's known limitations)")
     brake_min_speed_mps: float = _f(0.5, lo=0.0, hi=50.0, doc="brake on the planner from this speed up")
     brake_settle_speed_mps: float = _f(0.2, lo=0.0, lo_open=True, hi=50.0,
                                        doc="braking ends below this speed: hold where the vehicle is")
