@@ -127,8 +127,8 @@ class FailsafeConfig:
                                 doc="process started while the vehicle flies: never re-arm or take off")
     on_sigterm: str = _f("land", choices=("land", "handback"))
     sigterm_hold_s: float = _f(1.0, lo=0.0)
-    brake_on_stop: bool = _f(True, doc="a stop request at speed brakes on the planner (around obstacles) back to where "
-                                       "it came, then holds; a bare hold there overshoots (SITL: 1.3 m from 2.9 m/s)")
+    brake_on_stop: bool = _f(True, doc="a stop request at speed brakes on the planner (around obstacles), then holds "
+                                       "where it stopped; a bare hold overshoots (SITL: 1.3 m from 2.9 m/s)")
     brake_on_stale_obstacles: bool = _f(False, doc="stale obstacle data at speed: the same braking, among the obstacles"
                                                    " of the last plan (opt-in: see the README's known limitations)")
     brake_min_speed_mps: float = _f(0.5, lo=0.0, hi=50.0, doc="brake on the planner from this speed up")

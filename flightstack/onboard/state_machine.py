@@ -140,7 +140,7 @@ class MissionStateMachine:
         self.exit_code: int | None = None
         self.transitions: list[tuple[float, str, str, str]] = []  # (t, from, to, reason)
         self._hold_sp: TrajectorySetpoint | None = None
-        self._brake_ref: TrajectorySetpoint | None = None  # braking on the planner after a stop request at speed
+        self._brake_ref: TrajectorySetpoint | None = None  # braking on the planner (not None): the yaw to hold
         self._brake_since = 0.0
         self._brake_bad_plans = 0
         self._last_cmd_s: dict[str, float] = {}
@@ -193,7 +193,7 @@ class MissionStateMachine:
                 and obs.speed_mps >= self.cfg.failsafe.brake_min_speed_mps)
 
     def _start_braking(self, obs: Observation) -> None:
-        """Brake on the planner towards holding at the current hold setpoint (set by the caller)."""
+        """Start braking on the planner; ``_brake_ref`` (the hold setpoint the caller set) keeps the yaw to hold."""
         self._brake_ref, self._brake_since, self._brake_bad_plans = self._hold_sp, obs.now_s, 0
 
     def _braking(self, d: Decision, obs: Observation) -> bool:
