@@ -120,9 +120,12 @@ class Decision:
     exit_code: int | None = None  # set: the process should exit now
 
 
+def _pos_text(pos_enu_m: tuple[float, float, float] | None) -> str:
+    return "(?)" if pos_enu_m is None else f"({', '.join(f'{v:.2f}' for v in pos_enu_m)})"
+
+
 def _brake_text(obs: Observation) -> str:
-    p = obs.pos_enu_m or (math.nan, math.nan, math.nan)
-    return f"brake on the planner from {obs.speed_mps or 0.0:.1f} m/s at ({', '.join(f'{v:.2f}' for v in p)})"
+    return f"brake on the planner from {obs.speed_mps or 0.0:.1f} m/s at {_pos_text(obs.pos_enu_m)}"
 
 
 class MissionStateMachine:
@@ -140,7 +143,7 @@ class MissionStateMachine:
         self.exit_code: int | None = None
         self.transitions: list[tuple[float, str, str, str]] = []  # (t, from, to, reason)
         self._hold_sp: TrajectorySetpoint | None = None
-        self._brake_ref: TrajectorySetpoint | None = None  # braking on the planner (not None): the yaw to hold
+        self._brake_yaw_rad: float | None = None  # braking on the planner (not None): the yaw it holds
         self._brake_since = 0.0
         self._brake_bad_plans = 0
         self._last_cmd_s: dict[str, float] = {}
@@ -193,8 +196,8 @@ class MissionStateMachine:
                 and obs.speed_mps >= self.cfg.failsafe.brake_min_speed_mps)
 
     def _start_braking(self, obs: Observation) -> None:
-        """Start braking on the planner; ``_brake_ref`` (the hold setpoint the caller set) keeps the yaw to hold."""
-        self._brake_ref, self._brake_since, self._brake_bad_plans = self._hold_sp, obs.now_s, 0
+        """Start braking on the planner, holding the yaw the vehicle has now."""
+        self._brake_yaw_rad, self._brake_since, self._brake_bad_plans = obs.yaw_rad, obs.now_s, 0
 
     def _braking(self, d: Decision, obs: Observation) -> bool:
         """After a stop request or stale obstacle data at speed: plan towards holding where the vehicle is (the MPC
@@ -206,7 +209,7 @@ class MissionStateMachine:
         fs = self.cfg.failsafe
         stop = self.fault == Fault.STOP_REQUESTED
         if obs.link_ok and self._own_offboard and not obs.offboard:  # the pilot took over
-            self._brake_ref = None
+            self._brake_yaw_rad = None
             if stop:
                 self._own_offboard = False
                 self._finish(d, obs, EXIT_OK, f"stopped on request (mode changed to {obs.mode or '?'} while "
@@ -233,14 +236,14 @@ class MissionStateMachine:
             d.stream, d.run_planner, d.clock_running = "plan", True, True
             # stop where it is now, at the request's yaw: re-anchored every tick, so the plan never flies back to
             # where braking began (with a fixed anchor it flew back over the wall it had just crossed)
-            d.hold_reference = TrajectorySetpoint.hold(obs.pos_enu_m, self._brake_ref.yaw_rad)
+            d.hold_reference = TrajectorySetpoint.hold(obs.pos_enu_m, self._brake_yaw_rad)
             d.freeze_obstacles = not obs.obstacles_ok  # stale data: the source may have dropped expired ones
             return True
-        self._brake_ref = None
+        self._brake_yaw_rad = None
         self._hold_sp = self._hold_here(obs)
         self.entered_s = obs.now_s  # the hold (sigterm_hold_s, hold_timeout_s) counts from here
         self._clear_since = None
-        where = "" if obs.pos_enu_m is None else f" at ({', '.join(f'{v:.2f}' for v in obs.pos_enu_m)})"
+        where = "" if obs.pos_enu_m is None else f" at {_pos_text(obs.pos_enu_m)}"
         d.events.append(f"{'stop request' if stop else self.fault.value}: braking ended after {elapsed:.1f} s "
                         f"({why}); holding{where}")
         return False
@@ -256,7 +259,7 @@ class MissionStateMachine:
         d.exit_code = code
 
     def _enter_failsafe(self, d: Decision, obs: Observation, fault: Fault, reason: str) -> None:
-        self._brake_ref = None  # a new fault ends any braking (the caller may start it again)
+        self._brake_yaw_rad = None  # a new fault ends any braking (the caller may start it again)
         keep_hold = fault in (Fault.LINK_LOST, Fault.TELEMETRY_TIMEOUT) and self.phase == Phase.FAILSAFE
         sp = self._hold_sp if (keep_hold and self._hold_sp is not None) else None
         self._hold_sp = sp or self._hold_here(obs)
@@ -266,7 +269,7 @@ class MissionStateMachine:
             self._start_land(d, obs, f"failsafe action 'land' ({fault.value})")
 
     def _start_land(self, d: Decision, obs: Observation, reason: str) -> None:
-        self._brake_ref = None
+        self._brake_yaw_rad = None
         self._hold_sp = self._hold_here(obs)
         self._land_cmd_s = None
         self._landed_since = None
@@ -612,9 +615,9 @@ class MissionStateMachine:
                 self._finish(d, obs, EXIT_HANDED_BACK, "vehicle landed and disarmed under pilot/autopilot control")
             return
         if self.fault == Fault.STOP_REQUESTED or self._stop_stage == "handback":
-            if self._stop_stage == "hold" and self._brake_ref is not None and self._braking(d, obs):
+            if self._stop_stage == "hold" and self._brake_yaw_rad is not None and self._braking(d, obs):
                 return
-            self._brake_ref = None
+            self._brake_yaw_rad = None
             self._stream_hold(d)
             if self._stop_stage == "handback" or (self._elapsed(obs) >= fs.sigterm_hold_s and fs.on_sigterm ==
                                                   "handback"):
@@ -641,7 +644,7 @@ class MissionStateMachine:
                                  f"{self.fault.value})")
         if self.phase != Phase.FAILSAFE:
             return
-        if self._brake_ref is not None and self.fault == Fault.STALE_OBSTACLES and self._braking(d, obs):
+        if self._brake_yaw_rad is not None and self.fault == Fault.STALE_OBSTACLES and self._braking(d, obs):
             return
         self._stream_hold(d)
         if self.fault != Fault.LINK_LOST and self._pilot_check(d, obs):
