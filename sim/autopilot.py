@@ -53,7 +53,7 @@ from flightstack.link import frames
 from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
 from flightstack.link.connection import MavlinkConnection
-from flightstack.planners.base import TrajectorySetpoint
+from flightstack.types import TrajectorySetpoint
 from sim.autopilot_faults import DelayLine, FaultConfig
 
 logger = logging.getLogger(__name__)

@@ -61,7 +61,7 @@ import numpy as np
 from flightstack.link import frames
 from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
-from flightstack.planners.base import TrajectorySetpoint
+from flightstack.types import TrajectorySetpoint
 
 logger = logging.getLogger(__name__)
 

@@ -128,3 +128,91 @@ def test_checker_catches_forbidden_imports(src: str):
 )
 def test_checker_allows_core_imports(src: str):
     assert not forbidden(imported_modules(src, "flightstack.planners.mod")), src
+
+
+# ---------------------------------------------------------------- adapters below the planners, no import cycle
+NO_PLANNERS = ("flightstack/link", "flightstack/bus", "sim/autopilot.py", "sim/autopilot_ardupilot.py",
+               "sim/autopilot_faults.py", "flightstack/types.py", "flightstack/rotations.py", "flightstack/params.py")
+
+
+def _files_under(rel: str) -> list[Path]:
+    p = ROOT / rel
+    return sorted(p.rglob("*.py")) if p.is_dir() else [p]
+
+
+@pytest.mark.parametrize("rel", NO_PLANNERS)
+def test_link_and_mock_autopilot_import_no_planner(rel: str):
+    """The MAVLink layer, the bus and the mock autopilots use flightstack.types, never the planners."""
+    files = _files_under(rel)
+    assert files and all(f.is_file() for f in files), rel
+    for path in files:
+        mods = imported_modules(path.read_text(encoding="utf-8"), _module_name(path), path.name == "__init__.py")
+        bad = sorted(m for m in mods if m == "flightstack.planners" or m.startswith("flightstack.planners."))
+        assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """Module -> the project modules it imports (module level and inside functions alike)."""
+    files = sorted((ROOT / "flightstack").rglob("*.py")) + sorted((ROOT / "sim").rglob("*.py"))
+    names = {_module_name(f): f for f in files}
+    graph: dict[str, set[str]] = {}
+    for name, path in names.items():
+        mods = imported_modules(path.read_text(encoding="utf-8"), name, path.name == "__init__.py")
+        deps = set()
+        for m in mods:
+            while m and m not in names:  # "pkg.mod.symbol" -> "pkg.mod"
+                m = m.rpartition(".")[0]
+            if m and m != name:
+                deps.add(m)
+        graph[name] = deps
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of ``graph`` as a list of modules (first == last), or None. Packages' ``__init__``
+    re-exports count like any import."""
+    color: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str) -> list[str] | None:
+        color[n] = 1
+        stack.append(n)
+        for d in sorted(graph.get(n, ())):
+            if color.get(d) == 1:
+                return stack[stack.index(d):] + [d]
+            if d not in color and (c := visit(d)) is not None:
+                return c
+        stack.pop()
+        color[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in color and (c := visit(n)) is not None:
+            return c
+    return None
+
+
+def test_cycle_finder_finds_a_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": set()}) is None
+
+
+def test_no_import_cycle():
+    """No module of flightstack/ or sim/ imports itself through others; a parent package importing a
+    child it re-exports is not a cycle unless the child imports the package back."""
+    graph = _module_graph()
+    for name in list(graph):  # a module depends on its parent package's __init__ only through explicit imports
+        graph[name] = {d for d in graph[name] if not name.startswith(d + ".")}
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+MAX_MODULE_LINES = 600
+
+
+@pytest.mark.parametrize("pkg", ["flightstack", "sim"])
+def test_no_module_over_600_lines(pkg: str):
+    """Modules stay small enough to read in one sitting (the restructuring's rule)."""
+    big = {str(p.relative_to(ROOT)): n for p in sorted((ROOT / pkg).rglob("*.py"))
+           if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_MODULE_LINES}
+    assert not big, f"modules over {MAX_MODULE_LINES} lines: {big}"

@@ -84,7 +84,7 @@ class PlanPublisher(_Publisher):
         super().__init__(session, vehicle, "plan")
 
     def publish(self, plan: Any, stamp_s: float) -> int:
-        """Publish a :class:`flightstack.planners.base.Plan` (or a :class:`PlanMessage`); returns the seq."""
+        """Publish a :class:`flightstack.types.Plan` (or a :class:`PlanMessage`); returns the seq."""
         if isinstance(plan, PlanMessage):
             msg = PlanMessage(self.vehicle, float(stamp_s), self.seq, plan.t0_s, plan.dt_s, plan.states,
                               plan.status, plan.min_alpha)

@@ -322,7 +322,7 @@ class PlanMessage:
 
     @staticmethod
     def from_plan(vehicle: str, plan: Any, stamp_s: float, seq: int) -> PlanMessage:
-        """From a :class:`flightstack.planners.base.Plan` (uses ``t0_s``, ``dt_s``, ``states``, ``status``)."""
+        """From a :class:`flightstack.types.Plan` (uses ``t0_s``, ``dt_s``, ``states``, ``status``)."""
         status = getattr(plan.status, "name", str(plan.status))
         ma = float(plan.min_alpha)
         return PlanMessage(vehicle, float(stamp_s), int(seq), float(plan.t0_s), float(plan.dt_s),

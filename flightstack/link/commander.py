@@ -39,7 +39,7 @@ from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
 from flightstack.link.clock import TimesyncEstimator, monotonic_ns
 from flightstack.link.connection import MavlinkConnection, mavlink_dialect
-from flightstack.planners.base import TrajectorySetpoint
+from flightstack.types import TrajectorySetpoint
 
 logger = logging.getLogger(__name__)
 

@@ -18,6 +18,15 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+from flightstack.rotations import (  # noqa: F401  (re-exported: the frame conversions' users)
+    euler_zyx_from_quat,
+    quat_from_euler_zyx,
+    quat_multiply,
+    quat_to_rotation_matrix,
+    wrap_pi,
+    yaw_from_quat,
+)
+
 # Rotation taking ENU coordinates to NED coordinates (a 180 deg turn about (1, 1, 0)/sqrt(2)).
 R_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 # Rotation taking FRD body coordinates to FLU (and back): 180 deg about x.
@@ -66,21 +75,6 @@ def frd_to_flu(v_frd: ArrayLike) -> np.ndarray:
     return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
 
 
-def quat_multiply(p: ArrayLike, q: ArrayLike) -> np.ndarray:
-    """Hamilton product ``p * q`` of (w, x, y, z) quaternions, broadcast over ``(..., 4)``."""
-    p = _as4(p, "p")
-    q = _as4(q, "q")
-    pw, px, py, pz = np.moveaxis(p, -1, 0)
-    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=-1,
-    )
 
 
 def _canonical(q: np.ndarray) -> np.ndarray:
@@ -103,11 +97,6 @@ def quat_ned_frd_to_enu_flu(q_ned_frd_wxyz: ArrayLike) -> np.ndarray:
     return _canonical(quat_multiply(quat_multiply(Q_NED_ENU, q), Q_FLU_FRD))
 
 
-def wrap_pi(angle_rad: ArrayLike) -> np.ndarray | float:
-    """Wrap to ``(-pi, pi]``."""
-    a = np.asarray(angle_rad, dtype=float)
-    w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-    return float(w) if w.ndim == 0 else w
 
 
 def yaw_enu_to_ned(yaw_enu_rad: ArrayLike) -> np.ndarray | float:
@@ -129,51 +118,8 @@ def yaw_rate_enu_to_ned(rate_enu_radps: ArrayLike) -> np.ndarray | float:
 yaw_rate_ned_to_enu = yaw_rate_enu_to_ned
 
 
-def quat_to_rotation_matrix(q_wxyz: ArrayLike) -> np.ndarray:
-    """(w, x, y, z) -> rotation matrix ``(..., 3, 3)`` (body -> world)."""
-    q = _as4(q_wxyz, "q_wxyz")
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
 
 
-def yaw_from_quat(q_wxyz: ArrayLike) -> np.ndarray | float:
-    """Heading (rotation about the world vertical axis, ZYX convention) of a body -> world quaternion.
-    Works in either convention: ENU/FLU gives yaw_enu, NED/FRD gives yaw_ned."""
-    q = _as4(q_wxyz, "q_wxyz")
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return float(yaw) if np.ndim(yaw) == 0 else yaw
 
 
-def euler_zyx_from_quat(q_wxyz: ArrayLike) -> np.ndarray:
-    """(roll, pitch, yaw) ZYX Euler angles ``(..., 3)`` of a body -> world quaternion."""
-    q = _as4(q_wxyz, "q_wxyz")
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)
 
-
-def quat_from_euler_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """(w, x, y, z) from ZYX Euler angles (yaw, then pitch, then roll)."""
-    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
-    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
-    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
-    )

@@ -8,12 +8,12 @@ default (a test checks that file parses to exactly ``OnboardConfig()``). Validat
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from flightstack.params import ParamError, build_section, param, toml_value
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -22,17 +22,14 @@ else:  # pragma: no cover - JetPack 6 ships Python 3.10
 
 
 
-class ConfigError(ValueError):
+class ConfigError(ParamError):
     """Invalid onboard configuration; the message names the key, the value and what was expected."""
 
 
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
-       choices: tuple[Any, ...] | None = None, doc: str = "") -> Any:
-    """A dataclass field with validation metadata (range, choices)."""
-    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "doc": doc}
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
-    return field(default=default, metadata=meta)
+       choices: tuple[Any, ...] | None = None, doc: str = "", unit: str = "") -> Any:
+    """A dataclass field with validation metadata (:func:`flightstack.params.param`)."""
+    return param(default, lo=lo, hi=hi, lo_open=lo_open, choices=choices, doc=doc, unit=unit)
 
 
 @dataclass(frozen=True)
@@ -188,48 +185,8 @@ SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fiel
                              if f.name != "base_dir"}  # type: ignore[misc]
 
 
-def _type_name(t: Any) -> str:
-    return {str: "a string", int: "an integer", float: "a number", bool: "true/false", list: "an array",
-            dict: "a table"}.get(t, str(t))
-
-
-def _check_value(key: str, value: Any, tp: Any, meta: dict[str, Any]) -> Any:
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected {_type_name(float)}, got {type(value).__name__} {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
-    elif tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected {_type_name(int)}, got {type(value).__name__} {value!r}")
-    elif tp in (str, bool, list, dict):
-        if not isinstance(value, tp) or (tp is not bool and isinstance(value, bool)):
-            raise ConfigError(f"{key}: expected {_type_name(tp)}, got {type(value).__name__} {value!r}")
-        if tp is list and not all(isinstance(v, str) for v in value):
-            raise ConfigError(f"{key}: expected an array of strings, got {value!r}")
-    lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
-    if choices is not None and value not in choices:
-        raise ConfigError(f"{key}: {value!r} is not one of {', '.join(repr(c) for c in choices)}")
-    if lo is not None and (value < lo or (meta.get("lo_open") and value <= lo)):
-        op = ">" if meta.get("lo_open") else ">="
-        raise ConfigError(f"{key}: {value!r} out of range (expected {op} {lo})")
-    if hi is not None and value > hi:
-        raise ConfigError(f"{key}: {value!r} out of range (expected <= {hi})")
-    return value
-
-
 def _build_section(name: str, cls: type, table: Any) -> Any:
-    if not isinstance(table, dict):
-        raise ConfigError(f"[{name}]: expected a table, got {type(table).__name__} {table!r}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in table.items():
-        if key not in fields:
-            raise ConfigError(f"unknown key '{name}.{key}' (known keys in [{name}]: {', '.join(fields)})")
-        kwargs[key] = _check_value(f"{name}.{key}", value, hints[key], dict(fields[key].metadata))
-    return cls(**kwargs)
+    return build_section(name, cls, table, ConfigError)
 
 
 def _validate_cross(cfg: OnboardConfig) -> None:
@@ -293,17 +250,7 @@ def load_config(path: str | Path) -> OnboardConfig:
 
 
 def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    return str(v)
+    return toml_value(v)
 
 
 def dumps_config(cfg: OnboardConfig) -> str:

@@ -335,7 +335,7 @@ class OBCAPlanner:
             n_lcps=0, min_alpha=min_alpha, message=message,
         )
         info.update({"ipopt_status": ipopt_status, "n_variables": sol_obj.n_x})
-        plan.info = info  # type: ignore[attr-defined]
+        plan.info = info
         if status in (PlanStatus.CONVERGED, PlanStatus.MAX_ITERATIONS, PlanStatus.FALLBACK_SHIFTED):
             self._last_plan = plan
         return plan

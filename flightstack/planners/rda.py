@@ -355,7 +355,7 @@ class RDAPlanner:
             timings_s={"dual": dual_s, "state": state_s, "multiplier": mult_s, "check": check_s, "total": total},
             n_lcps=0, min_alpha=min_alpha, message=message,
         )
-        plan.info = {"n_obstacles": M, "n_in_box": sel.n_in_box, "obstacle_keys": sel.keys,  # type: ignore[attr-defined]
+        plan.info = {"n_obstacles": M, "n_in_box": sel.n_in_box, "obstacle_keys": sel.keys,
                      "n_socps": n_socps, "socp_failures": socp_fail, "threads": self.threads}
         if not status.is_fallback or status == PlanStatus.FALLBACK_SHIFTED:
             self._last_plan = plan

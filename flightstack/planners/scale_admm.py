@@ -662,7 +662,7 @@ class ScaleADMMPlanner:
             min_alpha=float(report.min_alpha) if report is not None else -math.inf,
             message=message,
         )
-        plan.info = {  # type: ignore[attr-defined]
+        plan.info = {
             "n_obstacles": geom.M,
             "n_in_box": sel.n_in_box,
             "obstacle_keys": sel.keys,
