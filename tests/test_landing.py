@@ -1,4 +1,4 @@
-"""Landing-spot check (flightstack.planners.landing) against the exact collision test, and its use by the
+"""Landing-spot check (flightstack.onboard.landing) against the exact collision test, and its use by the
 onboard state machine before LAND."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
 from flightstack.onboard.config import config_from_dict
 from flightstack.onboard.state_machine import MissionStateMachine, Observation, Phase
-from flightstack.planners.landing import LandingSearch, find_landing_spot
+from flightstack.onboard.landing import LandingSearch, find_landing_spot
 
 WALL = Polytope.box((1.5, 0.15, 1.0), (-0.6, 5.0, 1.0), name="wall")  # sim.world's wall: top at z = 2
 SLAB = Polytope.box((8.0, 8.0, 0.1), (0.0, 0.0, 1.0), name="slab")  # a 16 m wide roof at z = 1

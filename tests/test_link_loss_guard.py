@@ -1,4 +1,4 @@
-"""flightstack.planners.link_loss_guard: feed-forward cut where a frozen setpoint (link loss) would drift into an
+"""flightstack.onboard.link_loss_guard: feed-forward cut where a frozen setpoint (link loss) would drift into an
 obstacle. Checked independently (exact alpha* along the drift), through Plan.setpoint_at, and on the simulated
 plant: the autopilot flying the last setpoint it got, then holding, as the mock PX4 does after COM_OF_LOSS_T."""
 
@@ -13,7 +13,7 @@ from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorModel
 from flightstack.planners.base import MovingObstacle, Plan, PlanStatus
-from flightstack.planners.link_loss_guard import (
+from flightstack.onboard.link_loss_guard import (
     DEFAULT_SCALES,
     DriftModel,
     drift_vectors,

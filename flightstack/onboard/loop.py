@@ -17,16 +17,11 @@ computed and interpolated in it. ``VehicleState.t_s`` is the mission time at whi
 
 from __future__ import annotations
 
-import contextlib
-import json
 import logging
 import math
-import queue
 import signal
 import threading
 import time
-from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,230 +29,40 @@ import numpy as np
 from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorModel
+from flightstack.onboard.command_worker import CommandWorker
 from flightstack.onboard.config import OnboardConfig
+from flightstack.onboard.landing import LandingSearch, LandingSpot, find_landing_spot
+from flightstack.onboard.link_loss_guard import DriftModel, plan_feedforward_scales
 from flightstack.onboard.mission import Mission, load_mission
+from flightstack.onboard.obstacle_sources import StaticObstacles, ZenohObstacles
+from flightstack.onboard.publishers import BusPublishers, open_bus_session
 from flightstack.onboard.sdnotify import SdNotifier
 from flightstack.onboard.state_machine import Decision, MissionStateMachine, Observation, Phase
 from flightstack.onboard.streamer import SetpointStreamer
+from flightstack.onboard.summary import SUMMARY_SCHEMA, process_summary, write_summary
 from flightstack.onboard.timing import LoopStats, MissionClock, PeriodicSchedule
-from flightstack.planners.base import (
-    Plan,
-    PlanStatus,
-    Reference,
-    TrajectorySetpoint,
-    VehicleState,
-    obstacle_snapshot,
-)
-from flightstack.planners.landing import LandingSearch, LandingSpot, find_landing_spot
-from flightstack.planners.link_loss_guard import DriftModel, plan_feedforward_scales
+from flightstack.plan_check import plan_problem
+from flightstack.planners.base import obstacle_snapshot
+from flightstack.planners.registry import make_planner
 from flightstack.planners.safety import PartsPack
+from flightstack.rotations import euler_zyx_from_quat
+from flightstack.types import Plan, PlanStatus, Reference, TrajectorySetpoint, VehicleState
 
 logger = logging.getLogger(__name__)
 
-SUMMARY_SCHEMA = "flightstack.onboard-summary/1"
+# Re-exported for the commands and tests that import them from here.
+__all__ = ["SUMMARY_SCHEMA", "BusPublishers", "CommandWorker", "OnboardProcess", "StaticObstacles", "ZenohObstacles",
+           "hold_reference", "make_planner_from_config", "open_bus_session", "plan_problem", "rpy_from_quat_wxyz"]
 
 
 def make_planner_from_config(name: str, options: dict[str, Any]) -> Any:
-    """``flightstack.planners.registry.make_planner(name, **options)`` (direct import while it is missing)."""
-    try:
-        from flightstack.planners.registry import make_planner
-    except ImportError:
-        make_planner = None
-    if make_planner is not None:
-        return make_planner(name, **options)
-    if name in ("scale_admm", "proposed"):  # pragma: no cover - until the registry lands
-        from flightstack.planners.scale_admm import ScaleADMMConfig, ScaleADMMPlanner
-
-        return ScaleADMMPlanner(ScaleADMMConfig(**options))
-    raise ValueError(f"planner.name: {name!r}: no planner registry available")
+    """The configured planner: ``flightstack.planners.registry.make_planner(name, **options)``."""
+    return make_planner(name, **options)
 
 
 def rpy_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
-    """ZYX Euler angles (roll, pitch, yaw) of a body FLU -> world ENU quaternion (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in np.asarray(q, float) / np.linalg.norm(q))
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.array([roll, pitch, yaw])
-
-
-def plan_problem(plan: Any, min_alpha: float) -> str | None:
-    """Why a plan must not reach the vehicle (None: usable)."""
-    if not isinstance(plan, Plan):
-        return f"not a Plan ({type(plan).__name__})"
-    try:
-        status = PlanStatus(plan.status)
-    except ValueError:
-        return f"unknown status {plan.status!r}"
-    if status == PlanStatus.FAILED:
-        return f"planner failed: {plan.message}"
-    s = np.asarray(plan.states)
-    if s.ndim != 2 or s.shape[1] != 9 or s.shape[0] < 2 or not np.all(np.isfinite(s)):
-        return f"malformed or non-finite states {s.shape}"
-    if not (math.isfinite(plan.dt_s) and plan.dt_s > 0 and math.isfinite(plan.t0_s)):
-        return f"bad timing t0={plan.t0_s} dt={plan.dt_s}"
-    ma = float(plan.min_alpha)
-    if not status.is_fallback and not math.isnan(ma) and ma < min_alpha:
-        return f"unsafe: min alpha* {ma:.3f} < {min_alpha:g}"
-    return None
-
-
-class CommandWorker:
-    """Runs blocking MAVLink commands (ACK waits) off the loop thread, one at a time, deduplicated."""
-
-    def __init__(self, execute: Callable[[tuple], str]) -> None:
-        self._execute = execute
-        self._q: queue.Queue[tuple | None] = queue.Queue()
-        self._pending: set[tuple] = set()
-        self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._run, name="command-worker", daemon=True)
-        self.results: list[tuple[float, tuple, str]] = []
-        self.last_result: dict[str, str] = {}  # per command name ("takeoff", "arm", ...): its latest result
-        self.n_failed = 0
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def submit(self, cmd: tuple) -> bool:
-        with self._lock:
-            if cmd in self._pending:
-                return False
-            self._pending.add(cmd)
-        self._q.put(cmd)
-        return True
-
-    def idle(self) -> bool:
-        with self._lock:
-            return not self._pending
-
-    def stop(self, timeout_s: float = 3.0) -> None:
-        self._q.put(None)
-        self._thread.join(timeout_s)
-
-    def _run(self) -> None:
-        while True:
-            cmd = self._q.get()
-            if cmd is None:
-                return
-            try:
-                result = self._execute(cmd)
-            except Exception as exc:  # noqa: BLE001 - a failed command is reported, never fatal
-                self.n_failed += 1
-                result = f"failed: {type(exc).__name__}: {exc}"
-                logger.warning("command %s %s", cmd, result)
-            else:
-                logger.info("command %s: %s", cmd, result)
-            self.results.append((time.monotonic(), cmd, result))
-            self.last_result[str(cmd[0])] = result
-            with self._lock:
-                self._pending.discard(cmd)
-
-
-class StaticObstacles:
-    """The mission file's obstacles (never stale)."""
-
-    def __init__(self, obstacles: list) -> None:
-        self._obstacles = list(obstacles)
-
-    def obstacles(self) -> list:
-        return self._obstacles
-
-    def fresh(self) -> bool:
-        return True
-
-    def counts(self) -> dict[str, object]:
-        return {"source": "mission", "n": len(self._obstacles)}
-
-    def close(self) -> None:
-        pass
-
-
-def open_bus_session(cfg: OnboardConfig) -> Any:
-    """A Zenoh session on the ``[obstacles]`` endpoints (flightstack.bus: loopback, no scouting)."""
-    from flightstack.bus import open_session, zenoh_config
-
-    return open_session(zenoh_config(listen=list(cfg.obstacles.listen), connect=list(cfg.obstacles.connect)))
-
-
-class BusPublishers:
-    """State / plan / status on ``flightstack/<vehicle>/...``; a failed put is counted, never raised."""
-
-    def __init__(self, session: Any, vehicle: str) -> None:
-        from flightstack.bus import PlanPublisher, StatePublisher, StatusPublisher
-
-        self.state = StatePublisher(session, vehicle)
-        self.plan = PlanPublisher(session, vehicle)
-        self.status = StatusPublisher(session, vehicle)
-        self.n_errors = 0
-        self.n_sent = 0
-
-    def _do(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> None:
-        try:
-            fn(*args, **kw)
-            self.n_sent += 1
-        except Exception as exc:  # noqa: BLE001 - telemetry to the ground is never worth the flight
-            self.n_errors += 1
-            if self.n_errors <= 3 or self.n_errors % 100 == 0:
-                logger.warning("bus publish failed (%d so far): %s", self.n_errors, exc)
-
-    def publish_state(self, tel: Any) -> None:
-        if np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz)):
-            self._do(self.state.publish, tel.pos_enu_m, np.nan_to_num(tel.vel_enu_mps), tel.quat_wxyz, time.time())
-
-    def publish_plan(self, plan: Plan, stamp_s: float | None = None) -> None:
-        """``stamp_s``: bus (wall) time of ``plan.states[0]`` (default now); fleet peers place the plan by it."""
-        self._do(self.plan.publish, plan, time.time() if stamp_s is None else stamp_s)
-
-    def publish_status(self, phase: str, armed: bool, fault: str, text: str) -> None:
-        self._do(self.status.publish, phase, time.time(), armed=armed, failsafe="" if fault == "none" else fault,
-                 text=text)
-
-    def close(self) -> None:
-        for p in (self.state, self.plan, self.status):
-            with contextlib.suppress(Exception):
-                p.close()
-
-
-class ZenohObstacles:
-    """Snapshots on ``flightstack/<vehicle>/obstacles`` (flightstack.bus), stale after ``timeout_s``."""
-
-    def __init__(self, cfg: OnboardConfig, session: Any) -> None:
-        from flightstack.bus import ObstacleMap, ObstacleSubscriber
-
-        self.timeout_s = cfg.obstacles.timeout_s
-        self.session = session
-        self.map = ObstacleMap(cfg.vehicle.name)
-        self.sub = ObstacleSubscriber(self.session, cfg.vehicle.name, self.map)
-
-    def obstacles(self) -> list:
-        return self.map.polytopes()
-
-    def planner_obstacles(self, t_state_s: float, wall_state_s: float) -> list:
-        """The latest snapshot for the planner: obstacles without a velocity as Polytopes, moving ones (a velocity
-        in the snapshot) as MovingObstacles on the planner's time axis (our state at planner time ``t_state_s``
-        was measured at bus time ``wall_state_s``; the snapshot's stamp is on the bus clock)."""
-        from flightstack.planners.base import MovingObstacle
-
-        snap = self.map.snapshot
-        if snap is None:
-            return []
-        out: list = []
-        for j, o in enumerate(self.map.obstacles(wall_state_s)):
-            if o.is_moving:
-                out.append(MovingObstacle.from_velocity(o.polytope, t_state_s + (snap.stamp_s - wall_state_s),
-                                                        o.velocity_enu_mps, o.id or f"obstacle-{j}"))
-            else:
-                out.append(o.polytope)
-        return out
-
-    def fresh(self) -> bool:
-        return not self.map.is_stale(self.timeout_s)
-
-    def counts(self) -> dict[str, object]:
-        return {"source": "zenoh", "age_s": self.map.age_s(), **self.map.counts()}
-
-    def close(self) -> None:
-        self.sub.close()
+    """ZYX Euler angles (roll, pitch, yaw) of a body FLU -> world ENU quaternion (w, x, y, z), shape ``(3,)``."""
+    return euler_zyx_from_quat(q)
 
 
 class OnboardProcess:
@@ -763,58 +568,12 @@ class OnboardProcess:
 
     # -- summary ---------------------------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
-        return {
-            "schema": SUMMARY_SCHEMA,
-            "exit_code": self.exit_code,
-            "outcome": self.sm.outcome,
-            "phase": self.sm.phase.value,
-            "fault": self.sm.fault.value,
-            "mission": self.mission.name,
-            "planner": str(getattr(self.planner, "name", self.cfg.planner.name)),
-            "track_wall_t0_s": self._track_wall_t0,
-            "track_monotonic_t0_s": self._track_mono_t0,
-            "planner_config": _planner_config(self.planner),
-            "planner_warm_up_s": self.warm_up_s,
-            "autopilot_boot_monotonic_s": self.boot_offset_s,
-            "loop": self.stats.summary(),
-            "streamer": self.streamer.summary() if self.streamer else None,
-            "tick_errors": self.n_tick_errors,
-            "plans": {"n": len(self.plan_records), "rejected": self.n_plan_rejected,
-                      "fallback": self.n_plan_fallback, "errors": self.n_planner_errors,
-                      "feedforward_cut": self.n_guard_cut,
-                      "guard_time_s": {"median": float(np.median(self.stats_guard_s)) if self.stats_guard_s else None,
-                                       "max": max(self.stats_guard_s, default=None)}},
-            "plan_records": self.plan_records,
-            "commands": [{"t": t, "cmd": list(c), "result": r} for t, c, r in (self.worker.results if self.worker
-                                                                               else [])],
-            "transitions": [{"t": t, "from": a, "to": b, "reason": r} for t, a, b, r in self.sm.transitions],
-            "events": [{"t": t, "text": e} for t, e in self.events],
-            "obstacles": self.obstacle_source.counts() if self.obstacle_source else None,
-            "link": {"sent": getattr(self.conn, "n_sent", 0), "received": getattr(self.conn, "n_received", 0),
-                     "rejected": getattr(getattr(self.commander, "decoder", None), "n_rejected", 0)},
-            "sd_notify": {"sent": self.notifier.n_sent, "errors": self.notifier.n_errors},
-            "bus": {"sent": self.bus.n_sent, "errors": self.bus.n_errors} if self.bus else None,
-            "fleet": self.fleet.counts() if self.fleet else None,
-        }
+        """The run's record (:func:`flightstack.onboard.summary.process_summary`)."""
+        return process_summary(self)
 
     def write_summary(self) -> None:
-        path = self.cfg.record.summary_path
-        s = self.summary()
-        st = s["loop"]
-        logger.warning("summary: %s; exit %s; loop %d iterations, %d deadline misses; solve median %.1f ms max %.1f ms;"
-                       " max setpoint gap %.3f s", s["outcome"], s["exit_code"], st["iterations"],
-                       st["deadline_misses"], 1e3 * st["solve_s"]["median"], 1e3 * st["solve_s"]["max"],
-                       (s["streamer"] or {}).get("max_gap_s", math.nan))
-        if not path:
-            return
-        try:
-            p = self.cfg.resolve_path(path)
-            p.parent.mkdir(parents=True, exist_ok=True)
-            tmp = Path(str(p) + ".tmp")
-            tmp.write_text(json.dumps(s, default=_json_default, indent=1), encoding="utf-8")
-            tmp.replace(p)
-        except OSError as exc:
-            logger.warning("cannot write the summary to %s: %s", path, exc)
+        """Log the summary and write it to ``record.summary_path`` (when set)."""
+        write_summary(self.summary(), self.cfg.record.summary_path, self.cfg.resolve_path)
 
 
 def hold_reference(at: TrajectorySetpoint, t_s: float) -> Reference:
@@ -824,24 +583,3 @@ def hold_reference(at: TrajectorySetpoint, t_s: float) -> Reference:
         raise ValueError(f"hold_reference: position {at.pos_enu_m!r}, expected three finite numbers")
     yaw = float(at.yaw_rad) if math.isfinite(at.yaw_rad) else 0.0
     return Reference(t_s=np.array([float(t_s)]), pos_enu_m=pos, vel_enu_mps=np.zeros((1, 3)), yaw_rad=np.array([yaw]))
-
-
-def _planner_config(planner: Any) -> dict[str, Any] | None:
-    """The planner's settings (a dataclass ``config``), JSON-ready, for the record."""
-    import dataclasses
-
-    cfg = getattr(planner, "config", None) or getattr(planner, "cfg", None)
-    if cfg is not None and dataclasses.is_dataclass(cfg):
-        return {k: v for k, v in dataclasses.asdict(cfg).items() if isinstance(v, (int, float, str, bool, tuple, list))
-                or v is None}
-    return None
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return str(o)

@@ -19,7 +19,7 @@ Rules it enforces:
   meet what the plan avoided. Stale obstacle data at speed (``brake_on_stale_obstacles``) brakes the same way,
   among the last plan's obstacles (``Decision.freeze_obstacles``), before its hold.
 - Landing descends straight down: when a ``landing_spot`` function is given (the loop passes
-  :func:`flightstack.planners.landing.find_landing_spot` over the current obstacles) and the column below is
+  :func:`flightstack.onboard.landing.find_landing_spot` over the current obstacles) and the column below is
   blocked, the vehicle first moves at its altitude to the clear spot it returns, then lands there.
 - Autopilot differences come in the observation: ``needs_prestream`` (PX4 refuses OFFBOARD without about 1 s of
   setpoints; ArduCopter's GUIDED needs none, so its mode is asked for at once) and ``takeoff_result`` (a takeoff
@@ -29,106 +29,30 @@ Rules it enforces:
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
+from flightstack.onboard.braking import PlannerBraking, brake_text
 from flightstack.onboard.config import OnboardConfig
-from flightstack.planners.base import TrajectorySetpoint
-from flightstack.planners.landing import LandingSpot
+from flightstack.onboard.decision import (
+    EXIT_HANDED_BACK,
+    EXIT_MISSION_FAILED,
+    EXIT_OK,
+    TAKEOFF_REFUSALS,
+    TRANSIENT,
+    Decision,
+    Fault,
+    Observation,
+    Phase,
+)
+from flightstack.onboard.landing import LandingSpot
+from flightstack.types import TrajectorySetpoint
+
+__all__ = ["EXIT_HANDED_BACK", "EXIT_MISSION_FAILED", "EXIT_OK", "TAKEOFF_REFUSALS", "TRANSIENT", "Decision", "Fault",
+           "MissionStateMachine", "Observation", "Phase"]
 
 
-class Phase(str, enum.Enum):
-    WAIT_LINK = "WAIT_LINK"
-    WAIT_STATE = "WAIT_STATE"
-    STREAM_SETPOINTS = "STREAM_SETPOINTS"
-    ARM = "ARM"
-    TAKEOFF = "TAKEOFF"
-    TRACK = "TRACK"
-    LAND = "LAND"
-    DONE = "DONE"
-    FAILSAFE = "FAILSAFE"
-
-
-class Fault(str, enum.Enum):
-    NONE = "none"
-    LINK_LOST = "link_lost"
-    TELEMETRY_TIMEOUT = "telemetry_timeout"
-    PLANNER = "planner"  # consecutive fallback/unsafe plans
-    STALE_OBSTACLES = "stale_obstacles"
-    PILOT_OVERRIDE = "pilot_override"
-    STOP_REQUESTED = "stop_requested"
-    RESTART_IN_AIR = "restart_in_air"
-    TAKEOFF_TIMEOUT = "takeoff_timeout"
-
-
-TRANSIENT = (Fault.LINK_LOST, Fault.TELEMETRY_TIMEOUT, Fault.PLANNER, Fault.STALE_OBSTACLES)
-# final COMMAND_ACK results that refuse a takeoff (a missing ack is left to takeoff_timeout_s)
-TAKEOFF_REFUSALS = ("TEMPORARILY_REJECTED", "DENIED", "UNSUPPORTED", "FAILED", "CANCELLED")
-
-# Exit codes of the onboard process.
-EXIT_OK = 0  # mission flown (or stopped cleanly)
-EXIT_MISSION_FAILED = 1  # could not arm/take off/land in time, mission time limit
-EXIT_HANDED_BACK = 3  # the pilot took over; we stopped commanding
-
-
-@dataclass(frozen=True)
-class Observation:
-    """What the loop knows at one tick (monotonic time ``now_s``)."""
-
-    now_s: float
-    link_ok: bool = False  # heartbeats arriving
-    telemetry_ok: bool = False  # position fresh
-    armed: bool = False
-    in_air: bool = False
-    offboard: bool = False  # OFFBOARD (PX4) / GUIDED (ArduPilot)
-    autopilot_hold: bool = False  # the autopilot's own hold/loiter mode
-    landing: bool = False  # LAND/RTL mode
-    mode: str = ""  # mode name, for reports
-    landed_known: bool = True  # the autopilot reported its landed state (or long enough without one)
-    pos_enu_m: tuple[float, float, float] | None = None
-    speed_mps: float | None = None  # horizontal+vertical speed from telemetry (None: unknown)
-    yaw_rad: float = 0.0
-    obstacles_ok: bool = True
-    plan_ok: bool | None = None  # None: no new plan this tick
-    goal_reached: bool = False
-    mission_over: bool = False  # mission time limit exceeded
-    stop_requests: int = 0  # SIGTERM/SIGINT count
-    takeoff_result: str = ""  # the autopilot's answer to the last takeoff command ("" = none; MAV_RESULT name)
-    # the autopilot needs setpoints streaming before it accepts OFFBOARD (PX4: yes; ArduCopter's GUIDED: no)
-    needs_prestream: bool = True
-
-
-@dataclass
-class Decision:
-    """What the loop must do this tick."""
-
-    phase: Phase
-    fault: Fault = Fault.NONE
-    stream: str = "none"  # "none" | "hold" | "plan"
-    setpoint: TrajectorySetpoint | None = None  # for stream == "hold"
-    run_planner: bool = False
-    # for run_planner: plan towards holding here (position, yaw; zero velocity) instead of the mission's reference
-    hold_reference: TrajectorySetpoint | None = None
-    freeze_obstacles: bool = False  # for run_planner: plan among the obstacles of the last applied plan (stale data)
-    clock_running: bool = False
-    mission_start: str | None = None  # "zero" | "nearest": (re)start the mission clock
-    commands: list[tuple] = field(default_factory=list)  # ("set_mode", "offboard"|"hold"|"land"), ("arm",),
-    #                                                    ("takeoff", alt_m), ("land",)
-    events: list[str] = field(default_factory=list)
-    exit_code: int | None = None  # set: the process should exit now
-
-
-def _pos_text(pos_enu_m: tuple[float, float, float] | None) -> str:
-    return "(?)" if pos_enu_m is None else f"({', '.join(f'{v:.2f}' for v in pos_enu_m)})"
-
-
-def _brake_text(obs: Observation) -> str:
-    return f"brake on the planner from {obs.speed_mps or 0.0:.1f} m/s at {_pos_text(obs.pos_enu_m)}"
-
-
-class MissionStateMachine:
+class MissionStateMachine(PlannerBraking):
     """Pure mission logic; see the module docstring."""
 
     def __init__(self, config: OnboardConfig,
@@ -188,65 +112,6 @@ class MissionStateMachine:
         if obs.pos_enu_m is None:
             return self._hold_sp
         return TrajectorySetpoint.hold(obs.pos_enu_m, obs.yaw_rad)
-
-    def _can_brake(self, obs: Observation, enabled: bool) -> bool:
-        """Braking on the planner applies: switched on, from TRACK, link and telemetry up, at speed."""
-        return (enabled and self.phase == Phase.TRACK and obs.telemetry_ok and obs.link_ok
-                and obs.pos_enu_m is not None and obs.speed_mps is not None
-                and obs.speed_mps >= self.cfg.failsafe.brake_min_speed_mps)
-
-    def _start_braking(self, obs: Observation) -> None:
-        """Start braking on the planner, holding the yaw the vehicle has now."""
-        self._brake_yaw_rad, self._brake_since, self._brake_bad_plans = obs.yaw_rad, obs.now_s, 0
-
-    def _braking(self, d: Decision, obs: Observation) -> bool:
-        """After a stop request or stale obstacle data at speed: plan towards holding where the vehicle is (the MPC
-        brakes around the obstacles; while the data is stale among the last plan's obstacles) until the vehicle is
-        slow, the braking times out, or the link, telemetry or plans fail; then the fault's usual hold starts where
-        the vehicle is (its timers, and a recovery's ``recover_after_s``, count from there). True while braking
-        (``d`` is set up for it) or when the pilot took over meanwhile (a stop request then ends the process, as
-        asked)."""
-        fs = self.cfg.failsafe
-        stop = self.fault == Fault.STOP_REQUESTED
-        if obs.link_ok and self._own_offboard and not obs.offboard:  # the pilot took over
-            self._brake_yaw_rad = None
-            if stop:
-                self._own_offboard = False
-                self._finish(d, obs, EXIT_OK, f"stopped on request (mode changed to {obs.mode or '?'} while "
-                             "braking: pilot has control)")
-            else:
-                self._pilot_check(d, obs)
-            return True
-        if obs.plan_ok is True:
-            self._brake_bad_plans = 0
-        elif obs.plan_ok is False:
-            self._brake_bad_plans += 1
-        elapsed = obs.now_s - self._brake_since
-        why = ""
-        if not (obs.link_ok and obs.telemetry_ok and obs.in_air and obs.pos_enu_m is not None):
-            why = "link or telemetry lost"
-        elif obs.speed_mps is not None and obs.speed_mps < fs.brake_settle_speed_mps:
-            why = f"{obs.speed_mps:.2f} m/s"
-        elif elapsed >= fs.brake_timeout_s:
-            why = f"still {obs.speed_mps:.2f} m/s after {fs.brake_timeout_s:g} s" if obs.speed_mps is not None \
-                else f"{fs.brake_timeout_s:g} s"
-        elif self._brake_bad_plans >= self.cfg.planner.max_fallback_plans:
-            why = f"{self._brake_bad_plans} consecutive fallback or unsafe plans"
-        if not why:
-            d.stream, d.run_planner, d.clock_running = "plan", True, True
-            # stop where it is now, at the request's yaw: re-anchored every tick, so the plan never flies back to
-            # where braking began (with a fixed anchor it flew back over the wall it had just crossed)
-            d.hold_reference = TrajectorySetpoint.hold(obs.pos_enu_m, self._brake_yaw_rad)
-            d.freeze_obstacles = not obs.obstacles_ok  # stale data: the source may have dropped expired ones
-            return True
-        self._brake_yaw_rad = None
-        self._hold_sp = self._hold_here(obs)
-        self.entered_s = obs.now_s  # the hold (sigterm_hold_s, hold_timeout_s) counts from here
-        self._clear_since = None
-        where = "" if obs.pos_enu_m is None else f" at {_pos_text(obs.pos_enu_m)}"
-        d.events.append(f"{'stop request' if stop else self.fault.value}: braking ended after {elapsed:.1f} s "
-                        f"({why}); holding{where}")
-        return False
 
     def _elapsed(self, obs: Observation) -> float:
         return obs.now_s - (self.entered_s if self.entered_s is not None else obs.now_s)
@@ -352,7 +217,7 @@ class MissionStateMachine:
         fs = self.cfg.failsafe
         self._hold_sp = self._hold_here(obs)
         braking = self._can_brake(obs, fs.brake_on_stop)
-        first = f"{_brake_text(obs)}, then " if braking else ""
+        first = f"{brake_text(obs)}, then " if braking else ""
         self._go(d, obs, Phase.FAILSAFE, f"stop requested: {first}hold {fs.sigterm_hold_s:.1f} s, then "
                  f"{fs.on_sigterm}", Fault.STOP_REQUESTED)
         if braking:  # the FAILSAFE handler, run next in this step, sets up the braking
@@ -528,7 +393,7 @@ class MissionStateMachine:
         if not obs.obstacles_ok:
             braking = self._can_brake(obs, self.cfg.failsafe.brake_on_stale_obstacles)
             self._enter_failsafe(d, obs, Fault.STALE_OBSTACLES, "obstacle data is stale"
-                                 + (f": {_brake_text(obs)} among the last plan's obstacles" if braking else ""))
+                                 + (f": {brake_text(obs)} among the last plan's obstacles" if braking else ""))
             if braking and self.phase == Phase.FAILSAFE:  # (failsafe.action = 'land' went to LAND instead)
                 self._start_braking(obs)
                 if self._braking(d, obs):
