@@ -193,11 +193,11 @@ def test_bad_constructor_args():
 
 def test_lean_model_equals_rotorpy_functions():
     """The lean re-implementation gives rotorpy's own s_dot, SE3 and cmd_ctatt outputs at random states."""
-    from sim.plant import _LeanModel
+    from sim.plant_dynamics import LeanModel
 
     p = RotorpyPlant(seed=0, dynamics="rotorpy")
     veh, ctl = p._vehicle, p._controller
-    lean = _LeanModel(veh, ctl)
+    lean = LeanModel(veh, ctl)
     rng = np.random.default_rng(7)
     for i in range(40):
         q = rng.normal(size=4)
@@ -376,3 +376,17 @@ def test_tilt_limit_lets_a_climbing_vehicle_descend_under_noisy_horizontal_deman
     assert max(zs) < 4.3  # the climb stops within about 0.5 s
     assert zs[14] < 3.0 and zs[-1] < zs[10] - 0.5  # and it descends
     assert max(tilts) < 47.0
+
+
+def test_plant_attitude_helpers_agree_with_flightstack_rotations():
+    """The plant's scalar fast paths (kept for speed in its inner loop) compute what flightstack.rotations does."""
+    from flightstack.rotations import quat_to_rotation_matrix, yaw_from_quat
+    from sim.plant_dynamics import _quat_xyzw_to_R
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        q = rng.normal(size=4)
+        R = _quat_xyzw_to_R(np.array([q[1], q[2], q[3], q[0]]))
+        np.testing.assert_allclose(R, quat_to_rotation_matrix(q), atol=1e-12)
+        q /= np.linalg.norm(q)
+        assert abs(yaw_from_quat_wxyz(q) - yaw_from_quat(q)) < 1e-12

@@ -43,6 +43,7 @@ from flightstack.bus.validate import (
     parse_json,
 )
 from flightstack.geometry import GeometryError, Polytope
+from flightstack.rotations import quat_to_rotation_matrix
 
 SCHEMA_OBSTACLES = "flightstack.obstacles"
 SCHEMA_STATE = "flightstack.state"
@@ -73,18 +74,6 @@ def vehicle_from_key(key: str) -> str | None:
 
 def _dumps(obj: dict[str, Any]) -> bytes:
     return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode("utf-8")
-
-
-def quat_wxyz_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 # ============================================================ obstacles
@@ -203,7 +192,7 @@ def _decode_obstacle(item: Any, i: int, limits: BusLimits) -> TrackedObstacle:
             nq = float(np.linalg.norm(q))
             if abs(nq - 1.0) > 1e-3:
                 raise BusMessageError("range", pre + "quat_wxyz", q.tolist(), "a unit quaternion (|q| = 1 +- 1e-3)")
-            R = quat_wxyz_to_rotation(q / nq)
+            R = quat_to_rotation_matrix(q)  # normalised there
         try:
             poly = Polytope.box(h, center=c, rotation=R, name=oid)
         except GeometryError as exc:

@@ -75,8 +75,6 @@ def frd_to_flu(v_frd: ArrayLike) -> np.ndarray:
     return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
 
 
-
-
 def _canonical(q: np.ndarray) -> np.ndarray:
     """Unit quaternion with w >= 0 (q and -q are the same rotation)."""
     n = np.linalg.norm(q, axis=-1, keepdims=True)
@@ -97,8 +95,6 @@ def quat_ned_frd_to_enu_flu(q_ned_frd_wxyz: ArrayLike) -> np.ndarray:
     return _canonical(quat_multiply(quat_multiply(Q_NED_ENU, q), Q_FLU_FRD))
 
 
-
-
 def yaw_enu_to_ned(yaw_enu_rad: ArrayLike) -> np.ndarray | float:
     """Heading: ENU (from east, counter-clockwise) -> NED (from north, clockwise). NaN stays NaN."""
     return wrap_pi(np.pi / 2.0 - np.asarray(yaw_enu_rad, dtype=float))
@@ -116,10 +112,3 @@ def yaw_rate_enu_to_ned(rate_enu_radps: ArrayLike) -> np.ndarray | float:
 
 
 yaw_rate_ned_to_enu = yaw_rate_enu_to_ned
-
-
-
-
-
-
-
