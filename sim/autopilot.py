@@ -48,10 +48,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.link import frames
 from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
+from flightstack.link.commander import FORCE_DISARM_MAGIC
 from flightstack.link.connection import MavlinkConnection
 from flightstack.types import TrajectorySetpoint
 from sim.autopilot_faults import DelayLine, FaultConfig
@@ -61,28 +63,13 @@ logger = logging.getLogger(__name__)
 FM = pf.FlightMode
 LS = pf.LandedState
 
-MAV_TYPE_QUADROTOR = 2
-MAV_STATE_STANDBY = 3
-MAV_STATE_ACTIVE = 4
-MAV_STATE_CRITICAL = 5
-MAV_MODE_FLAG_MANUAL_INPUT_ENABLED = 64
-MAV_MODE_FLAG_STABILIZE_ENABLED = 16
-MAV_MODE_FLAG_GUIDED_ENABLED = 8
-MAV_MODE_FLAG_AUTO_ENABLED = 4
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_DENIED = 2
-MAV_RESULT_UNSUPPORTED = 3
-MAV_RESULT_FAILED = 4
-MAV_PARAM_TYPE_REAL32 = 9
-MAV_SEVERITY_WARNING = 4
-MAV_SEVERITY_INFO = 6
-FORCE_DISARM_MAGIC = 21196
 EARTH_RADIUS_M = 6_378_137.0
 
-# capabilities (MAV_PROTOCOL_CAPABILITY_*): MISSION_FLOAT 1 | PARAM_FLOAT 2 | COMMAND_INT 8 | SET_ATTITUDE_TARGET 64
-# | SET_POSITION_TARGET_LOCAL_NED 128 | MAVLINK2 8192 (the global-int target, 256, is not implemented)
-CAPABILITIES = 1 | 2 | 8 | 64 | 128 | 8192
+# AUTOPILOT_VERSION capabilities (the global-int target, SET_POSITION_TARGET_GLOBAL_INT, is not implemented)
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
 PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255  # 1.14.0 official
 
 DEFAULT_RATES_HZ = {
@@ -453,18 +440,18 @@ class MockAutopilot:
         if m.get_type() == "COMMAND_INT":
             p[4], p[5] = float(m.x) * 1e-7, float(m.y) * 1e-7
         handler = {
-            400: self._cmd_arm,
-            176: self._cmd_set_mode,
-            22: self._cmd_takeoff,
-            21: self._cmd_land,
-            511: self._cmd_message_interval,
-            512: self._cmd_request_message,
-            520: self._cmd_capabilities,
-            17: lambda p: self._request_mode(FM.HOLD, "loiter command"),  # MAV_CMD_NAV_LOITER_UNLIM
-            20: lambda p: self._request_mode(FM.RTL, "rtl command"),  # MAV_CMD_NAV_RETURN_TO_LAUNCH
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            mavlink.MAV_CMD_NAV_LAND: self._cmd_land,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_message_interval,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
+            mavlink.MAV_CMD_NAV_LOITER_UNLIM: lambda p: self._request_mode(FM.HOLD, "loiter command"),
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda p: self._request_mode(FM.RTL, "rtl command"),
         }.get(cmd)
         if handler is None:
-            result, post = MAV_RESULT_UNSUPPORTED, None
+            result, post = mavlink.MAV_RESULT_UNSUPPORTED, None
         else:
             out = handler(p)
             result, post = out if isinstance(out, tuple) else (out, None)
@@ -476,22 +463,22 @@ class MockAutopilot:
     def _cmd_arm(self, p: list[float]) -> int:
         if p[0] >= 0.5:
             if self.armed:
-                return MAV_RESULT_ACCEPTED
+                return mavlink.MAV_RESULT_ACCEPTED
             reason = self._arm_denied_reason()
             if reason:
-                self._statustext(MAV_SEVERITY_WARNING, f"Arming denied: {reason}")
+                self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Arming denied: {reason}")
                 self._event("arm_denied", reason=reason)
-                return MAV_RESULT_DENIED
+                return mavlink.MAV_RESULT_DENIED
             self._set_armed(True)
-            return MAV_RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         if not self.armed:
-            return MAV_RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         if self.landed_state != LS.ON_GROUND and int(round(p[1])) != FORCE_DISARM_MAGIC:
-            self._statustext(MAV_SEVERITY_WARNING, "Disarming denied: not landed")
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, "Disarming denied: not landed")
             self._event("disarm_denied", reason="in air")
-            return MAV_RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         self._set_armed(False)
-        return MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _arm_denied_reason(self) -> str | None:
         if self.faults.deny_arm:
@@ -506,47 +493,47 @@ class MockAutopilot:
 
     def _cmd_set_mode(self, p: list[float]) -> int:
         base, main, sub = int(p[0]), int(p[1]), int(p[2])
-        if not base & pf.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             self._reject("COMMAND_LONG", "set mode without custom mode flag")
-            return MAV_RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         mode = self.profile.decode_mode(pf.px4_custom_mode(main & 0xFF, sub & 0xFF))
         if mode == FM.UNKNOWN:
-            return MAV_RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         return self._request_mode(mode, "command")
 
     def _request_mode(self, mode: pf.FlightMode, source: str) -> int:
         if mode == self.mode:
-            return MAV_RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         if mode == FM.OFFBOARD and not self._stream_ok():
-            self._statustext(MAV_SEVERITY_WARNING, "Switching to Offboard is currently not available")
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, "Switching to Offboard is currently not available")
             self._event("mode_denied", mode=mode.name, reason="no offboard setpoint stream")
-            return MAV_RESULT_TEMPORARILY_REJECTED
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         if mode not in (FM.HOLD, FM.POSCTL, FM.OFFBOARD, FM.LAND, FM.TAKEOFF, FM.RTL, FM.ALTCTL, FM.MANUAL,
                         FM.STABILIZED):
-            return MAV_RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         self._set_mode(mode, source)
-        return MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_takeoff(self, p: list[float]) -> int:
         if self.faults.deny_takeoff:
-            self._statustext(MAV_SEVERITY_WARNING, "Takeoff denied: simulated check failure")
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, "Takeoff denied: simulated check failure")
             self._event("takeoff_denied", reason="deny-takeoff fault")
-            return MAV_RESULT_FAILED
+            return mavlink.MAV_RESULT_FAILED
         alt_amsl = p[6]
         rel = self.cfg.takeoff_alt_m if math.isnan(alt_amsl) else alt_amsl - self.cfg.home_alt_amsl_m
         if not (0.1 <= rel <= 500.0):
-            return MAV_RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         self._takeoff_request_z = self.home_enu_m[2] + rel
         if self.mode == FM.TAKEOFF:  # already taking off: new target altitude
             self._takeoff_target_z = self._takeoff_request_z
             self._takeoff_request_z = None
         else:
             self._set_mode(FM.TAKEOFF, "command")
-        return MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_land(self, p: list[float]) -> int:
         self._set_mode(FM.LAND, "command")
-        return MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _message_name(self, msg_id: int) -> str | None:
         from flightstack.link.connection import mavlink_dialect
@@ -557,7 +544,7 @@ class MockAutopilot:
     def _cmd_message_interval(self, p: list[float]) -> int:
         name = self._message_name(int(p[0]))
         if name not in self.streams:
-            return MAV_RESULT_UNSUPPORTED if name != "HEARTBEAT" else MAV_RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_UNSUPPORTED if name != "HEARTBEAT" else mavlink.MAV_RESULT_ACCEPTED
         interval_us = p[1]
         if interval_us < 0:
             rate = 0.0
@@ -567,7 +554,7 @@ class MockAutopilot:
             rate = min(1e6 / interval_us, 250.0)
         self.streams[name].rate_hz = rate
         self.streams[name].next_s = self.t_s
-        return MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, p: list[float]) -> Any:
         name = self._message_name(int(p[0]))
@@ -584,15 +571,15 @@ class MockAutopilot:
         }
         fn = senders.get(name or "")
         if fn is None:
-            return MAV_RESULT_UNSUPPORTED
-        return MAV_RESULT_ACCEPTED, fn
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        return mavlink.MAV_RESULT_ACCEPTED, fn
 
     def _cmd_capabilities(self, p: list[float]) -> Any:
-        return MAV_RESULT_ACCEPTED, self._send_autopilot_version
+        return mavlink.MAV_RESULT_ACCEPTED, self._send_autopilot_version
 
     # ------------------------------------------------------------------ parameters
     def _send_param(self, name: str, index: int) -> None:
-        self._send("param_value", name.encode(), float(self.params[name]), MAV_PARAM_TYPE_REAL32,
+        self._send("param_value", name.encode(), float(self.params[name]), mavlink.MAV_PARAM_TYPE_REAL32,
                    len(self.params), index)
 
     def _param_read(self, m: Any) -> None:
@@ -697,7 +684,7 @@ class MockAutopilot:
                 logger.error("pilot_mode_change: unknown mode %r", pm[1])
         # offboard loss failsafe
         if self.mode == FM.OFFBOARD and t - self._sp_last_s > self.cfg.offboard_loss_timeout_s:
-            self._statustext(MAV_SEVERITY_WARNING, "Failsafe activated: offboard signal lost, holding")
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, "Failsafe activated: offboard signal lost, holding")
             self._event("failsafe", reason="offboard loss", gap_s=round(t - self._sp_last_s, 3))
             self._set_mode(FM.HOLD, "failsafe")
             self._failsafe_since = t
@@ -746,11 +733,11 @@ class MockAutopilot:
         # auto disarm
         if self.armed and self.landed_state == LS.ON_GROUND and self._ground_since is not None:
             if self._took_off and t - self._ground_since >= self.cfg.disarm_after_land_s:
-                self._statustext(MAV_SEVERITY_INFO, "Landing detected, disarming")
+                self._statustext(mavlink.MAV_SEVERITY_INFO, "Landing detected, disarming")
                 self._set_armed(False)
             elif (not self._took_off and self._armed_since is not None and self.cfg.disarm_preflight_s > 0
                   and t - self._armed_since >= self.cfg.disarm_preflight_s and self.mode != FM.TAKEOFF):
-                self._statustext(MAV_SEVERITY_INFO, "Disarming: no takeoff")
+                self._statustext(mavlink.MAV_SEVERITY_INFO, "Disarming: no takeoff")
                 self._set_armed(False)
 
     def _climb_commanded(self) -> bool:
@@ -808,20 +795,21 @@ class MockAutopilot:
         self._send("statustext", severity, text.encode()[:50], 0, 0)
 
     def _base_mode(self) -> int:
-        flags = pf.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if self.armed:
-            flags |= pf.MAV_MODE_FLAG_SAFETY_ARMED
+            flags |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         if self.mode in (FM.MANUAL, FM.STABILIZED, FM.ALTCTL, FM.POSCTL, FM.ACRO):
-            flags |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
+            flags |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
         else:
-            flags |= MAV_MODE_FLAG_STABILIZE_ENABLED | MAV_MODE_FLAG_GUIDED_ENABLED | MAV_MODE_FLAG_AUTO_ENABLED
+            flags |= (mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+                      | mavlink.MAV_MODE_FLAG_AUTO_ENABLED)
         return flags
 
     def _send_heartbeat(self) -> None:
-        status = MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
+        status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
         if self._failsafe_since is not None:
-            status = MAV_STATE_CRITICAL
-        self._send("heartbeat", MAV_TYPE_QUADROTOR, pf.MAV_AUTOPILOT_PX4, self._base_mode(),
+            status = mavlink.MAV_STATE_CRITICAL
+        self._send("heartbeat", mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, self._base_mode(),
                    self.profile.custom_mode(self.mode), status, 3)
 
     def _telemetry_state(self) -> tuple[Any, float]:
@@ -855,7 +843,7 @@ class MockAutopilot:
             v_body = frames.quat_to_rotation_matrix(q).T @ frames.enu_to_ned(st.vel_enu_mps)
             w = frames.flu_to_frd(st.omega_flu_radps)
             nan21 = [math.nan] + [0.0] * 20
-            self._send("odometry", int(t * 1e6), msgs.MAV_FRAME_LOCAL_NED, msgs.MAV_FRAME_BODY_FRD,
+            self._send("odometry", int(t * 1e6), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
                        *map(float, p), [float(c) for c in q], *map(float, v_body), *map(float, w), nan21, nan21,
                        0, 0, 100)
         elif name == "GLOBAL_POSITION_INT":

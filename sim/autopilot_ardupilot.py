@@ -57,10 +57,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega
+from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.link import frames
 from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
+from flightstack.link.commander import FORCE_DISARM_MAGIC
 from flightstack.types import TrajectorySetpoint
 
 logger = logging.getLogger(__name__)
@@ -68,13 +71,10 @@ logger = logging.getLogger(__name__)
 FM = pf.FlightMode
 LS = pf.LandedState
 
-# ArduCopter/mode.h Mode::Number
-COPTER_MODES: dict[str, int] = {
-    "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "CIRCLE": 7,
-    "LAND": 9, "DRIFT": 11, "SPORT": 13, "FLIP": 14, "AUTOTUNE": 15, "POSHOLD": 16, "BRAKE": 17, "THROW": 18,
-    "AVOID_ADSB": 19, "GUIDED_NOGPS": 20, "SMART_RTL": 21, "FLOWHOLD": 22, "FOLLOW": 23, "ZIGZAG": 24,
-    "SYSTEMID": 25, "AUTOROTATE": 26, "AUTO_RTL": 27, "TURTLE": 28,
-}
+# ArduCopter/mode.h Mode::Number, from pymavlink's ardupilotmega COPTER_MODE enum: name -> number
+COPTER_MODES: dict[str, int] = {e.name.removeprefix("COPTER_MODE_"): number for number, e in
+                                sorted(ardupilotmega.enums["COPTER_MODE"].items())
+                                if not e.name.endswith("_ENUM_END")}
 MODE_NAMES = {v: k for k, v in COPTER_MODES.items()}
 STABILIZE, ACRO, ALT_HOLD, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE = (
     COPTER_MODES[n] for n in ("STABILIZE", "ACRO", "ALT_HOLD", "GUIDED", "LOITER", "RTL", "LAND", "POSHOLD", "BRAKE"))
@@ -83,32 +83,19 @@ ARMABLE_MODES = frozenset({STABILIZE, ACRO, ALT_HOLD, GUIDED, LOITER, POSHOLD}) 
 POSITION_MODES = frozenset({GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE})  # horizontal position controller runs
 USER_TAKEOFF_NAV = frozenset({GUIDED, LOITER, POSHOLD})  # has_user_takeoff(must_navigate=True)
 
-MAV_TYPE_QUADROTOR = 2
-MAV_STATE_STANDBY = 3
-MAV_STATE_ACTIVE = 4
-MAV_STATE_CRITICAL = 5
-MAV_MODE_FLAG_STABILIZE_ENABLED = 16
-MAV_MODE_FLAG_GUIDED_ENABLED = 8
-MAV_MODE_FLAG_MANUAL_INPUT_ENABLED = 64
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_DENIED = 2
-MAV_RESULT_UNSUPPORTED = 3
-MAV_RESULT_FAILED = 4
-MAV_SEVERITY_WARNING = 4
-MAV_SEVERITY_INFO = 6
-FORCE_DISARM_MAGIC = 21196
-MSG_ID_SET_MODE = 11
 LAND_DETECTOR_TRIGGER_S = 1.0
-# MISSION_FLOAT | PARAM_FLOAT | MISSION_INT | COMMAND_INT | SET_ATTITUDE_TARGET | SET_POSITION_TARGET_LOCAL_NED |
-# SET_POSITION_TARGET_GLOBAL_INT | FLIGHT_TERMINATION | MAVLINK2 (GCS_MAVLINK_Copter::capabilities)
-CAPABILITIES = 1 | 2 | 4 | 8 | 64 | 128 | 256 | 2048 | 8192
+# AUTOPILOT_VERSION capabilities (GCS_MAVLINK_Copter::capabilities; distinct bits, so the sum is their OR)
+_CAP = "MAV_PROTOCOL_CAPABILITY_"
+CAPABILITIES = sum(getattr(mavlink, _CAP + c) for c in (
+    "MISSION_FLOAT", "PARAM_FLOAT", "MISSION_INT", "COMMAND_INT", "SET_ATTITUDE_TARGET",
+    "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "FLIGHT_TERMINATION", "MAVLINK2"))
 ARDUCOPTER_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | 255  # 4.5.7 official
 
 # MAV_DATA_STREAM id -> (SRx_ parameter suffix, messages of that group we simulate)
 STREAM_GROUPS: dict[int, tuple[str, tuple[str, ...]]] = {
-    2: ("EXT_STAT", ("SYS_STATUS",)),
-    6: ("POSITION", ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")),
-    10: ("EXTRA1", ("ATTITUDE",)),
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("EXT_STAT", ("SYS_STATUS",)),
+    mavlink.MAV_DATA_STREAM_POSITION: ("POSITION", ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")),
+    mavlink.MAV_DATA_STREAM_EXTRA1: ("EXTRA1", ("ATTITUDE",)),
 }
 DEFAULT_STREAM_RATES_HZ = {"EXT_STAT": 2.0, "POSITION": 10.0, "EXTRA1": 10.0}
 INTERVAL_MESSAGES = ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE", "ATTITUDE_QUATERNION", "SYS_STATUS",
@@ -239,8 +226,9 @@ class ArduCopterPersonality:
         if mtype == "SET_MODE":
             if int(m.target_system) in (0, ap.cfg.system_id):
                 result = self._set_mode_common(int(m.base_mode), int(m.custom_mode), "set_mode message")
-                ap._send("command_ack", MSG_ID_SET_MODE, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
-                ap._event("command", command=MSG_ID_SET_MODE, result=result)
+                ap._send("command_ack", mavlink.MAVLINK_MSG_ID_SET_MODE, result, 0, 0, m.get_srcSystem(),
+                         m.get_srcComponent())
+                ap._event("command", command=mavlink.MAVLINK_MSG_ID_SET_MODE, result=result)
             return True
         if mtype == "REQUEST_DATA_STREAM":
             if ap._for_us(m):
@@ -285,7 +273,7 @@ class ArduCopterPersonality:
 
     def _position_target(self, m: Any) -> None:
         frame = int(m.coordinate_frame)
-        if frame != msgs.MAV_FRAME_LOCAL_NED:
+        if frame != mavlink.MAV_FRAME_LOCAL_NED:
             # ArduCopter also takes LOCAL_OFFSET_NED / BODY_NED / BODY_OFFSET_NED; the mock supports LOCAL_NED only
             raise msgs.MessageRejectedError(f"coordinate_frame: {frame}, the mock supports MAV_FRAME_LOCAL_NED (1)")
         mask = int(m.type_mask)
@@ -370,28 +358,28 @@ class ArduCopterPersonality:
                                 getattr(m, "param5", getattr(m, "x", 0)), getattr(m, "param6", getattr(m, "y", 0)),
                                 getattr(m, "param7", getattr(m, "z", 0)))]
         post = None
-        if cmd == 400:
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             result = self._cmd_arm(p)
-        elif cmd == 176:
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
             result = self._set_mode_common(int(p[0]), int(p[1]), "command")
-        elif cmd == 22:
+        elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
             result = self._cmd_takeoff(p)
-        elif cmd == 21:
+        elif cmd == mavlink.MAV_CMD_NAV_LAND:
             result = self._set_mode(LAND, "land command")
-        elif cmd == 20:
+        elif cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             result = self._set_mode(RTL, "rtl command")
-        elif cmd == 17:
+        elif cmd == mavlink.MAV_CMD_NAV_LOITER_UNLIM:
             result = self._set_mode(LOITER, "loiter command")
-        elif cmd == 511:
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._cmd_message_interval(p)
-        elif cmd == 512:
+        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
             result, post = self._cmd_request_message(int(p[0]))
-        elif cmd == 410:  # MAV_CMD_GET_HOME_POSITION
-            result, post = MAV_RESULT_ACCEPTED, ap._send_home_position
-        elif cmd == 520:  # MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
-            result, post = MAV_RESULT_ACCEPTED, self._send_autopilot_version
+        elif cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
+            result, post = mavlink.MAV_RESULT_ACCEPTED, ap._send_home_position
+        elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            result, post = mavlink.MAV_RESULT_ACCEPTED, self._send_autopilot_version
         else:
-            result = MAV_RESULT_UNSUPPORTED
+            result = mavlink.MAV_RESULT_UNSUPPORTED
         ap._send("command_ack", cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
         if post is not None:
             post()
@@ -401,27 +389,27 @@ class ArduCopterPersonality:
         ap = self.ap
         if p[0] >= 0.5:
             if ap.armed:
-                return MAV_RESULT_ACCEPTED
+                return mavlink.MAV_RESULT_ACCEPTED
             if ap.faults.deny_arm:
-                ap._statustext(MAV_SEVERITY_WARNING, "PreArm: simulated pre-arm check failure")
+                ap._statustext(mavlink.MAV_SEVERITY_WARNING, "PreArm: simulated pre-arm check failure")
                 ap._event("arm_denied", reason="pre-arm checks")
-                return MAV_RESULT_FAILED
+                return mavlink.MAV_RESULT_FAILED
             if self.copter_mode not in ARMABLE_MODES:
-                ap._statustext(MAV_SEVERITY_WARNING, "Arm: Mode not armable")
+                ap._statustext(mavlink.MAV_SEVERITY_WARNING, "Arm: Mode not armable")
                 ap._event("arm_denied", reason=f"mode {self.mode_name} not armable")
-                return MAV_RESULT_FAILED
+                return mavlink.MAV_RESULT_FAILED
             if not self.land_complete:
                 ap._event("arm_denied", reason="not landed")
-                return MAV_RESULT_FAILED
+                return mavlink.MAV_RESULT_FAILED
             self._set_armed(True, "gcs")
-            return MAV_RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         if not ap.armed:
-            return MAV_RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         if not self.land_complete and int(round(p[1])) != FORCE_DISARM_MAGIC:
             ap._event("disarm_denied", reason="in air")
-            return MAV_RESULT_FAILED
+            return mavlink.MAV_RESULT_FAILED
         self._set_armed(False, "gcs")
-        return MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _set_armed(self, armed: bool, why: str) -> None:
         ap = self.ap
@@ -439,19 +427,19 @@ class ArduCopterPersonality:
 
     def _set_mode_common(self, base_mode: int, custom_mode: int, source: str) -> int:
         """GCS_MAVLINK::_set_mode_common: the custom-mode flag selects a copter mode number."""
-        if not base_mode & pf.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             self.ap._reject("set mode", "no custom-mode flag")
-            return MAV_RESULT_UNSUPPORTED
+            return mavlink.MAV_RESULT_UNSUPPORTED
         return self._set_mode(custom_mode, source)
 
     def _set_mode(self, number: int, source: str) -> int:
         ap = self.ap
         if number not in MODE_NAMES or number not in SIMULATED_MODES:
-            ap._statustext(MAV_SEVERITY_WARNING, f"Mode change to {MODE_NAMES.get(number, number)} failed")
+            ap._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mode change to {MODE_NAMES.get(number, number)} failed")
             ap._event("mode_denied", mode=number, reason="unknown or not simulated")
-            return MAV_RESULT_FAILED
+            return mavlink.MAV_RESULT_FAILED
         if number == self.copter_mode:
-            return MAV_RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         old = self.mode_name
         self.copter_mode = number
         ap.mode = self._flight_mode(number)
@@ -465,7 +453,7 @@ class ArduCopterPersonality:
         self._hold_here()
         ap._event("mode", old=old, new=self.mode_name, source=source)
         self._next_heartbeat = ap.t_s
-        return MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_takeoff(self, p: list[float]) -> int:
         ap = self.ap
@@ -485,7 +473,7 @@ class ArduCopterPersonality:
             reason = f"altitude {alt_rel} m above home is not above the vehicle"
         if reason:
             ap._event("takeoff_denied", reason=reason)
-            return MAV_RESULT_FAILED
+            return mavlink.MAV_RESULT_FAILED
         st = ap.plant.state
         self.takeoff = _Takeoff(target_z=float(ap.home_enu_m[2] + alt_rel), start_s=ap.t_s,
                                 ramp_z=float(st.pos_enu_m[2]))
@@ -494,14 +482,14 @@ class ArduCopterPersonality:
         self._hold_here()
         self._disarm_timer_s = None
         ap._event("takeoff", alt_rel_m=alt_rel)
-        return MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_message_interval(self, p: list[float]) -> int:
         name = self.ap._message_name(int(p[0]))
         if name == "HEARTBEAT":
-            return MAV_RESULT_ACCEPTED
+            return mavlink.MAV_RESULT_ACCEPTED
         if name not in self.streams:
-            return MAV_RESULT_UNSUPPORTED
+            return mavlink.MAV_RESULT_UNSUPPORTED
         interval_us = p[1]
         if interval_us < 0:
             rate = 0.0
@@ -511,7 +499,7 @@ class ArduCopterPersonality:
             rate = min(1e6 / interval_us, 400.0)
         self.streams[name].rate_hz = rate
         self.streams[name].next_s = self.ap.t_s
-        return MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _on_request_data_stream(self, stream_id: int, rate_hz: float, start: int) -> None:
         groups = STREAM_GROUPS.values() if stream_id == 0 else [STREAM_GROUPS[stream_id]] \
@@ -530,8 +518,8 @@ class ArduCopterPersonality:
         if fn is None and name in INTERVAL_MESSAGES:
             fn = functools.partial(ap._send_stream, name)
         if fn is None:
-            return MAV_RESULT_UNSUPPORTED, None
-        return MAV_RESULT_ACCEPTED, fn
+            return mavlink.MAV_RESULT_UNSUPPORTED, None
+        return mavlink.MAV_RESULT_ACCEPTED, fn
 
     def _send_autopilot_version(self) -> None:
         self.ap._send("autopilot_version", CAPABILITIES, ARDUCOPTER_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209,
@@ -578,13 +566,13 @@ class ArduCopterPersonality:
         # disarm: LAND (and RTL's landing) at once, otherwise after DISARM_DELAY landed with motors idle
         if ap.armed and self.land_complete:
             if self.copter_mode == LAND or (self.copter_mode == RTL and self._rtl_landing):
-                ap._statustext(MAV_SEVERITY_INFO, "Landed: disarming")
+                ap._statustext(mavlink.MAV_SEVERITY_INFO, "Landed: disarming")
                 self._set_armed(False, "landed")
             elif not self._taking_off():
                 self._disarm_timer_s = t if self._disarm_timer_s is None else self._disarm_timer_s
                 delay = self._p("DISARM_DELAY")
                 if delay > 0 and t - self._disarm_timer_s >= delay:
-                    ap._statustext(MAV_SEVERITY_INFO, "Disarming: landed, DISARM_DELAY")
+                    ap._statustext(mavlink.MAV_SEVERITY_INFO, "Disarming: landed, DISARM_DELAY")
                     self._set_armed(False, "DISARM_DELAY")
         else:
             self._disarm_timer_s = None
@@ -699,17 +687,17 @@ class ArduCopterPersonality:
     # ------------------------------------------------------------------ output
     def _base_mode(self) -> int:
         ap = self.ap
-        flags = MAV_MODE_FLAG_STABILIZE_ENABLED | MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | \
-            pf.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        flags = mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | \
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if ap.armed and not self.land_complete and self.copter_mode in POSITION_MODES:
-            flags |= MAV_MODE_FLAG_GUIDED_ENABLED
+            flags |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
         if ap.armed:
-            flags |= pf.MAV_MODE_FLAG_SAFETY_ARMED
+            flags |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         return flags
 
     def _send_heartbeat(self) -> None:
-        status = MAV_STATE_STANDBY if self.land_complete else MAV_STATE_ACTIVE
-        self.ap._send("heartbeat", MAV_TYPE_QUADROTOR, pf.MAV_AUTOPILOT_ARDUPILOTMEGA, self._base_mode(),
+        status = mavlink.MAV_STATE_STANDBY if self.land_complete else mavlink.MAV_STATE_ACTIVE
+        self.ap._send("heartbeat", mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, self._base_mode(),
                       self.copter_mode, status, 3)
 
     def emit(self) -> None:

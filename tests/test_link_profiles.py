@@ -66,17 +66,48 @@ def test_profile_for():
 
 
 def test_type_mask_constants_match_pymavlink():
-    m = mavlink_dialect()
-    assert pf.TYPE_MASK_X_IGNORE == m.POSITION_TARGET_TYPEMASK_X_IGNORE
-    assert pf.TYPE_MASK_AZ_IGNORE == m.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-    assert pf.TYPE_MASK_FORCE_SET == m.POSITION_TARGET_TYPEMASK_FORCE_SET
-    assert pf.TYPE_MASK_YAW_IGNORE == m.POSITION_TARGET_TYPEMASK_YAW_IGNORE
-    assert pf.TYPE_MASK_YAW_RATE_IGNORE == m.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    m = mavlink_dialect()  # the dialect on the wire (MAVLink 2)
+    for short, full in (("X_IGNORE", "X_IGNORE"), ("AZ_IGNORE", "AZ_IGNORE"), ("FORCE_SET", "FORCE_SET"),
+                        ("YAW_IGNORE", "YAW_IGNORE"), ("YAW_RATE_IGNORE", "YAW_RATE_IGNORE")):
+        assert getattr(pf, "TYPE_MASK_" + short) == getattr(m, "POSITION_TARGET_TYPEMASK_" + full)
     assert pf.ATT_MASK_ATTITUDE_IGNORE == m.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
     assert pf.ATT_MASK_THROTTLE_IGNORE == m.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
-    assert pf.MAV_AUTOPILOT_PX4 == m.MAV_AUTOPILOT_PX4
-    assert pf.MAV_MODE_FLAG_SAFETY_ARMED == m.MAV_MODE_FLAG_SAFETY_ARMED
-    assert pf.LandedState.IN_AIR == m.MAV_LANDED_STATE_IN_AIR
+    assert pf.ATT_MASK_RATES_IGNORE == 1 | 2 | 4
+    # not in every pymavlink release's enum (common.xml: bit 5 = thrust_body set); equal where defined
+    assert pf.ATT_MASK_THRUST_BODY_SET == getattr(m, "ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET", 32) == 32
+    assert {s.name: int(s) for s in pf.LandedState} == {
+        n: getattr(m, "MAV_LANDED_STATE_" + n) for n in ("UNDEFINED", "ON_GROUND", "IN_AIR", "TAKEOFF", "LANDING")}
+
+
+def test_values_used_equal_pymavlink_and_px4_ardupilot_definitions():
+    """The wire dialect agrees with the modules the code takes its constants from, and the mode tables agree
+    with pymavlink's own PX4 (mavutil.px4_map) and ArduCopter (mavutil.mode_mapping_acm) tables."""
+    from pymavlink.dialects.v20 import ardupilotmega, common
+
+    from flightstack.link.commander import FORCE_DISARM_MAGIC, MavResult
+
+    m = mavlink_dialect()
+    for name in ("MAV_CMD_NAV_LAND", "MAV_CMD_NAV_TAKEOFF", "MAV_CMD_DO_SET_MODE", "MAV_CMD_COMPONENT_ARM_DISARM",
+                 "MAV_CMD_SET_MESSAGE_INTERVAL", "MAV_CMD_REQUEST_MESSAGE", "MAV_AUTOPILOT_PX4",
+                 "MAV_AUTOPILOT_ARDUPILOTMEGA", "MAV_MODE_FLAG_CUSTOM_MODE_ENABLED", "MAV_MODE_FLAG_SAFETY_ARMED",
+                 "MAV_FRAME_LOCAL_NED", "MAV_FRAME_BODY_FRD", "MAV_TYPE_ONBOARD_CONTROLLER", "MAV_STATE_ACTIVE"):
+        assert getattr(common, name) == getattr(m, name), name
+    for r in MavResult:  # CANCELLED (6) is missing from older pymavlink enums: equal where defined
+        assert r == getattr(common, "MAV_RESULT_" + r.name, r), r
+    assert FORCE_DISARM_MAGIC == 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 (no pymavlink name)
+    px4 = pf.PX4Profile()
+    for name, (_base, main, sub) in pf.mavutil.px4_map.items():
+        mode = {"LOITER": FM.HOLD}.get(name, getattr(FM, name, None))
+        if mode is not None and mode in px4.MODES:
+            assert px4.main_sub(mode) == (main, sub), name
+    assert px4.main_sub(FM.OFFBOARD) == (pf.mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD, 0) == (6, 0)
+    apm = pf.ArduCopterProfile()
+    by_name = {v: k for k, v in pf.mavutil.mode_mapping_acm.items()}
+    copter_names = {FM.STABILIZED: "STABILIZE", FM.ACRO: "ACRO", FM.ALTCTL: "ALT_HOLD", FM.MISSION: "AUTO",
+                    FM.OFFBOARD: "GUIDED", FM.HOLD: "LOITER", FM.RTL: "RTL", FM.LAND: "LAND", FM.POSCTL: "POSHOLD",
+                    FM.BRAKE: "BRAKE"}
+    assert {mode: by_name[copter_names[mode]] for mode in apm.MODES} == apm.MODES
+    assert apm.custom_mode(FM.OFFBOARD) == ardupilotmega.COPTER_MODE_GUIDED == 4
 
 
 def test_position_type_mask():

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
@@ -43,18 +44,7 @@ from flightstack.types import TrajectorySetpoint
 
 logger = logging.getLogger(__name__)
 
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_CMD_REQUEST_MESSAGE = 512
-MAV_TYPE_GCS = 6
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
-MAV_COMP_ID_AUTOPILOT1 = 1
-FORCE_DISARM_MAGIC = 21196
+FORCE_DISARM_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm in flight (no pymavlink name)
 TAKEOFF_HOLD_MAX_S = 60.0  # setpoints held back at most this long after an accepted ArduCopter takeoff
 STREAM_REQUEST_RETRY_S = 2.0  # check each requested stream's rate this often; ask again if it is < 60 % of the request
 STREAM_REQUEST_MAX_TRIES = 5  # then accept a slower stream (the autopilot may cap the rate)
@@ -69,13 +59,15 @@ class CommandDeniedError(RuntimeError):
 
 
 class MavResult(enum.IntEnum):
-    ACCEPTED = 0
-    TEMPORARILY_REJECTED = 1
-    DENIED = 2
-    UNSUPPORTED = 3
-    FAILED = 4
-    IN_PROGRESS = 5
-    CANCELLED = 6
+    """MAV_RESULT (pymavlink's values)."""
+
+    ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+    TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    DENIED = mavlink.MAV_RESULT_DENIED
+    UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+    FAILED = mavlink.MAV_RESULT_FAILED
+    IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
+    CANCELLED = getattr(mavlink, "MAV_RESULT_CANCELLED", 6)  # common.xml has it; pymavlink 2.4.50 does not
 
 
 @dataclass(frozen=True)
@@ -163,7 +155,7 @@ class Commander:
     """
 
     def __init__(self, connection: MavlinkConnection, *, profile: pf.AutopilotProfile | None = None,
-                 target_system: int | None = None, target_component: int = MAV_COMP_ID_AUTOPILOT1,
+                 target_system: int | None = None, target_component: int = mavlink.MAV_COMP_ID_AUTOPILOT1,
                  heartbeat_hz: float = 1.0, timesync_hz: float = 1.0) -> None:
         self.conn = connection
         self.profile = profile
@@ -300,10 +292,10 @@ class Commander:
         raise LinkTimeoutError(f"command {command}: no COMMAND_ACK after {retries + 1} attempts of {timeout_s} s")
 
     def arm(self, *, timeout_s: float = 1.0) -> CommandResult:
-        return self.command_long(MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s=timeout_s)
+        return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s=timeout_s)
 
     def disarm(self, *, force: bool = False, timeout_s: float = 1.0) -> CommandResult:
-        return self.command_long(MAV_CMD_COMPONENT_ARM_DISARM, (0.0, FORCE_DISARM_MAGIC if force else 0.0),
+        return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, FORCE_DISARM_MAGIC if force else 0.0),
                                  timeout_s=timeout_s)
 
     def set_mode(self, mode: pf.FlightMode, *, timeout_s: float = 1.0) -> CommandResult:
@@ -328,7 +320,7 @@ class Commander:
                 self._takeoff_gate = (time.monotonic(), z0 + float(altitude_rel_m))
         result = None
         try:
-            result = self.command_long(MAV_CMD_NAV_TAKEOFF, params, timeout_s=timeout_s)
+            result = self.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, params, timeout_s=timeout_s)
         finally:
             if profile.setpoints_end_takeoff:
                 with self._lock:
@@ -367,7 +359,7 @@ class Commander:
 
     def land(self, *, timeout_s: float = 1.0) -> CommandResult:
         """MAV_CMD_NAV_LAND at the current position."""
-        return self.command_long(MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan),
+        return self.command_long(mavlink.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan),
                                  timeout_s=timeout_s)
 
     def hold(self, *, timeout_s: float = 1.0) -> CommandResult:
@@ -377,13 +369,14 @@ class Commander:
         """MAV_CMD_SET_MESSAGE_INTERVAL; ``rate_hz`` 0 = disable, < 0 = the autopilot's default."""
         msg_id = self._message_id(message)
         interval_us = -1.0 if rate_hz == 0 else (0.0 if rate_hz < 0 else 1e6 / float(rate_hz))
-        return self.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us), timeout_s=timeout_s)
+        return self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us),
+                                 timeout_s=timeout_s)
 
     def request_message(self, message: str | int, *, timeout_s: float = 1.0, retries: int = 3) -> CommandResult:
         """MAV_CMD_REQUEST_MESSAGE (the message itself arrives separately; see ``last_message``); ``retries`` as in
         :meth:`command_long`."""
-        return self.command_long(MAV_CMD_REQUEST_MESSAGE, (float(self._message_id(message)),), timeout_s=timeout_s,
-                                 retries=retries)
+        return self.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, (float(self._message_id(message)),),
+                                 timeout_s=timeout_s, retries=retries)
 
     # ------------------------------------------------------------------ setpoints
     def send_trajectory_setpoint(self, sp: TrajectorySetpoint) -> msgs.PositionTargetNed:
@@ -467,7 +460,7 @@ class Commander:
         mtype = m.get_type()
         if not self._is_autopilot(m):
             return
-        if mtype == "HEARTBEAT" and int(m.type) in (MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER):
+        if mtype == "HEARTBEAT" and int(m.type) in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
             return
         typed = self.decoder.decode(m)
         if typed is None:
@@ -558,8 +551,9 @@ class Commander:
             self._stream_req_s[name] = now
             self.n_stream_requests += 1
             logger.info("requesting %s at %g Hz (MAV_CMD_SET_MESSAGE_INTERVAL)", name, rate_hz)
-            self.conn.send("command_long", self.target_system, self.target_component, MAV_CMD_SET_MESSAGE_INTERVAL,
-                           0, float(self._message_id(name)), 1e6 / rate_hz, 0.0, 0.0, 0.0, 0.0, 0.0)
+            self.conn.send("command_long", self.target_system, self.target_component,
+                           mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(self._message_id(name)), 1e6 / rate_hz,
+                           0.0, 0.0, 0.0, 0.0, 0.0)
 
     def _ticker(self) -> None:
         next_hb = next_ts = time.monotonic()
@@ -567,8 +561,8 @@ class Commander:
             now = time.monotonic()
             try:
                 if self.heartbeat_hz > 0 and now >= next_hb:
-                    self.conn.send("heartbeat", MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0,
-                                   MAV_STATE_ACTIVE)
+                    self.conn.send("heartbeat", mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                   0, 0, mavlink.MAV_STATE_ACTIVE)
                     next_hb = now + 1.0 / self.heartbeat_hz
                 if self.timesync_hz > 0 and now >= next_ts and self.target_system is not None:
                     self.conn.send("timesync", 0, self.timesync.request_ts1())

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.link import frames
 from flightstack.link import profiles as pf
@@ -31,11 +32,6 @@ MAX_POS_M = 1.0e5
 MAX_VEL_MPS = 150.0
 MAX_ACC_MPS2 = 200.0
 MAX_RATE_RADPS = 50.0
-
-MAV_FRAME_LOCAL_NED = 1
-MAV_FRAME_BODY_NED = 8
-MAV_FRAME_BODY_FRD = 12
-MAV_FRAME_LOCAL_FRD = 20
 
 
 class MessageRejectedError(ValueError):
@@ -56,7 +52,7 @@ class Heartbeat:
 
     @property
     def armed(self) -> bool:
-        return bool(self.base_mode & pf.MAV_MODE_FLAG_SAFETY_ARMED)
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 
 
 @dataclass(frozen=True)
@@ -218,16 +214,16 @@ def _attitude(m: Any) -> Attitude:
 
 
 def _odometry(m: Any) -> Odometry:
-    if int(m.frame_id) not in (MAV_FRAME_LOCAL_NED,):
+    if int(m.frame_id) not in (mavlink.MAV_FRAME_LOCAL_NED,):
         raise MessageRejectedError(f"ODOMETRY.frame_id: {m.frame_id}, expected MAV_FRAME_LOCAL_NED (1)")
     child = int(m.child_frame_id)
-    if child not in (MAV_FRAME_BODY_FRD, MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
+    if child not in (mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED):
         raise MessageRejectedError(f"ODOMETRY.child_frame_id: {child}, expected BODY_FRD (12) or LOCAL_NED (1)")
     p = _finite_vec("ODOMETRY.x/y/z", [m.x, m.y, m.z], MAX_POS_M)
     q_ned = _unit_quat("ODOMETRY.q", list(m.q))
     v = _finite_vec("ODOMETRY.vx/vy/vz", [m.vx, m.vy, m.vz], MAX_VEL_MPS)
     w = _finite_vec("ODOMETRY.rates", [m.rollspeed, m.pitchspeed, m.yawspeed], MAX_RATE_RADPS)
-    if child == MAV_FRAME_BODY_FRD:
+    if child == mavlink.MAV_FRAME_BODY_FRD:
         v = frames.quat_to_rotation_matrix(q_ned) @ v  # body FRD -> world NED
     return Odometry(int(m.time_usec), frames.ned_to_enu(p), frames.ned_to_enu(v),
                     frames.quat_ned_frd_to_enu_flu(q_ned), frames.frd_to_flu(w), int(m.reset_counter))
@@ -351,7 +347,7 @@ class PositionTargetNed:
     afz: float
     yaw: float
     yaw_rate: float
-    coordinate_frame: int = MAV_FRAME_LOCAL_NED
+    coordinate_frame: int = mavlink.MAV_FRAME_LOCAL_NED
 
 
 def _sp_vec(name: str, v: Any, limit: float) -> np.ndarray:
@@ -395,7 +391,7 @@ def setpoint_from_position_target(m: Any) -> TrajectorySetpoint:
     """SET_POSITION_TARGET_LOCAL_NED (pymavlink message or PositionTargetNed) -> ENU TrajectorySetpoint,
     NaN for every field the type_mask ignores. Raises MessageRejectedError (frame, force, non-finite, range)."""
     frame = int(m.coordinate_frame)
-    if frame != MAV_FRAME_LOCAL_NED:
+    if frame != mavlink.MAV_FRAME_LOCAL_NED:
         raise MessageRejectedError(f"coordinate_frame: {frame}, only MAV_FRAME_LOCAL_NED (1) is supported")
     mask = int(m.type_mask)
     if mask & pf.TYPE_MASK_FORCE_SET:

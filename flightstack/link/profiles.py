@@ -16,41 +16,40 @@ import enum
 import math
 from dataclasses import dataclass
 
-# MAVLink constants used here (values from common.xml; kept local so this module imports no pymavlink).
-MAV_AUTOPILOT_GENERIC = 0
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_AUTOPILOT_PX4 = 12
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_CMD_DO_SET_MODE = 176
-MAV_FRAME_LOCAL_NED = 1
+from pymavlink.dialects.v20 import ardupilotmega  # ArduCopter's mode numbers (COPTER_MODE_*)
+from pymavlink.dialects.v20 import common as mavlink  # common.xml's enums (MAV_*, POSITION_TARGET_TYPEMASK_*, ...)
 
-# POSITION_TARGET_TYPEMASK bits (a set bit means "ignore this field")
-TYPE_MASK_X_IGNORE = 1
-TYPE_MASK_Y_IGNORE = 2
-TYPE_MASK_Z_IGNORE = 4
-TYPE_MASK_VX_IGNORE = 8
-TYPE_MASK_VY_IGNORE = 16
-TYPE_MASK_VZ_IGNORE = 32
-TYPE_MASK_AX_IGNORE = 64
-TYPE_MASK_AY_IGNORE = 128
-TYPE_MASK_AZ_IGNORE = 256
-TYPE_MASK_FORCE_SET = 512
-TYPE_MASK_YAW_IGNORE = 1024
-TYPE_MASK_YAW_RATE_IGNORE = 2048
+from flightstack.link.connection import mavutil_module
+
+mavutil = mavutil_module()  # (MAVLink 2) PX4's custom main/sub modes: PX4_CUSTOM_MAIN_MODE_*, PX4_CUSTOM_SUB_MODE_*
+
+# POSITION_TARGET_TYPEMASK bits (a set bit means "ignore this field"), short names
+TYPE_MASK_X_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+TYPE_MASK_Y_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+TYPE_MASK_Z_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+TYPE_MASK_VX_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
+TYPE_MASK_VY_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+TYPE_MASK_VZ_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+TYPE_MASK_AX_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+TYPE_MASK_AY_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+TYPE_MASK_AZ_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+TYPE_MASK_FORCE_SET = mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET
+TYPE_MASK_YAW_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+TYPE_MASK_YAW_RATE_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 TYPE_MASK_POSITION_IGNORE = TYPE_MASK_X_IGNORE | TYPE_MASK_Y_IGNORE | TYPE_MASK_Z_IGNORE
 TYPE_MASK_VELOCITY_IGNORE = TYPE_MASK_VX_IGNORE | TYPE_MASK_VY_IGNORE | TYPE_MASK_VZ_IGNORE
 TYPE_MASK_ACCELERATION_IGNORE = TYPE_MASK_AX_IGNORE | TYPE_MASK_AY_IGNORE | TYPE_MASK_AZ_IGNORE
 TYPE_MASK_ALL_IGNORE = 0xFFF & ~TYPE_MASK_FORCE_SET
 
-# ATTITUDE_TARGET_TYPEMASK bits
-ATT_MASK_BODY_ROLL_RATE_IGNORE = 1
-ATT_MASK_BODY_PITCH_RATE_IGNORE = 2
-ATT_MASK_BODY_YAW_RATE_IGNORE = 4
-ATT_MASK_THRUST_BODY_SET = 32
-ATT_MASK_THROTTLE_IGNORE = 64
-ATT_MASK_ATTITUDE_IGNORE = 128
-ATT_MASK_RATES_IGNORE = 1 | 2 | 4
+# ATTITUDE_TARGET_TYPEMASK bits, short names
+ATT_MASK_BODY_ROLL_RATE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+ATT_MASK_BODY_PITCH_RATE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+ATT_MASK_BODY_YAW_RATE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+# bit 5 (thrust_body set): in common.xml since 2021, not in pymavlink 2.4.50's enum
+ATT_MASK_THRUST_BODY_SET = getattr(mavlink, "ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET", 32)
+ATT_MASK_THROTTLE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+ATT_MASK_ATTITUDE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+ATT_MASK_RATES_IGNORE = ATT_MASK_BODY_ROLL_RATE_IGNORE | ATT_MASK_BODY_PITCH_RATE_IGNORE | ATT_MASK_BODY_YAW_RATE_IGNORE
 
 
 class FlightMode(enum.Enum):
@@ -86,34 +85,6 @@ class ModeError(ValueError):
     """A flight mode this autopilot cannot be put in, or a custom mode it does not define."""
 
 
-# PX4 main modes and AUTO sub modes (px4_custom_mode.h)
-PX4_MAIN_MANUAL = 1
-PX4_MAIN_ALTCTL = 2
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_ACRO = 5
-PX4_MAIN_OFFBOARD = 6
-PX4_MAIN_STABILIZED = 7
-PX4_AUTO_READY = 1
-PX4_AUTO_TAKEOFF = 2
-PX4_AUTO_LOITER = 3
-PX4_AUTO_MISSION = 4
-PX4_AUTO_RTL = 5
-PX4_AUTO_LAND = 6
-
-# ArduCopter modes (ArduCopter/mode.h)
-APM_STABILIZE = 0
-APM_ACRO = 1
-APM_ALT_HOLD = 2
-APM_AUTO = 3
-APM_GUIDED = 4
-APM_LOITER = 5
-APM_RTL = 6
-APM_LAND = 9
-APM_POSHOLD = 16
-APM_BRAKE = 17
-
-
 def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
     """Pack PX4 (main, sub) into the HEARTBEAT ``custom_mode`` uint32."""
     if not (0 <= main_mode <= 255 and 0 <= sub_mode <= 255):
@@ -131,14 +102,14 @@ class SetModeCommand:
     """A MAV_CMD_DO_SET_MODE (176) command: params 1..7."""
 
     params: tuple[float, float, float, float, float, float, float]
-    command: int = MAV_CMD_DO_SET_MODE
+    command: int = mavlink.MAV_CMD_DO_SET_MODE
 
 
 class AutopilotProfile:
     """Base class; see :class:`PX4Profile` and :class:`ArduCopterProfile`."""
 
     name = "generic"
-    mav_autopilot = MAV_AUTOPILOT_GENERIC
+    mav_autopilot = mavlink.MAV_AUTOPILOT_GENERIC
     offboard_mode = FlightMode.OFFBOARD
     needs_setpoint_stream_before_offboard = True
     # True: a position/attitude target sent while a commanded takeoff is still running ends that takeoff
@@ -150,7 +121,7 @@ class AutopilotProfile:
     def custom_mode(self, mode: FlightMode) -> int:
         raise NotImplementedError
 
-    def decode_mode(self, custom_mode: int, base_mode: int = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
+    def decode_mode(self, custom_mode: int, base_mode: int = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
         raise NotImplementedError
 
     def set_mode_command(self, mode: FlightMode) -> SetModeCommand:
@@ -163,23 +134,23 @@ class AutopilotProfile:
 
 class PX4Profile(AutopilotProfile):
     name = "px4"
-    mav_autopilot = MAV_AUTOPILOT_PX4
+    mav_autopilot = mavlink.MAV_AUTOPILOT_PX4
     offboard_mode = FlightMode.OFFBOARD
     needs_setpoint_stream_before_offboard = True
 
     MODES: dict[FlightMode, tuple[int, int]] = {
-        FlightMode.MANUAL: (PX4_MAIN_MANUAL, 0),
-        FlightMode.ALTCTL: (PX4_MAIN_ALTCTL, 0),
-        FlightMode.POSCTL: (PX4_MAIN_POSCTL, 0),
-        FlightMode.ACRO: (PX4_MAIN_ACRO, 0),
-        FlightMode.OFFBOARD: (PX4_MAIN_OFFBOARD, 0),
-        FlightMode.STABILIZED: (PX4_MAIN_STABILIZED, 0),
-        FlightMode.READY: (PX4_MAIN_AUTO, PX4_AUTO_READY),
-        FlightMode.TAKEOFF: (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF),
-        FlightMode.HOLD: (PX4_MAIN_AUTO, PX4_AUTO_LOITER),
-        FlightMode.MISSION: (PX4_MAIN_AUTO, PX4_AUTO_MISSION),
-        FlightMode.RTL: (PX4_MAIN_AUTO, PX4_AUTO_RTL),
-        FlightMode.LAND: (PX4_MAIN_AUTO, PX4_AUTO_LAND),
+        FlightMode.MANUAL: (mavutil.PX4_CUSTOM_MAIN_MODE_MANUAL, 0),
+        FlightMode.ALTCTL: (mavutil.PX4_CUSTOM_MAIN_MODE_ALTCTL, 0),
+        FlightMode.POSCTL: (mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL, 0),
+        FlightMode.ACRO: (mavutil.PX4_CUSTOM_MAIN_MODE_ACRO, 0),
+        FlightMode.OFFBOARD: (mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD, 0),
+        FlightMode.STABILIZED: (mavutil.PX4_CUSTOM_MAIN_MODE_STABILIZED, 0),
+        FlightMode.READY: (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_READY),
+        FlightMode.TAKEOFF: (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF),
+        FlightMode.HOLD: (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER),
+        FlightMode.MISSION: (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION),
+        FlightMode.RTL: (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL),
+        FlightMode.LAND: (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND),
     }
     _BY_CODE = {v: k for k, v in MODES.items()}
 
@@ -192,17 +163,18 @@ class PX4Profile(AutopilotProfile):
     def custom_mode(self, mode: FlightMode) -> int:
         return px4_custom_mode(*self.main_sub(mode))
 
-    def decode_mode(self, custom_mode: int, base_mode: int = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
-        if not base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+    def decode_mode(self, custom_mode: int, base_mode: int = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
+        if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return FlightMode.UNKNOWN
         main, sub = px4_unpack_custom_mode(custom_mode)
-        if main != PX4_MAIN_AUTO:
+        if main != mavutil.PX4_CUSTOM_MAIN_MODE_AUTO:
             sub = 0
         return self._BY_CODE.get((main, sub), FlightMode.UNKNOWN)
 
     def set_mode_command(self, mode: FlightMode) -> SetModeCommand:
         main, sub = self.main_sub(mode)
-        return SetModeCommand((float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub), 0.0, 0.0, 0.0, 0.0))
+        return SetModeCommand((float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub),
+                               0.0, 0.0, 0.0, 0.0))
 
     def takeoff_params(self, altitude_rel_m: float, home_amsl_m: float | None) -> tuple[float, ...]:
         # PX4: param7 is the AMSL altitude; NaN = use MIS_TAKEOFF_ALT. Lat/lon NaN = current position.
@@ -212,7 +184,7 @@ class PX4Profile(AutopilotProfile):
 
 class ArduCopterProfile(AutopilotProfile):
     name = "ardupilot"
-    mav_autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
+    mav_autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     offboard_mode = FlightMode.OFFBOARD  # maps to GUIDED
     needs_setpoint_stream_before_offboard = False
     setpoints_end_takeoff = True  # ModeGuided::set_destination* switch the sub mode away from TakeOff
@@ -222,16 +194,16 @@ class ArduCopterProfile(AutopilotProfile):
                        ("SYS_STATUS", 2.0))
 
     MODES: dict[FlightMode, int] = {
-        FlightMode.STABILIZED: APM_STABILIZE,
-        FlightMode.ACRO: APM_ACRO,
-        FlightMode.ALTCTL: APM_ALT_HOLD,
-        FlightMode.MISSION: APM_AUTO,
-        FlightMode.OFFBOARD: APM_GUIDED,
-        FlightMode.HOLD: APM_LOITER,
-        FlightMode.RTL: APM_RTL,
-        FlightMode.LAND: APM_LAND,
-        FlightMode.POSCTL: APM_POSHOLD,
-        FlightMode.BRAKE: APM_BRAKE,
+        FlightMode.STABILIZED: ardupilotmega.COPTER_MODE_STABILIZE,
+        FlightMode.ACRO: ardupilotmega.COPTER_MODE_ACRO,
+        FlightMode.ALTCTL: ardupilotmega.COPTER_MODE_ALT_HOLD,
+        FlightMode.MISSION: ardupilotmega.COPTER_MODE_AUTO,
+        FlightMode.OFFBOARD: ardupilotmega.COPTER_MODE_GUIDED,
+        FlightMode.HOLD: ardupilotmega.COPTER_MODE_LOITER,
+        FlightMode.RTL: ardupilotmega.COPTER_MODE_RTL,
+        FlightMode.LAND: ardupilotmega.COPTER_MODE_LAND,
+        FlightMode.POSCTL: ardupilotmega.COPTER_MODE_POSHOLD,
+        FlightMode.BRAKE: ardupilotmega.COPTER_MODE_BRAKE,
     }
     _BY_CODE = {v: k for k, v in MODES.items()}
 
@@ -241,13 +213,13 @@ class ArduCopterProfile(AutopilotProfile):
         except KeyError:
             raise ModeError(f"ardupilot: flight mode {mode.name} has no copter mode number") from None
 
-    def decode_mode(self, custom_mode: int, base_mode: int = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
-        if not base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:  # ArduPilot always sets it
+    def decode_mode(self, custom_mode: int, base_mode: int = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> FlightMode:
+        if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:  # ArduPilot always sets it
             return FlightMode.UNKNOWN
         return self._BY_CODE.get(int(custom_mode), FlightMode.UNKNOWN)
 
     def set_mode_command(self, mode: FlightMode) -> SetModeCommand:
-        return SetModeCommand((float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(self.custom_mode(mode)),
+        return SetModeCommand((float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(self.custom_mode(mode)),
                                0.0, 0.0, 0.0, 0.0, 0.0))
 
     def takeoff_params(self, altitude_rel_m: float, home_amsl_m: float | None) -> tuple[float, ...]:
@@ -258,9 +230,9 @@ class ArduCopterProfile(AutopilotProfile):
 def profile_for(name_or_autopilot: str | int) -> AutopilotProfile:
     """``"px4"`` / ``"ardupilot"`` or a HEARTBEAT ``autopilot`` field value -> profile."""
     key = name_or_autopilot
-    if key in ("px4", MAV_AUTOPILOT_PX4):
+    if key in ("px4", mavlink.MAV_AUTOPILOT_PX4):
         return PX4Profile()
-    if key in ("ardupilot", "apm", "arducopter", MAV_AUTOPILOT_ARDUPILOTMEGA):
+    if key in ("ardupilot", "apm", "arducopter", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA):
         return ArduCopterProfile()
     raise ModeError(f"autopilot profile: unknown {key!r}; expected 'px4', 'ardupilot' or MAV_AUTOPILOT 12 / 3")
 
