@@ -37,122 +37,33 @@ from __future__ import annotations
 import json
 import logging
 import math
-import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from flightstack.link import frames
 from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
-from flightstack.link.commander import FORCE_DISARM_MAGIC
 from flightstack.link.connection import MavlinkConnection
 from flightstack.types import TrajectorySetpoint
+from sim.autopilot_config import DEFAULT_RATES_HZ, PERSONALITIES, AutopilotConfig, AutopilotConfigError
 from sim.autopilot_faults import DelayLine, FaultConfig
+from sim.autopilot_process import autopilot_process, spawn
+from sim.autopilot_px4_commands import Px4Commands
+from sim.autopilot_px4_telemetry import CAPABILITIES, EARTH_RADIUS_M, PX4_VERSION, Px4Telemetry
+
+# re-exported: the commands, the SITL harness and the tests import these from here
+__all__ = ["CAPABILITIES", "DEFAULT_RATES_HZ", "EARTH_RADIUS_M", "PERSONALITIES", "PX4_VERSION", "AutopilotConfig",
+           "AutopilotConfigError", "MockAutopilot", "autopilot_process", "spawn"]
 
 logger = logging.getLogger(__name__)
 
 FM = pf.FlightMode
 LS = pf.LandedState
-
-EARTH_RADIUS_M = 6_378_137.0
-
-# AUTOPILOT_VERSION capabilities (the global-int target, SET_POSITION_TARGET_GLOBAL_INT, is not implemented)
-CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
-PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255  # 1.14.0 official
-
-DEFAULT_RATES_HZ = {
-    "ATTITUDE_QUATERNION": 50.0,
-    "LOCAL_POSITION_NED": 30.0,
-    "ODOMETRY": 30.0,
-    "GLOBAL_POSITION_INT": 10.0,
-    "EXTENDED_SYS_STATE": 5.0,
-    "SYS_STATUS": 2.0,
-    "HOME_POSITION": 0.0,
-    "ATTITUDE": 0.0,
-    "POSITION_TARGET_LOCAL_NED": 0.0,
-}
-
-
-PERSONALITIES = ("px4", "ardupilot")
-
-
-class AutopilotConfigError(ValueError):
-    """An invalid mock-autopilot option."""
-
-
-@dataclass(frozen=True)
-class AutopilotConfig:
-    """Mock autopilot settings (PX4 parameter names in comments)."""
-
-    host: str = "127.0.0.1"
-    listen_port: int = 14580
-    send_port: int = 14540
-    system_id: int = 1
-    component_id: int = 1
-    plant_rate_hz: float = 200.0
-    seed: int = 0
-    wind_enu_mps: tuple[float, float, float] | None = None
-    gust_std_mps: float = 0.0
-    max_tilt_deg: float = 45.0  # MPC_TILTMAX_AIR (ArduCopter: ANGLE_MAX / 100)
-    start_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    start_yaw_rad: float = 0.0
-    home_lat_deg: float = 47.397742  # PX4 SITL default home
-    home_lon_deg: float = 8.545594
-    home_alt_amsl_m: float = 488.0
-    offboard_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
-    offboard_min_stream_s: float = 1.0
-    failsafe_hold_s: float = 5.0  # COM_FAIL_ACT_T: hold before the failsafe action (land)
-    takeoff_alt_m: float = 2.5  # MIS_TAKEOFF_ALT
-    takeoff_speed_mps: float = 1.5  # MPC_TKO_SPEED
-    land_speed_mps: float = 0.7  # MPC_LAND_SPEED
-    disarm_after_land_s: float = 2.0  # COM_DISARM_LAND
-    disarm_preflight_s: float = 10.0  # COM_DISARM_PRFLT
-    hover_thrust: float = 0.5  # MPC_THR_HOVER: SET_ATTITUDE_TARGET thrust that hovers
-    initial_mode: str | None = None  # None: the personality's boot mode (PX4 AUTO.LOITER, ArduCopter STABILIZE)
-    personality: str = "px4"  # "px4" or "ardupilot" (sim.autopilot_ardupilot)
-    record: bool = True
-    rates_hz: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_RATES_HZ))
-
-    def __post_init__(self) -> None:
-        for name in ("listen_port", "send_port"):
-            v = getattr(self, name)
-            if not 0 <= int(v) <= 65535:
-                raise AutopilotConfigError(f"{name}: {v}, expected 0..65535")
-        if not 1 <= self.system_id <= 255:
-            raise AutopilotConfigError(f"system_id: {self.system_id}, expected 1..255")
-        if not (10.0 <= self.plant_rate_hz <= 2000.0):
-            raise AutopilotConfigError(f"plant_rate_hz: {self.plant_rate_hz}, expected 10..2000")
-        for name in ("offboard_loss_timeout_s", "offboard_min_stream_s", "failsafe_hold_s", "takeoff_alt_m",
-                     "takeoff_speed_mps", "land_speed_mps", "disarm_after_land_s", "disarm_preflight_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0.0):
-                raise AutopilotConfigError(f"{name}: {v}, expected a finite number >= 0")
-        if not (math.isfinite(self.max_tilt_deg) and 0.0 < self.max_tilt_deg < 90.0):
-            raise AutopilotConfigError(f"max_tilt_deg: {self.max_tilt_deg}, expected 0 < max_tilt_deg < 90")
-        if not 0.05 <= self.hover_thrust <= 0.95:
-            raise AutopilotConfigError(f"hover_thrust: {self.hover_thrust}, expected 0.05..0.95")
-        if self.personality not in PERSONALITIES:
-            raise AutopilotConfigError(f"personality: {self.personality!r}, expected one of {PERSONALITIES}")
-        if self.initial_mode is not None and self.personality == "px4":
-            try:
-                FM[self.initial_mode.upper()]
-            except KeyError:
-                raise AutopilotConfigError(f"initial_mode: {self.initial_mode!r} is not a flight mode") from None
-        for k, v in self.rates_hz.items():
-            if k not in DEFAULT_RATES_HZ or not (math.isfinite(v) and 0.0 <= v <= 500.0):
-                raise AutopilotConfigError(f"rates_hz[{k!r}] = {v}: unknown stream or rate outside 0..500 Hz")
 
 
 @dataclass
@@ -161,7 +72,7 @@ class _Stream:
     next_s: float = 0.0
 
 
-class MockAutopilot:
+class MockAutopilot(Px4Commands, Px4Telemetry):
     """The mock PX4. ``run()`` blocks until ``stop()`` (or a duration); ``save(dir)`` writes the record.
 
     Thread-safety: ``run`` owns everything; ``stop`` may be called from any thread or a signal handler.
@@ -430,178 +341,6 @@ class MockAutopilot:
         return (self._sp_first_s is not None and self.t_s - self._sp_last_s <= self.cfg.offboard_loss_timeout_s
                 and self._sp_last_s - self._sp_first_s >= self.cfg.offboard_min_stream_s - 1e-9)
 
-    # ------------------------------------------------------------------ commands
-    def _handle_command(self, m: Any) -> None:
-        cmd = int(m.command)
-        p = [m.param1, m.param2, m.param3, m.param4,
-             getattr(m, "param5", getattr(m, "x", 0)), getattr(m, "param6", getattr(m, "y", 0)),
-             getattr(m, "param7", getattr(m, "z", 0))]
-        p = [float(v) for v in p]
-        if m.get_type() == "COMMAND_INT":
-            p[4], p[5] = float(m.x) * 1e-7, float(m.y) * 1e-7
-        handler = {
-            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
-            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
-            mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
-            mavlink.MAV_CMD_NAV_LAND: self._cmd_land,
-            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_message_interval,
-            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
-            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
-            mavlink.MAV_CMD_NAV_LOITER_UNLIM: lambda p: self._request_mode(FM.HOLD, "loiter command"),
-            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda p: self._request_mode(FM.RTL, "rtl command"),
-        }.get(cmd)
-        if handler is None:
-            result, post = mavlink.MAV_RESULT_UNSUPPORTED, None
-        else:
-            out = handler(p)
-            result, post = out if isinstance(out, tuple) else (out, None)
-        self._send("command_ack", cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
-        if post is not None:
-            post()
-        self._event("command", command=cmd, result=result)
-
-    def _cmd_arm(self, p: list[float]) -> int:
-        if p[0] >= 0.5:
-            if self.armed:
-                return mavlink.MAV_RESULT_ACCEPTED
-            reason = self._arm_denied_reason()
-            if reason:
-                self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Arming denied: {reason}")
-                self._event("arm_denied", reason=reason)
-                return mavlink.MAV_RESULT_DENIED
-            self._set_armed(True)
-            return mavlink.MAV_RESULT_ACCEPTED
-        if not self.armed:
-            return mavlink.MAV_RESULT_ACCEPTED
-        if self.landed_state != LS.ON_GROUND and int(round(p[1])) != FORCE_DISARM_MAGIC:
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, "Disarming denied: not landed")
-            self._event("disarm_denied", reason="in air")
-            return mavlink.MAV_RESULT_DENIED
-        self._set_armed(False)
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _arm_denied_reason(self) -> str | None:
-        if self.faults.deny_arm:
-            return "preflight checks failed"
-        if self.mode in (FM.LAND, FM.RTL):
-            return f"not in an armable mode ({self.mode.name})"
-        if self.mode == FM.OFFBOARD and not self._stream_ok():
-            return "offboard setpoints not streaming"
-        if self.landed_state != LS.ON_GROUND:
-            return "not landed"
-        return None
-
-    def _cmd_set_mode(self, p: list[float]) -> int:
-        base, main, sub = int(p[0]), int(p[1]), int(p[2])
-        if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            self._reject("COMMAND_LONG", "set mode without custom mode flag")
-            return mavlink.MAV_RESULT_DENIED
-        mode = self.profile.decode_mode(pf.px4_custom_mode(main & 0xFF, sub & 0xFF))
-        if mode == FM.UNKNOWN:
-            return mavlink.MAV_RESULT_DENIED
-        return self._request_mode(mode, "command")
-
-    def _request_mode(self, mode: pf.FlightMode, source: str) -> int:
-        if mode == self.mode:
-            return mavlink.MAV_RESULT_ACCEPTED
-        if mode == FM.OFFBOARD and not self._stream_ok():
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, "Switching to Offboard is currently not available")
-            self._event("mode_denied", mode=mode.name, reason="no offboard setpoint stream")
-            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-        if mode not in (FM.HOLD, FM.POSCTL, FM.OFFBOARD, FM.LAND, FM.TAKEOFF, FM.RTL, FM.ALTCTL, FM.MANUAL,
-                        FM.STABILIZED):
-            return mavlink.MAV_RESULT_DENIED
-        self._set_mode(mode, source)
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _cmd_takeoff(self, p: list[float]) -> int:
-        if self.faults.deny_takeoff:
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, "Takeoff denied: simulated check failure")
-            self._event("takeoff_denied", reason="deny-takeoff fault")
-            return mavlink.MAV_RESULT_FAILED
-        alt_amsl = p[6]
-        rel = self.cfg.takeoff_alt_m if math.isnan(alt_amsl) else alt_amsl - self.cfg.home_alt_amsl_m
-        if not (0.1 <= rel <= 500.0):
-            return mavlink.MAV_RESULT_DENIED
-        self._takeoff_request_z = self.home_enu_m[2] + rel
-        if self.mode == FM.TAKEOFF:  # already taking off: new target altitude
-            self._takeoff_target_z = self._takeoff_request_z
-            self._takeoff_request_z = None
-        else:
-            self._set_mode(FM.TAKEOFF, "command")
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _cmd_land(self, p: list[float]) -> int:
-        self._set_mode(FM.LAND, "command")
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _message_name(self, msg_id: int) -> str | None:
-        from flightstack.link.connection import mavlink_dialect
-
-        cls = mavlink_dialect().mavlink_map.get(int(msg_id))
-        return None if cls is None else cls.msgname
-
-    def _cmd_message_interval(self, p: list[float]) -> int:
-        name = self._message_name(int(p[0]))
-        if name not in self.streams:
-            return mavlink.MAV_RESULT_UNSUPPORTED if name != "HEARTBEAT" else mavlink.MAV_RESULT_ACCEPTED
-        interval_us = p[1]
-        if interval_us < 0:
-            rate = 0.0
-        elif interval_us == 0:
-            rate = DEFAULT_RATES_HZ[name]
-        else:
-            rate = min(1e6 / interval_us, 250.0)
-        self.streams[name].rate_hz = rate
-        self.streams[name].next_s = self.t_s
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _cmd_request_message(self, p: list[float]) -> Any:
-        name = self._message_name(int(p[0]))
-        senders = {
-            "AUTOPILOT_VERSION": self._send_autopilot_version,
-            "HOME_POSITION": self._send_home_position,
-            "EXTENDED_SYS_STATE": self._send_extended_sys_state,
-            "SYS_STATUS": self._send_sys_status,
-            "LOCAL_POSITION_NED": lambda: self._send_stream("LOCAL_POSITION_NED"),
-            "ATTITUDE_QUATERNION": lambda: self._send_stream("ATTITUDE_QUATERNION"),
-            "ODOMETRY": lambda: self._send_stream("ODOMETRY"),
-            "GLOBAL_POSITION_INT": lambda: self._send_stream("GLOBAL_POSITION_INT"),
-            "HEARTBEAT": self._send_heartbeat,
-        }
-        fn = senders.get(name or "")
-        if fn is None:
-            return mavlink.MAV_RESULT_UNSUPPORTED
-        return mavlink.MAV_RESULT_ACCEPTED, fn
-
-    def _cmd_capabilities(self, p: list[float]) -> Any:
-        return mavlink.MAV_RESULT_ACCEPTED, self._send_autopilot_version
-
-    # ------------------------------------------------------------------ parameters
-    def _send_param(self, name: str, index: int) -> None:
-        self._send("param_value", name.encode(), float(self.params[name]), mavlink.MAV_PARAM_TYPE_REAL32,
-                   len(self.params), index)
-
-    def _param_read(self, m: Any) -> None:
-        names = list(self.params)
-        pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
-        pid = pid.rstrip("\x00")
-        if 0 <= m.param_index < len(names):
-            self._send_param(names[m.param_index], m.param_index)
-        elif pid in self.params:
-            self._send_param(pid, names.index(pid))
-        else:
-            self._reject("PARAM_REQUEST_READ", f"unknown parameter {pid}")
-
-    def _param_set(self, m: Any) -> None:
-        pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
-        pid = pid.rstrip("\x00")
-        if pid not in self.params or not math.isfinite(m.param_value):
-            self._reject("PARAM_SET", f"unknown parameter or bad value {pid}")
-            return
-        self.params[pid] = float(m.param_value)
-        self._send_param(pid, list(self.params).index(pid))
-
     # ------------------------------------------------------------------ state machine
     def _event(self, kind: str, **kw: Any) -> None:
         self.events.append({"t_s": round(self.t_s, 4), "event": kind, **kw})
@@ -794,114 +533,6 @@ class MockAutopilot:
     def _statustext(self, severity: int, text: str) -> None:
         self._send("statustext", severity, text.encode()[:50], 0, 0)
 
-    def _base_mode(self) -> int:
-        flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.armed:
-            flags |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        if self.mode in (FM.MANUAL, FM.STABILIZED, FM.ALTCTL, FM.POSCTL, FM.ACRO):
-            flags |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-        else:
-            flags |= (mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-                      | mavlink.MAV_MODE_FLAG_AUTO_ENABLED)
-        return flags
-
-    def _send_heartbeat(self) -> None:
-        status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
-        if self._failsafe_since is not None:
-            status = mavlink.MAV_STATE_CRITICAL
-        self._send("heartbeat", mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, self._base_mode(),
-                   self.profile.custom_mode(self.mode), status, 3)
-
-    def _telemetry_state(self) -> tuple[Any, float]:
-        """(plant state, t_s) to report: frozen during a 'stale' telemetry freeze."""
-        if self.faults.telemetry_frozen(self.t_s) and self.faults.freeze_mode == "stale":
-            if self._frozen_state is None:
-                self._frozen_state = (self.plant.state, self.t_s)
-            return self._frozen_state
-        self._frozen_state = None
-        return self.plant.state, self.t_s
-
-    def _send_stream(self, name: str) -> None:
-        st, t = self._telemetry_state()
-        tb = int(t * 1000.0) & 0xFFFFFFFF
-        if name == "LOCAL_POSITION_NED":
-            p = frames.enu_to_ned(st.pos_enu_m)
-            v = frames.enu_to_ned(st.vel_enu_mps)
-            self._send("local_position_ned", tb, *map(float, p), *map(float, v))
-        elif name == "ATTITUDE_QUATERNION":
-            q = frames.quat_enu_flu_to_ned_frd(st.quat_wxyz)
-            w = frames.flu_to_frd(st.omega_flu_radps)
-            self._send("attitude_quaternion", tb, *map(float, q), *map(float, w), [0.0] * 4)
-        elif name == "ATTITUDE":
-            q = frames.quat_enu_flu_to_ned_frd(st.quat_wxyz)
-            rpy = frames.euler_zyx_from_quat(q)
-            w = frames.flu_to_frd(st.omega_flu_radps)
-            self._send("attitude", tb, *map(float, rpy), *map(float, w))
-        elif name == "ODOMETRY":
-            q = frames.quat_enu_flu_to_ned_frd(st.quat_wxyz)
-            p = frames.enu_to_ned(st.pos_enu_m)
-            v_body = frames.quat_to_rotation_matrix(q).T @ frames.enu_to_ned(st.vel_enu_mps)
-            w = frames.flu_to_frd(st.omega_flu_radps)
-            nan21 = [math.nan] + [0.0] * 20
-            self._send("odometry", int(t * 1e6), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-                       *map(float, p), [float(c) for c in q], *map(float, v_body), *map(float, w), nan21, nan21,
-                       0, 0, 100)
-        elif name == "GLOBAL_POSITION_INT":
-            rel = st.pos_enu_m - self.home_enu_m
-            lat = self.cfg.home_lat_deg + math.degrees(rel[1] / EARTH_RADIUS_M)
-            lon = self.cfg.home_lon_deg + math.degrees(rel[0] / (EARTH_RADIUS_M *
-                                                                 math.cos(math.radians(self.cfg.home_lat_deg))))
-            v = frames.enu_to_ned(st.vel_enu_mps)
-            hdg = math.degrees(frames.yaw_enu_to_ned(st.yaw_rad)) % 360.0
-            self._send("global_position_int", tb, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                       int(round((self.cfg.home_alt_amsl_m + rel[2]) * 1000)), int(round(rel[2] * 1000)),
-                       *(int(round(c * 100)) for c in v), int(round(hdg * 100)) % 36000)
-        elif name == "EXTENDED_SYS_STATE":
-            self._send_extended_sys_state()
-        elif name == "SYS_STATUS":
-            self._send_sys_status()
-        elif name == "HOME_POSITION":
-            self._send_home_position()
-        elif name == "POSITION_TARGET_LOCAL_NED" and self._sp_traj is not None:
-            t_ = msgs.position_target_from_setpoint(self._sp_traj)
-            self._send("position_target_local_ned", tb, t_.coordinate_frame, t_.type_mask, t_.x, t_.y, t_.z, t_.vx,
-                       t_.vy, t_.vz, t_.afx, t_.afy, t_.afz, t_.yaw, t_.yaw_rate)
-
-    def _send_extended_sys_state(self) -> None:
-        self._send("extended_sys_state", 0, int(self.landed_state))
-
-    def _send_sys_status(self) -> None:
-        sensors = 0b1111111  # gyro, accel, mag, abs pressure, diff pressure, gps, optical flow ... present
-        self._send("sys_status", sensors, sensors, sensors, 250, 16200, 500, 95, 0, 0, 0, 0, 0, 0)
-
-    def _send_home_position(self) -> None:
-        p = frames.enu_to_ned(self.home_enu_m)
-        self._send("home_position", int(round(self.cfg.home_lat_deg * 1e7)), int(round(self.cfg.home_lon_deg * 1e7)),
-                   int(round(self.cfg.home_alt_amsl_m * 1000)), *map(float, p), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-                   int(self.t_s * 1e6))
-
-    def _send_autopilot_version(self) -> None:
-        self._send("autopilot_version", CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC,
-                   0x0011, 0x4D4F434B50583431, [0] * 18)
-
-    def _emit_streams(self) -> None:
-        if self.personality is not None:
-            self.personality.emit()
-            return
-        t = self.t_s
-        if t >= self._next_heartbeat - 1e-9:
-            self._send_heartbeat()
-            self._next_heartbeat = t + 1.0
-        if t >= self._next_timesync:
-            self._send("timesync", 0, self._now_ns())
-            self._next_timesync = t + 1.0
-        frozen = self.faults.telemetry_frozen(t) and self.faults.freeze_mode == "silent"
-        for name, s in self.streams.items():
-            if s.rate_hz <= 0.0 or t + 1e-9 < s.next_s:
-                continue
-            s.next_s = max(s.next_s + 1.0 / s.rate_hz, t)
-            if not frozen:
-                self._send_stream(name)
 
 
 def _json_default(o: Any) -> Any:
@@ -912,39 +543,3 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-@contextmanager
-def autopilot_process(listen_port: int, send_port: int, *, save_dir: str | Path | None = None,
-                      extra_args: Sequence[str] = (), env: dict[str, str] | None = None,
-                      log_path: str | Path | None = None, stop_timeout_s: float = 10.0) -> Iterator[subprocess.Popen]:
-    """``with autopilot_process(p_listen, p_send, save_dir=...) as proc:`` starts the mock autopilot process
-    and, on exit, stops it with SIGTERM (so it saves its record), killing it after ``stop_timeout_s``."""
-    log = open(log_path, "w") if log_path is not None else None  # noqa: SIM115 - closed below
-    proc = spawn(listen_port, send_port, save_dir=save_dir, extra_args=extra_args, env=env, log_file=log)
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=stop_timeout_s)
-            except subprocess.TimeoutExpired:
-                logger.error("mock autopilot pid %d ignored SIGTERM; killing it", proc.pid)
-                proc.kill()
-                proc.wait(timeout=5.0)
-        if log is not None:
-            log.close()
-
-
-def spawn(listen_port: int, send_port: int, *, save_dir: str | Path | None = None,
-          extra_args: Sequence[str] = (), env: dict[str, str] | None = None,
-          log_file: Any = None) -> subprocess.Popen:
-    """Start ``flightstack sim-autopilot`` as a child process (used by tests and the SITL harness)."""
-    cmd = [sys.executable, "-m", "flightstack.cli", "sim-autopilot", "--listen-port", str(listen_port),
-           "--send-port", str(send_port)]
-    if save_dir is not None:
-        cmd += ["--save", str(save_dir)]
-    cmd += list(extra_args)
-    return subprocess.Popen(cmd, env=env, stdout=log_file or subprocess.DEVNULL,
-                            stderr=subprocess.STDOUT if log_file else subprocess.DEVNULL)

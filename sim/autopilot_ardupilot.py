@@ -49,105 +49,46 @@ Mode", "MAVLink Basics" and "Requesting Data From The Autopilot"):
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pymavlink.dialects.v20 import ardupilotmega
 from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.link import frames
 from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
-from flightstack.link.commander import FORCE_DISARM_MAGIC
 from flightstack.types import TrajectorySetpoint
+from sim.autopilot_ardupilot_commands import ArduCopterCommands
+from sim.autopilot_ardupilot_modes import (
+    COPTER_MODES,
+    DEFAULT_PARAMS,
+    DEFAULT_STREAM_RATES_HZ,
+    GUIDED,
+    INTERVAL_MESSAGES,
+    LAND,
+    LAND_DETECTOR_TRIGGER_S,
+    MODE_NAMES,
+    POSITION_MODES,
+    RTL,
+    SIMULATED_MODES,
+    STABILIZE,
+    STREAM_GROUPS,
+    Stream,
+    Takeoff,
+    copter_mode_number,
+)
+
+__all__ = ["COPTER_MODES", "MODE_NAMES", "ArduCopterPersonality", "copter_mode_number"]  # (re-exported here)
 
 logger = logging.getLogger(__name__)
 
 FM = pf.FlightMode
 LS = pf.LandedState
 
-# ArduCopter/mode.h Mode::Number, from pymavlink's ardupilotmega COPTER_MODE enum: name -> number
-COPTER_MODES: dict[str, int] = {e.name.removeprefix("COPTER_MODE_"): number for number, e in
-                                sorted(ardupilotmega.enums["COPTER_MODE"].items())
-                                if not e.name.endswith("_ENUM_END")}
-MODE_NAMES = {v: k for k, v in COPTER_MODES.items()}
-STABILIZE, ACRO, ALT_HOLD, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE = (
-    COPTER_MODES[n] for n in ("STABILIZE", "ACRO", "ALT_HOLD", "GUIDED", "LOITER", "RTL", "LAND", "POSHOLD", "BRAKE"))
-SIMULATED_MODES = frozenset({STABILIZE, ACRO, ALT_HOLD, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE})
-ARMABLE_MODES = frozenset({STABILIZE, ACRO, ALT_HOLD, GUIDED, LOITER, POSHOLD})  # Mode::allows_arming (GCS)
-POSITION_MODES = frozenset({GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE})  # horizontal position controller runs
-USER_TAKEOFF_NAV = frozenset({GUIDED, LOITER, POSHOLD})  # has_user_takeoff(must_navigate=True)
-
-LAND_DETECTOR_TRIGGER_S = 1.0
-# AUTOPILOT_VERSION capabilities (GCS_MAVLINK_Copter::capabilities; distinct bits, so the sum is their OR)
-_CAP = "MAV_PROTOCOL_CAPABILITY_"
-CAPABILITIES = sum(getattr(mavlink, _CAP + c) for c in (
-    "MISSION_FLOAT", "PARAM_FLOAT", "MISSION_INT", "COMMAND_INT", "SET_ATTITUDE_TARGET",
-    "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "FLIGHT_TERMINATION", "MAVLINK2"))
-ARDUCOPTER_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | 255  # 4.5.7 official
-
-# MAV_DATA_STREAM id -> (SRx_ parameter suffix, messages of that group we simulate)
-STREAM_GROUPS: dict[int, tuple[str, tuple[str, ...]]] = {
-    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("EXT_STAT", ("SYS_STATUS",)),
-    mavlink.MAV_DATA_STREAM_POSITION: ("POSITION", ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")),
-    mavlink.MAV_DATA_STREAM_EXTRA1: ("EXTRA1", ("ATTITUDE",)),
-}
-DEFAULT_STREAM_RATES_HZ = {"EXT_STAT": 2.0, "POSITION": 10.0, "EXTRA1": 10.0}
-INTERVAL_MESSAGES = ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE", "ATTITUDE_QUATERNION", "SYS_STATUS",
-                     "EXTENDED_SYS_STATE", "HOME_POSITION", "POSITION_TARGET_LOCAL_NED")
-
-# ArduCopter parameters (ArduPilot units: cm/s for speeds); PARAM_SET changes them at run time
-DEFAULT_PARAMS: dict[str, float] = {
-    "DISARM_DELAY": 10.0,  # s, auto disarm when landed and throttle low
-    "GUID_TIMEOUT": 3.0,  # s, guided velocity/acceleration/angle target timeout
-    "GUID_OPTIONS": 0.0,  # bit 3 (8): SET_ATTITUDE_TARGET thrust is thrust, not climb rate
-    "WPNAV_SPEED_UP": 250.0,  # cm/s
-    "WPNAV_SPEED_DN": 150.0,  # cm/s
-    "LAND_SPEED": 50.0,  # cm/s, final descent
-    "MOT_SPOOL_TIME": 0.5,  # s
-    "MOT_THST_HOVER": 0.35,  # hover thrust (0..1)
-    "FS_GCS_ENABLE": 0.0,  # GCS failsafe off (not simulated)
-}
-
-
-def copter_mode_number(name_or_number: str | int) -> int:
-    """``"GUIDED"`` / ``"guided"`` / ``4`` / a :class:`FlightMode` name (``"OFFBOARD"`` = GUIDED) -> mode number.
-
-    Raises ValueError naming the value when it is no ArduCopter mode."""
-    if isinstance(name_or_number, int) and not isinstance(name_or_number, bool):
-        if name_or_number in MODE_NAMES:
-            return name_or_number
-        raise ValueError(f"copter mode: {name_or_number} is no ArduCopter mode number (see ArduCopter/mode.h)")
-    key = str(name_or_number).strip().upper()
-    if key in COPTER_MODES:
-        return COPTER_MODES[key]
-    try:
-        return pf.ArduCopterProfile().custom_mode(FM[key])
-    except (KeyError, pf.ModeError):
-        raise ValueError(f"copter mode: {name_or_number!r} is neither an ArduCopter mode ({', '.join(COPTER_MODES)}) "
-                         "nor a flight mode with a copter equivalent") from None
-
-
-@dataclass
-class _Stream:
-    rate_hz: float
-    next_s: float = 0.0
-
-
-@dataclass
-class _Takeoff:
-    target_z: float
-    start_s: float
-    ramp_z: float
-    stage: str = "spool"  # spool -> climb -> done
-
-
-class ArduCopterPersonality:
+class ArduCopterPersonality(ArduCopterCommands):
     """ArduCopter semantics for :class:`sim.autopilot.MockAutopilot` (which owns plant, link, record, faults).
 
     Hooks called by the mock: :meth:`handle` (every input message; True = consumed), :meth:`update` (every plant
@@ -170,7 +111,7 @@ class ArduCopterPersonality:
         ap.mode = self._flight_mode(self.copter_mode)
         self.land_complete = True
         self.submode: str | None = None  # GUIDED: takeoff, pos, posvelaccel, velaccel, accel, angle, stop
-        self.takeoff: _Takeoff | None = None
+        self.takeoff: Takeoff | None = None
         self.target: TrajectorySetpoint | None = None
         self.target_s = -math.inf  # time of the latest guided target (GUID_TIMEOUT)
         self.angle: tuple[np.ndarray, float, bool] | None = None  # (quat ENU/FLU, climb m/s or thrust, use_thrust)
@@ -183,7 +124,7 @@ class ArduCopterPersonality:
         self._pilot_done = False
         self.n_ignored_setpoints = 0
         self.n_takeoffs_interrupted = 0
-        self.streams: dict[str, _Stream] = {name: _Stream(0.0) for name in INTERVAL_MESSAGES}
+        self.streams: dict[str, Stream] = {name: Stream(0.0) for name in INTERVAL_MESSAGES}
         for _sid, (group, names) in STREAM_GROUPS.items():
             for n in names:
                 self.streams[n].rate_hz = DEFAULT_STREAM_RATES_HZ[group]
@@ -349,181 +290,6 @@ class ArduCopterPersonality:
         self.angle = None
         self._hold_here()
         self.ap._event("guided_stop", reason=why)
-
-    # ------------------------------------------------------------------ commands
-    def _on_command(self, m: Any) -> None:
-        ap = self.ap
-        cmd = int(m.command)
-        p = [float(v) for v in (m.param1, m.param2, m.param3, m.param4,
-                                getattr(m, "param5", getattr(m, "x", 0)), getattr(m, "param6", getattr(m, "y", 0)),
-                                getattr(m, "param7", getattr(m, "z", 0)))]
-        post = None
-        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            result = self._cmd_arm(p)
-        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
-            result = self._set_mode_common(int(p[0]), int(p[1]), "command")
-        elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
-            result = self._cmd_takeoff(p)
-        elif cmd == mavlink.MAV_CMD_NAV_LAND:
-            result = self._set_mode(LAND, "land command")
-        elif cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            result = self._set_mode(RTL, "rtl command")
-        elif cmd == mavlink.MAV_CMD_NAV_LOITER_UNLIM:
-            result = self._set_mode(LOITER, "loiter command")
-        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result = self._cmd_message_interval(p)
-        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            result, post = self._cmd_request_message(int(p[0]))
-        elif cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
-            result, post = mavlink.MAV_RESULT_ACCEPTED, ap._send_home_position
-        elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            result, post = mavlink.MAV_RESULT_ACCEPTED, self._send_autopilot_version
-        else:
-            result = mavlink.MAV_RESULT_UNSUPPORTED
-        ap._send("command_ack", cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
-        if post is not None:
-            post()
-        ap._event("command", command=cmd, result=result)
-
-    def _cmd_arm(self, p: list[float]) -> int:
-        ap = self.ap
-        if p[0] >= 0.5:
-            if ap.armed:
-                return mavlink.MAV_RESULT_ACCEPTED
-            if ap.faults.deny_arm:
-                ap._statustext(mavlink.MAV_SEVERITY_WARNING, "PreArm: simulated pre-arm check failure")
-                ap._event("arm_denied", reason="pre-arm checks")
-                return mavlink.MAV_RESULT_FAILED
-            if self.copter_mode not in ARMABLE_MODES:
-                ap._statustext(mavlink.MAV_SEVERITY_WARNING, "Arm: Mode not armable")
-                ap._event("arm_denied", reason=f"mode {self.mode_name} not armable")
-                return mavlink.MAV_RESULT_FAILED
-            if not self.land_complete:
-                ap._event("arm_denied", reason="not landed")
-                return mavlink.MAV_RESULT_FAILED
-            self._set_armed(True, "gcs")
-            return mavlink.MAV_RESULT_ACCEPTED
-        if not ap.armed:
-            return mavlink.MAV_RESULT_ACCEPTED
-        if not self.land_complete and int(round(p[1])) != FORCE_DISARM_MAGIC:
-            ap._event("disarm_denied", reason="in air")
-            return mavlink.MAV_RESULT_FAILED
-        self._set_armed(False, "gcs")
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _set_armed(self, armed: bool, why: str) -> None:
-        ap = self.ap
-        if armed == ap.armed:
-            return
-        ap.armed = armed
-        ap.plant.set_armed(armed)
-        ap._armed_since = ap.t_s if armed else None
-        self._disarm_timer_s = ap.t_s if armed else None
-        if not armed:
-            self.takeoff = None
-        self._hold_here()
-        ap._event("armed" if armed else "disarmed", mode=self.mode_name, reason=why)
-        self._next_heartbeat = ap.t_s  # announce at once
-
-    def _set_mode_common(self, base_mode: int, custom_mode: int, source: str) -> int:
-        """GCS_MAVLINK::_set_mode_common: the custom-mode flag selects a copter mode number."""
-        if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            self.ap._reject("set mode", "no custom-mode flag")
-            return mavlink.MAV_RESULT_UNSUPPORTED
-        return self._set_mode(custom_mode, source)
-
-    def _set_mode(self, number: int, source: str) -> int:
-        ap = self.ap
-        if number not in MODE_NAMES or number not in SIMULATED_MODES:
-            ap._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mode change to {MODE_NAMES.get(number, number)} failed")
-            ap._event("mode_denied", mode=number, reason="unknown or not simulated")
-            return mavlink.MAV_RESULT_FAILED
-        if number == self.copter_mode:
-            return mavlink.MAV_RESULT_ACCEPTED
-        old = self.mode_name
-        self.copter_mode = number
-        ap.mode = self._flight_mode(number)
-        ap._mode_entered_s = ap.t_s
-        self._rtl_landing = False
-        self.takeoff = None  # a mode change ends a takeoff (still landed: the vehicle stays on the ground)
-        if number == GUIDED:
-            self.submode = "stop"  # ModeGuided::init: velaccel with zero targets
-            self.target, self.angle = None, None
-            self.target_s = ap.t_s
-        self._hold_here()
-        ap._event("mode", old=old, new=self.mode_name, source=source)
-        self._next_heartbeat = ap.t_s
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _cmd_takeoff(self, p: list[float]) -> int:
-        ap = self.ap
-        alt_rel = p[6]
-        must_navigate = p[2] == 0.0
-        allowed = USER_TAKEOFF_NAV | (set() if must_navigate else {ALT_HOLD})
-        reason = None
-        if ap.faults.deny_takeoff:
-            reason = "deny-takeoff fault"
-        elif not ap.armed:
-            reason = "not armed"
-        elif not self.land_complete:
-            reason = "already flying"
-        elif self.copter_mode not in allowed:
-            reason = f"mode {self.mode_name} has no user takeoff"
-        elif not (math.isfinite(alt_rel) and ap.home_enu_m[2] + alt_rel > ap.plant.state.pos_enu_m[2]):
-            reason = f"altitude {alt_rel} m above home is not above the vehicle"
-        if reason:
-            ap._event("takeoff_denied", reason=reason)
-            return mavlink.MAV_RESULT_FAILED
-        st = ap.plant.state
-        self.takeoff = _Takeoff(target_z=float(ap.home_enu_m[2] + alt_rel), start_s=ap.t_s,
-                                ramp_z=float(st.pos_enu_m[2]))
-        if self.copter_mode == GUIDED:
-            self.submode = "takeoff"
-        self._hold_here()
-        self._disarm_timer_s = None
-        ap._event("takeoff", alt_rel_m=alt_rel)
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _cmd_message_interval(self, p: list[float]) -> int:
-        name = self.ap._message_name(int(p[0]))
-        if name == "HEARTBEAT":
-            return mavlink.MAV_RESULT_ACCEPTED
-        if name not in self.streams:
-            return mavlink.MAV_RESULT_UNSUPPORTED
-        interval_us = p[1]
-        if interval_us < 0:
-            rate = 0.0
-        elif interval_us == 0:  # default rate: the SRx group's, 0 for messages in no group
-            rate = next((DEFAULT_STREAM_RATES_HZ[g] for g, ns in STREAM_GROUPS.values() if name in ns), 0.0)
-        else:
-            rate = min(1e6 / interval_us, 400.0)
-        self.streams[name].rate_hz = rate
-        self.streams[name].next_s = self.ap.t_s
-        return mavlink.MAV_RESULT_ACCEPTED
-
-    def _on_request_data_stream(self, stream_id: int, rate_hz: float, start: int) -> None:
-        groups = STREAM_GROUPS.values() if stream_id == 0 else [STREAM_GROUPS[stream_id]] \
-            if stream_id in STREAM_GROUPS else []
-        for _g, names in groups:
-            for n in names:
-                self.streams[n].rate_hz = min(max(rate_hz, 0.0), 50.0) if start else 0.0
-                self.streams[n].next_s = self.ap.t_s
-        self.ap._event("request_data_stream", stream=stream_id, rate_hz=rate_hz, start=start)
-
-    def _cmd_request_message(self, msg_id: int) -> tuple[int, Any]:
-        ap = self.ap
-        name = ap._message_name(msg_id)
-        senders = {"AUTOPILOT_VERSION": self._send_autopilot_version, "HEARTBEAT": self._send_heartbeat}
-        fn = senders.get(name or "")
-        if fn is None and name in INTERVAL_MESSAGES:
-            fn = functools.partial(ap._send_stream, name)
-        if fn is None:
-            return mavlink.MAV_RESULT_UNSUPPORTED, None
-        return mavlink.MAV_RESULT_ACCEPTED, fn
-
-    def _send_autopilot_version(self) -> None:
-        self.ap._send("autopilot_version", CAPABILITIES, ARDUCOPTER_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209,
-                      0x5741, 0x4D4F434B41503435, [0] * 18)
 
     # ------------------------------------------------------------------ per step
     def update(self) -> None:

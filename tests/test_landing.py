@@ -12,8 +12,8 @@ from flightstack.collision.scale import min_scale
 from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
 from flightstack.onboard.config import config_from_dict
-from flightstack.onboard.state_machine import MissionStateMachine, Observation, Phase
 from flightstack.onboard.landing import LandingSearch, find_landing_spot
+from flightstack.onboard.state_machine import MissionStateMachine, Observation, Phase
 
 WALL = Polytope.box((1.5, 0.15, 1.0), (-0.6, 5.0, 1.0), name="wall")  # sim.world's wall: top at z = 2
 SLAB = Polytope.box((8.0, 8.0, 0.1), (0.0, 0.0, 1.0), name="slab")  # a 16 m wide roof at z = 1

@@ -107,7 +107,8 @@ def test_commander_flies_the_arducopter_personality(tmp_path):
         conn = MavlinkConnection(f"udpin://127.0.0.1:{p_on}")
         with Commander(conn, timesync_hz=2.0) as cmd:
             hb = cmd.wait_heartbeat(timeout_s=START_TIMEOUT_S)
-            assert hb.autopilot == pf.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and isinstance(cmd.profile, pf.ArduCopterProfile)
+            assert hb.autopilot == pf.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+            assert isinstance(cmd.profile, pf.ArduCopterProfile)
             # attitude from ATTITUDE (ATTITUDE_QUATERNION is not streamed) and the landed state from
             # EXTENDED_SYS_STATE, which the commander asked for
             tel = cmd.wait_for(lambda t: t.valid and t.landed_state == LS.ON_GROUND, 5.0, "telemetry + landed state")

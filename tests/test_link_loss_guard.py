@@ -12,7 +12,6 @@ import pytest
 from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorModel
-from flightstack.planners.base import MovingObstacle, Plan, PlanStatus
 from flightstack.onboard.link_loss_guard import (
     DEFAULT_SCALES,
     DriftModel,
@@ -20,6 +19,7 @@ from flightstack.onboard.link_loss_guard import (
     feedforward_scales,
     plan_feedforward_scales,
 )
+from flightstack.planners.base import MovingObstacle, Plan, PlanStatus
 from flightstack.planners.safety import ObstaclePack, PartsPack, check_trajectory
 
 DT = 0.1
