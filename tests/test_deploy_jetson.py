@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from flightstack.onboard.config import OnboardConfig
+from flightstack.onboard.config import deployed_config
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "jetson"
 UNIT = DEPLOY / "flightstack.service"
@@ -31,9 +31,9 @@ def test_unit_is_type_notify_with_watchdog_and_clean_stop():
     assert svc["WatchdogSec"].endswith("s") and float(svc["WatchdogSec"][:-1]) >= 1.0
     assert svc["KillSignal"] == "SIGTERM" and svc["Restart"] == "on-failure"
     assert "flightstack run --config /etc/flightstack/flightstack.toml" in svc["ExecStart"]
-    # the stop timeout covers the longest clean stop with the default config: braking on the planner, the SIGTERM
+    # the stop timeout covers the longest clean stop with the deployed config: braking on the planner, the SIGTERM
     # hold, moving to a clear landing spot, the hold there and the landing
-    c = OnboardConfig()
+    c = deployed_config()
     longest = (c.failsafe.brake_timeout_s + c.failsafe.sigterm_hold_s + c.mission.land_relocate_timeout_s
                + c.mission.land_hold_s + c.mission.land_timeout_s)
     assert float(svc["TimeoutStopSec"][:-1]) > longest, longest

@@ -13,11 +13,13 @@ from flightstack.onboard.config import (
     ConfigError,
     OnboardConfig,
     config_from_dict,
+    deployed_config,
     dumps_config,
     field_docs,
     load_config,
     loads_config,
 )
+from flightstack.onboard.config_file import documented_toml
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -27,19 +29,48 @@ else:  # pragma: no cover
 SAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "jetson" / "flightstack.toml"
 
 
-def test_sample_config_parses_and_equals_defaults():
+def test_deployed_config_file_is_the_generated_text_and_parses_to_the_deployed_config():
+    assert SAMPLE.read_text(encoding="utf-8") == documented_toml(), (
+        "deploy/jetson/flightstack.toml is stale: python -m flightstack.onboard.config_file --write " + str(SAMPLE))
     cfg = load_config(SAMPLE)
-    assert cfg == OnboardConfig()
+    assert cfg == deployed_config()
+    # the deployed planner budget is the one SITL flies (not the planner's built-in 0.08 s)
+    assert cfg.planner.name == "scale_admm" and cfg.planner.options == {"budget_s": 0.06}
+    assert dataclasses.replace(cfg, planner=OnboardConfig().planner) == OnboardConfig()
     # every key of every section is written out (documented) in the sample, none extra
     data = tomllib.loads(SAMPLE.read_text())
     listed = {f"{s}.{k}" for s, table in data.items() for k in table}
     assert listed == set(field_docs())
-    # and each key has a comment line somewhere above it in its section
+    # and each key is preceded by its comment: doc line, then [unit; range; default]
     text = SAMPLE.read_text().splitlines()
-    for key in field_docs():
+    for key, doc in field_docs().items():
+        assert doc, f"{key}: no doc line"
         name = key.split(".", 1)[1]
         i = next(i for i, line in enumerate(text) if line.startswith(f"{name} ="))
-        assert any(line.startswith("#") for line in text[max(0, i - 6):i]), key
+        assert text[i - 1].startswith("#") and "default " in " ".join(text[i - 3:i]), key
+
+
+def test_every_dimensioned_field_has_its_unit():
+    """A key named for a quantity (_s, _m, _mps, _hz) declares that unit, so the documented file states it."""
+    from flightstack.params import param_table
+
+    expected = {"_s": "s", "_m": "m", "_mps": "m/s", "_hz": "Hz", "_s2": "s^2"}
+    for section, cls in SECTIONS.items():
+        for row in param_table(cls):
+            suffix = next((x for x in ("_mps", "_hz", "_s2", "_s", "_m") if row["name"].endswith(x)), None)
+            if suffix is not None:
+                assert row["unit"] == expected[suffix], f"{section}.{row['name']}: unit {row['unit']!r}"
+
+
+def test_config_file_tool_checks_and_writes(tmp_path, capsys):
+    from flightstack.onboard.config_file import main
+
+    p = tmp_path / "flightstack.toml"
+    assert main(["--write", str(p)]) == 0 and load_config(p) == deployed_config()
+    assert main(["--check", str(p)]) == 0
+    p.write_text(p.read_text().replace("sigterm_hold_s = 1.0", "sigterm_hold_s = 2.0"))
+    assert main(["--check", str(p)]) == 1
+    assert "differs" in capsys.readouterr().err
 
 
 def test_empty_file_is_defaults_and_roundtrip(tmp_path):

@@ -1,7 +1,8 @@
 """Onboard configuration: one TOML file, validated field by field.
 
-Every section and key is a frozen dataclass field below; ``deploy/jetson/flightstack.toml`` documents each
-default (a test checks that file parses to exactly ``OnboardConfig()``). Validation errors raise
+Every section and key is a frozen dataclass field below with its doc line, unit and range
+(:func:`flightstack.params.param`); ``deploy/jetson/flightstack.toml`` is generated from them
+(:mod:`flightstack.onboard.config_file`) and holds :func:`deployed_config`. Validation errors raise
 :class:`ConfigError` naming the key (``link.url``), the value and what was expected.
 """
 
@@ -21,7 +22,6 @@ else:  # pragma: no cover - JetPack 6 ships Python 3.10
     import tomli as tomllib
 
 
-
 class ConfigError(ParamError):
     """Invalid onboard configuration; the message names the key, the value and what was expected."""
 
@@ -34,70 +34,100 @@ def _f(default: Any, *, lo: float | None = None, hi: float | None = None, lo_ope
 
 @dataclass(frozen=True)
 class VehicleConfig:
-    name: str = _f("uav0", doc="vehicle name: Zenoh keys flightstack/<name>/...")
+    name: str = _f("uav0", doc="vehicle name; Zenoh keys are flightstack/<name>/obstacles, .../state, .../plan, "
+                   ".../status")
 
 
 @dataclass(frozen=True)
 class LinkConfig:
-    url: str = _f("udpin://127.0.0.1:14540", doc="udpin://IP:PORT, udpout://IP:PORT or serial:///dev/X:BAUD")
-    allow_non_loopback: bool = _f(False, doc="UDP hosts other than 127.0.0.0/8 (a vehicle network)")
-    autopilot: str = _f("px4", choices=("px4", "ardupilot"))
-    target_system: int = _f(1, lo=1, hi=255)
-    target_component: int = _f(1, lo=0, hi=255)
-    source_system: int = _f(1, lo=1, hi=255)
-    source_component: int = _f(191, lo=1, hi=255, doc="191 = MAV_COMP_ID_ONBOARD_COMPUTER")
-    heartbeat_hz: float = _f(1.0, lo=0.0, lo_open=True, hi=50.0)
-    connect_timeout_s: float = _f(10.0, lo=0.0, lo_open=True, doc="WAIT_LINK reports after this long (keeps waiting)")
-    link_timeout_s: float = _f(1.5, lo=0.0, lo_open=True, doc="no heartbeat for this long = link lost")
-    telemetry_timeout_s: float = _f(0.5, lo=0.0, lo_open=True, doc="no position for this long = telemetry lost")
-    command_retry_s: float = _f(1.0, lo=0.0, lo_open=True, doc="resend an unacknowledged arm/mode command")
+    url: str = _f("udpin://127.0.0.1:14540", doc="MAVLink connection: udpin://HOST:PORT (listen; with mavlink-router "
+                  "its UDP client endpoint), udpout://HOST:PORT (send first) or serial:///dev/ttyTHS1:921600 (the "
+                  "Jetson's UART to the autopilot); hosts are IPv4 literals, broadcast/multicast are refused")
+    allow_non_loopback: bool = _f(False, doc="accept UDP hosts outside 127.0.0.0/8 (an autopilot on the vehicle's "
+                                  "Ethernet); loopback only by default")
+    autopilot: str = _f("px4", choices=("px4", "ardupilot"),
+                        doc="autopilot personality: px4 (OFFBOARD) or ardupilot (copter, GUIDED)")
+    target_system: int = _f(1, lo=1, hi=255, doc="MAVLink system id of the autopilot we command")
+    target_component: int = _f(1, lo=0, hi=255, doc="MAVLink component id of the autopilot we command")
+    source_system: int = _f(1, lo=1, hi=255, doc="our own MAVLink system id (the vehicle's)")
+    source_component: int = _f(191, lo=1, hi=255, doc="our own MAVLink component id (191 = "
+                               "MAV_COMP_ID_ONBOARD_COMPUTER)")
+    heartbeat_hz: float = _f(1.0, lo=0.0, lo_open=True, hi=50.0, unit="Hz",
+                             doc="rate of our own HEARTBEAT (the autopilot watches it)")
+    connect_timeout_s: float = _f(10.0, lo=0.0, lo_open=True, unit="s",
+                                  doc="WAIT_LINK reports 'no heartbeat' after this long (it keeps waiting)")
+    link_timeout_s: float = _f(1.5, lo=0.0, lo_open=True, unit="s",
+                               doc="no autopilot HEARTBEAT for this long = link lost (FAILSAFE link_lost)")
+    telemetry_timeout_s: float = _f(0.5, lo=0.0, lo_open=True, unit="s",
+                                    doc="no position telemetry for this long = telemetry lost (FAILSAFE "
+                                    "telemetry_timeout); must exceed one loop period")
+    command_retry_s: float = _f(1.0, lo=0.0, lo_open=True, unit="s",
+                                doc="resend an arm/mode/land command that has not taken effect after this long")
 
 
 @dataclass(frozen=True)
 class MissionConfig:
-    file: str = _f("mission.json", doc="mission JSON (reference, goal, static obstacles); relative to the config")
+    file: str = _f("mission.json", doc="mission JSON (reference trajectory, goal, static obstacles; `flightstack sitl` "
+                   "writes one per scenario); relative to this file")
     start: str = _f("pilot", choices=("pilot", "auto"),
-                    doc="pilot: wait for the pilot to arm and select OFFBOARD; auto: arm and take off")
-    takeoff_alt_m: float = _f(1.0, lo=0.2, hi=100.0, doc="takeoff altitude above the start position")
-    takeoff_climb_mps: float = _f(0.8, lo=0.0, lo_open=True, hi=5.0)
-    goal_tolerance_m: float = _f(0.5, lo=0.0, lo_open=True)
-    at_goal: str = _f("land", choices=("land", "hold"))
-    land_hold_s: float = _f(1.0, lo=0.0, doc="hold at the goal this long before landing")
-    arm_timeout_s: float = _f(10.0, lo=0.0, lo_open=True)
-    takeoff_timeout_s: float = _f(20.0, lo=0.0, lo_open=True)
-    land_timeout_s: float = _f(30.0, lo=0.0, lo_open=True)
+                    doc="pilot: stream setpoints and wait for the pilot to select OFFBOARD and arm (the safe choice "
+                    "on a real vehicle); auto: select OFFBOARD and arm by ourselves (simulation, test stands)")
+    takeoff_alt_m: float = _f(1.0, lo=0.2, hi=100.0, unit="m", doc="takeoff: climb this far above the start position")
+    takeoff_climb_mps: float = _f(0.8, lo=0.0, lo_open=True, hi=5.0, unit="m/s", doc="takeoff climb rate")
+    goal_tolerance_m: float = _f(0.5, lo=0.0, lo_open=True, unit="m", doc="the goal counts as reached within this")
+    at_goal: str = _f("land", choices=("land", "hold"),
+                      doc="at the goal: land (hold land_hold_s, then land) or hold (until stopped)")
+    land_hold_s: float = _f(1.0, lo=0.0, unit="s", doc="hold this long before landing")
+    arm_timeout_s: float = _f(10.0, lo=0.0, lo_open=True, unit="s", doc="give up (exit 1) when arming takes longer")
+    takeoff_timeout_s: float = _f(20.0, lo=0.0, lo_open=True, unit="s",
+                                  doc="the takeoff not complete after this long: FAILSAFE takeoff_timeout")
+    land_timeout_s: float = _f(30.0, lo=0.0, lo_open=True, unit="s",
+                               doc="give up (exit 1; the autopilot keeps landing) when landing takes longer")
     land_check_clear: bool = _f(True, doc="before LAND, check the descent below for obstacles; move to a clear spot")
-    land_clearance_m: float = _f(0.3, lo=0.0, hi=5.0, doc="room around the body kept by the descent and the move")
-    land_search_radius_m: float = _f(5.0, lo=0.0, lo_open=True, hi=50.0, doc="farthest landing spot considered")
-    land_relocate_tolerance_m: float = _f(0.3, lo=0.0, lo_open=True, doc="at the landing spot within this")
-    land_relocate_timeout_s: float = _f(20.0, lo=0.0, lo_open=True,
+    land_clearance_m: float = _f(0.3, lo=0.0, hi=5.0, unit="m",
+                                 doc="room around the body kept by the descent and the move")
+    land_search_radius_m: float = _f(5.0, lo=0.0, lo_open=True, hi=50.0, unit="m",
+                                     doc="farthest landing spot considered")
+    land_relocate_tolerance_m: float = _f(0.3, lo=0.0, lo_open=True, unit="m", doc="at the landing spot within this")
+    land_relocate_timeout_s: float = _f(20.0, lo=0.0, lo_open=True, unit="s",
                                         doc="land anyway (reported) when the spot is not reached in this time")
-    time_limit_s: float = _f(0.0, lo=0.0, doc="0 = the mission file's limit")
+    time_limit_s: float = _f(0.0, lo=0.0, unit="s", doc="mission time limit (tracking time); 0 = the mission file's")
 
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    name: str = _f("scale_admm", doc="registry name: scale_admm (alias proposed), obca, rda")
-    options: dict = _f({}, doc="keyword arguments for flightstack.planners.registry.make_planner")
-    min_plan_alpha: float = _f(1.0, lo=0.0, doc="a plan whose min alpha* is below this is unsafe (not sent)")
-    max_fallback_plans: int = _f(10, lo=1, doc="consecutive fallback/unsafe plans before FAILSAFE")
+    name: str = _f("scale_admm", doc="planner from flightstack.planners.registry: scale_admm (alias proposed), obca, "
+                   "rda")
+    options: dict = _f({}, doc="keyword arguments for flightstack.planners.registry.make_planner, e.g. "
+                       "{ device = \"cuda\", budget_s = 0.06 }")
+    min_plan_alpha: float = _f(1.0, lo=0.0, doc="a plan whose smallest scale alpha* along the horizon is below this "
+                               "is unsafe (not sent)")
+    max_fallback_plans: int = _f(10, lo=1, doc="this many consecutive fallback or unsafe plans -> FAILSAFE planner "
+                                 "(hold); fallback plans (previous plan shifted, braking) are sent until then")
 
 
 @dataclass(frozen=True)
 class TimingConfig:
-    loop_hz: float = _f(10.0, lo=0.0, lo_open=True, hi=100.0, doc="MPC loop rate (deadline = 1/loop_hz)")
-    setpoint_hz: float = _f(20.0, lo=20.0, hi=250.0, doc="setpoint streamer rate")
-    preoffboard_s: float = _f(1.0, lo=0.0, hi=10.0,
-                              doc="stream setpoints this long before OFFBOARD (PX4; ArduPilot: none)")
+    loop_hz: float = _f(10.0, lo=0.0, lo_open=True, hi=100.0, unit="Hz",
+                        doc="MPC loop rate; one period is the deadline of each solve (misses are counted)")
+    setpoint_hz: float = _f(20.0, lo=20.0, hi=250.0, unit="Hz", doc="setpoint streamer rate (>= 2 x loop_hz); it "
+                            "sends the latest plan interpolated in time")
+    preoffboard_s: float = _f(1.0, lo=0.0, hi=10.0, unit="s",
+                              doc="stream setpoints this long before asking for OFFBOARD (PX4 refuses it without a "
+                              "stream; ardupilot: GUIDED is asked for at once)")
 
 
 @dataclass(frozen=True)
 class ObstaclesConfig:
-    source: str = _f("mission", choices=("mission", "zenoh"))
-    connect: list = _f(["tcp/127.0.0.1:7447"], doc="Zenoh endpoints to connect to")
+    source: str = _f("mission", choices=("mission", "zenoh"), doc="mission: the mission file's static obstacles; "
+                     "zenoh: snapshots on flightstack/<name>/obstacles")
+    connect: list = _f(["tcp/127.0.0.1:7447"], doc="Zenoh endpoints to connect to (multicast and gossip scouting are "
+                       "always off)")
     listen: list = _f([], doc="Zenoh endpoints to listen on")
-    timeout_s: float = _f(1.0, lo=0.0, lo_open=True, doc="obstacle data older than this = stale")
-    publish: bool = _f(False, doc="publish flightstack/<name>/state, plan, status on this Zenoh session")
+    timeout_s: float = _f(1.0, lo=0.0, lo_open=True, unit="s",
+                          doc="obstacle data older than this is stale (FAILSAFE stale_obstacles)")
+    publish: bool = _f(False, doc="publish our state (10 Hz), each plan sent and the status (on change and 1 Hz) on "
+                       "flightstack/<name>/state, .../plan, .../status (ground station, fleet view)")
 
 
 @dataclass(frozen=True)
@@ -105,55 +135,64 @@ class FleetConfig:
     enabled: bool = _f(False, doc="fleet: publish our state and plan and watch the other vehicles' (flightstack/*/plan,"
                        " state) on the [obstacles] Zenoh session")
     avoid_vehicles: bool = _f(True, doc="plan around every other vehicle as a box moving along its published plan")
-    vehicle_half_width_m: float = _f(0.4, lo=0.0, lo_open=True, hi=10.0,
+    vehicle_half_width_m: float = _f(0.4, lo=0.0, lo_open=True, hi=10.0, unit="m",
                                      doc="half size (east, north) of the box around another vehicle's centre")
-    vehicle_half_height_m: float = _f(0.2, lo=0.0, lo_open=True, hi=10.0,
+    vehicle_half_height_m: float = _f(0.2, lo=0.0, lo_open=True, hi=10.0, unit="m",
                                       doc="half height of the box around another vehicle's centre")
-    max_plan_age_s: float = _f(0.5, lo=0.0, lo_open=True,
+    max_plan_age_s: float = _f(0.5, lo=0.0, lo_open=True, unit="s",
                                doc="another vehicle's plan (or state) received longer ago than this is dropped")
 
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    action: str = _f("hold", choices=("hold", "land"), doc="what FAILSAFE does in the air")
-    recover: bool = _f(True, doc="return to TRACK once a transient fault clears")
-    recover_after_s: float = _f(1.0, lo=0.0)
-    hold_timeout_s: float = _f(30.0, lo=0.0, lo_open=True, doc="land after holding this long")
-    on_link_return: str = _f("resume", choices=("resume", "hold"))
+    action: str = _f("hold", choices=("hold", "land"),
+                     doc="what FAILSAFE does in the air for transient faults: hold (position hold) or land")
+    recover: bool = _f(True, doc="return to TRACK once a transient fault has been clear for recover_after_s")
+    recover_after_s: float = _f(1.0, lo=0.0, unit="s", doc="a fault clear this long counts as over")
+    hold_timeout_s: float = _f(30.0, lo=0.0, lo_open=True, unit="s", doc="land after holding this long in FAILSAFE")
+    on_link_return: str = _f("resume", choices=("resume", "hold"),
+                             doc="link back and the autopilot holding: resume (re-enter OFFBOARD) or hold (leave the "
+                             "vehicle to the autopilot); any other mode is the pilot's, never taken back")
     on_restart_in_air: str = _f("hold", choices=("resume", "hold"),
-                                doc="process started while the vehicle flies: never re-arm or take off")
-    on_sigterm: str = _f("land", choices=("land", "handback"))
-    sigterm_hold_s: float = _f(1.0, lo=0.0)
+                                doc="process started while the vehicle flies (never re-arms or takes off): resume "
+                                "tracking (from OFFBOARD or the autopilot's hold) or hold")
+    on_sigterm: str = _f("land", choices=("land", "handback"),
+                         doc="SIGTERM in the air: hold sigterm_hold_s, then land or hand back (autopilot hold mode)")
+    sigterm_hold_s: float = _f(1.0, lo=0.0, unit="s", doc="hold this long after a stop request")
     brake_on_stop: bool = _f(True, doc="a stop request at speed brakes on the planner (around obstacles), then holds "
                                        "where it stopped; a bare hold overshoots (SITL: 1.3 m from 2.9 m/s)")
     brake_on_stale_obstacles: bool = _f(False, doc="stale obstacle data at speed: the same braking, among the obstacles"
                                                    " of the last plan (opt-in: see the README's known limitations)")
-    brake_min_speed_mps: float = _f(0.5, lo=0.0, hi=50.0, doc="brake on the planner from this speed up")
-    brake_settle_speed_mps: float = _f(0.2, lo=0.0, lo_open=True, hi=50.0,
+    brake_min_speed_mps: float = _f(0.5, lo=0.0, hi=50.0, unit="m/s", doc="brake on the planner from this speed up")
+    brake_settle_speed_mps: float = _f(0.2, lo=0.0, lo_open=True, hi=50.0, unit="m/s",
                                        doc="braking ends below this speed: hold where the vehicle is")
-    brake_timeout_s: float = _f(4.0, lo=0.0, lo_open=True, hi=60.0,
+    brake_timeout_s: float = _f(4.0, lo=0.0, lo_open=True, hi=60.0, unit="s",
                                 doc="braking ends after this long at the latest: hold where the vehicle is")
     link_loss_guard: bool = _f(True, doc="cut the setpoints' velocity/acceleration feed-forward where the autopilot, "
                                          "flying the last setpoint after a link loss, would drift into an obstacle")
-    link_loss_drift_vel_s: float = _f(1.0, lo=0.0, hi=10.0,
+    link_loss_drift_vel_s: float = _f(1.0, lo=0.0, hi=10.0, unit="s",
                                       doc="frozen-setpoint drift per m/s of feed-forward (~1/MPC_XY_P, 1/PSC_POSXY_P)")
-    link_loss_drift_acc_s2: float = _f(0.5, lo=0.0, hi=10.0, doc="frozen-setpoint drift per m/s^2 of feed-forward")
-    link_loss_drift_duration_s: float = _f(2.0, lo=0.0, hi=30.0,
+    link_loss_drift_acc_s2: float = _f(0.5, lo=0.0, hi=10.0, unit="s^2",
+                                       doc="frozen-setpoint drift per m/s^2 of feed-forward")
+    link_loss_drift_duration_s: float = _f(2.0, lo=0.0, hi=30.0, unit="s",
                                            doc="how long the drift lasts (COM_OF_LOSS_T + braking): moving obstacles")
-    link_loss_guard_max_speed_mps: float = _f(1.5, lo=0.0, hi=50.0,
+    link_loss_guard_max_speed_mps: float = _f(1.5, lo=0.0, hi=50.0, unit="m/s",
                                               doc="plan steps faster than this keep their feed-forward (the vehicle "
                                                   "would trail the plan by ~v/K_p without it)")
 
 
 @dataclass(frozen=True)
 class RecordConfig:
-    rrd_path: str = _f("", doc="write a Rerun .rrd here ('' = off); relative to the config")
-    summary_path: str = _f("", doc="write a JSON summary on exit ('' = off)")
+    rrd_path: str = _f("", doc="Rerun recording of the flight ('' = off), e.g. /var/lib/flightstack/flight.rrd; "
+                       "relative to this file")
+    summary_path: str = _f("", doc="JSON summary (outcome, timing, deadline misses, setpoint gaps) written on exit "
+                           "('' = off)")
 
 
 @dataclass(frozen=True)
 class SystemdConfig:
-    notify: bool = _f(True, doc="sd_notify READY/WATCHDOG/STATUS when NOTIFY_SOCKET is set")
+    notify: bool = _f(True, doc="sd_notify READY/WATCHDOG/STATUS when started by systemd (NOTIFY_SOCKET set); "
+                      "harmless otherwise")
 
 
 @dataclass(frozen=True)
@@ -183,6 +222,15 @@ class OnboardConfig:
 
 SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(OnboardConfig)
                              if f.name != "base_dir"}  # type: ignore[misc]
+
+# The deployed planner settings (deploy/jetson/flightstack.toml): scale_admm's compute budget per plan is 0.06 s,
+# what every SITL flight and committed result flew (its built-in 0.08 s leaves the 0.1 s loop little slack).
+DEPLOYED_PLANNER_OPTIONS: dict[str, Any] = {"budget_s": 0.06}
+
+
+def deployed_config() -> OnboardConfig:
+    """The configuration deploy/jetson/flightstack.toml holds: the defaults, with the deployed planner options."""
+    return OnboardConfig(planner=PlannerConfig(options=dict(DEPLOYED_PLANNER_OPTIONS)))
 
 
 def _build_section(name: str, cls: type, table: Any) -> Any:
