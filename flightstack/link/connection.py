@@ -23,6 +23,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink  # enums only; mavutil is imported by mavutil_module
+
 logger = logging.getLogger(__name__)
 
 _URL_RE = re.compile(r"^(?P<scheme>udpin|udpout|serial)://(?P<rest>.+)$")
@@ -123,8 +125,9 @@ class MavlinkConnection:
             this to reach 14540 like PX4 does); replies then also go to every sender.
     """
 
-    def __init__(self, url: str, *, source_system: int = 1, source_component: int = 191,
-                 allow_non_loopback: bool = False, peer: tuple[str, int] | None = None) -> None:
+    def __init__(self, url: str, *, source_system: int = 1,
+                 source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, allow_non_loopback: bool = False,
+                 peer: tuple[str, int] | None = None) -> None:
         self.url = parse_url(url, allow_non_loopback=allow_non_loopback)
         if not (1 <= source_system <= 255 and 0 <= source_component <= 255):
             raise LinkUrlError(f"source ids: system {source_system} (1..255), component {source_component} (0..255)")
