@@ -43,6 +43,9 @@ SECTION_NOTES: dict[str, str] = {
                "planner follows the mission reference from at most reference_lead_s (default 0.5 s) ahead of the "
                "vehicle's projection onto it, so it never sprints to catch up after a detour (TOML has no None: a "
                "large lead, e.g. reference_lead_s = 1e9, is the paper's time-indexed tracking).",
+    "fleet": "With avoid_vehicles, every other vehicle is a box (the half sizes below, axis-aligned around its "
+             "centre) moving along its latest published plan (constant velocity past the plan's end); without a fresh "
+             "plan, its latest state moving at its velocity.",
     "failsafe": "Braking: a stop request at brake_min_speed_mps or faster first brakes on the planner (around "
                 "obstacles; the reference holds the vehicle's position, re-anchored every tick) until the speed is "
                 "below brake_settle_speed_mps (or for brake_timeout_s at most); then the hold starts where the vehicle "
