@@ -137,7 +137,7 @@ class Plan:
     min_alpha: float = math.inf
     message: str = ""
     # (T+1,) factors in [0, 1] on the velocity/acceleration feed-forward that setpoint_at sends (None: 1); set by
-    # the onboard link-loss guard (flightstack.planners.link_loss_guard) where a frozen setpoint would drift unsafely
+    # the onboard link-loss guard (flightstack.onboard.link_loss_guard) where a frozen setpoint would drift unsafely
     feedforward_scale: np.ndarray | None = None
     # diagnostics of the call (obstacle keys, solver counters, tracking cost, ...): what each planner reports
     info: dict[str, Any] = field(default_factory=dict)

@@ -131,11 +131,13 @@ def test_checker_allows_core_imports(src: str):
 
 
 # ---------------------------------------------------------------- adapters below the planners, no import cycle
-NO_PLANNERS = ("flightstack/link", "flightstack/bus", "sim/autopilot.py", "sim/autopilot_ardupilot.py",
-               "sim/autopilot_faults.py", "flightstack/types.py", "flightstack/rotations.py", "flightstack/params.py")
+NO_PLANNERS = ("flightstack/link", "flightstack/bus", "sim/autopilot*.py", "flightstack/types.py",
+               "flightstack/rotations.py", "flightstack/params.py", "flightstack/plan_check.py")
 
 
 def _files_under(rel: str) -> list[Path]:
+    if "*" in rel:
+        return sorted(ROOT.glob(rel))
     p = ROOT / rel
     return sorted(p.rglob("*.py")) if p.is_dir() else [p]
 
