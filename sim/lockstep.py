@@ -29,8 +29,9 @@ navigation time is the first such time; the flight stops there (unless ``stop_at
 Outcome: ``success`` (goal reached, no collision), ``collision``, or ``timeout`` (neither by ``max_time_s``,
 default ``scenario.time_limit_s``).
 
-Cost (the paper's navigation cost F, eq. navigation_cost): the sum over control steps ``t_k = k *
-planner_period_s`` up to the end of the flight of ``||s_k - s_ref_k||^2_{Q_s} + ||u_k - u_hover||^2_{Q_u}``, with
+Cost (the paper's navigation cost F; :mod:`sim.judge`, which SITL and the benchmark use too): the sum over
+control steps ``t_k = k * planner_period_s`` up to the end of the flight of
+``||s_k - s_ref_k||^2_{Q_s} + ||u_k - u_hover||^2_{Q_u}``, with
 ``s_k = (p, v, roll, pitch, yaw)`` the true plant state, ``s_ref_k = reference.window(t_k)`` (zero roll and pitch,
 yaw error wrapped to (-pi, pi]), ``u_k`` the input the plan in force at ``t_k`` schedules for that instant
 (hover before the first plan) and diagonal weights taken from the planner (``Q_s``, ``Q_u``, ``u_hover``
@@ -45,24 +46,33 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from flightstack.geometry import Polytope
-from flightstack.planners.base import INPUT_DIM, STATE_DIM, YAW, Plan, PlanStatus, TrajectorySetpoint, VehicleState
 from flightstack.planners.obstacle_select import select_obstacles
+from flightstack.types import INPUT_DIM, STATE_DIM, Plan, PlanStatus, TrajectorySetpoint, VehicleState
+from sim.flight_result import FlightResult, PlanRecord
+from sim.judge import (
+    DEFAULT_COST_WEIGHTS,
+    GRAVITY_MPS2,
+    CollisionEvent,
+    collision_event,
+    navigation_cost,
+    outcome_of,
+    quat_wxyz_to_rotation,
+    resolve_cost_weights,
+    rpy_from_quat_wxyz,
+)
 from sim.world import Scenario
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "DEFAULT_COST_WEIGHTS",
+    "GRAVITY_MPS2",
     "CollisionEvent",
     "FlightResult",
     "LockstepError",
@@ -72,13 +82,6 @@ __all__ = [
     "rpy_from_quat_wxyz",
 ]
 
-GRAVITY_MPS2 = 9.80665
-#: Used for the navigation cost when neither the planner nor the caller provide weights.
-DEFAULT_COST_WEIGHTS: dict[str, tuple[float, ...]] = {
-    "Q_s": (10.0, 10.0, 10.0, 1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
-    "Q_u": (1.0, 1.0, 0.1, 0.1),
-    "u_hover": (0.0, 0.0, 0.0, GRAVITY_MPS2),
-}
 #: Plan statuses that may reach the vehicle.
 _USABLE = {PlanStatus.CONVERGED, PlanStatus.MAX_ITERATIONS, PlanStatus.DEADLINE, PlanStatus.FALLBACK_SHIFTED,
            PlanStatus.FALLBACK_BRAKE, PlanStatus.TRUNCATED}
@@ -87,268 +90,6 @@ _USABLE = {PlanStatus.CONVERGED, PlanStatus.MAX_ITERATIONS, PlanStatus.DEADLINE,
 class LockstepError(ValueError):
     """Invalid arguments to :func:`fly` (the message names the argument, the value and what was expected)."""
 
-
-@dataclass(frozen=True)
-class CollisionEvent:
-    """First collision of the flown trajectory: plant sample index, time, part, obstacle and alpha* (< 1)."""
-
-    step: int
-    t_s: float
-    part: int
-    part_name: str
-    obstacle: int
-    obstacle_name: str
-    alpha: float
-    pos_enu_m: tuple[float, float, float]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"step": self.step, "t_s": self.t_s, "part": self.part, "part_name": self.part_name,
-                "obstacle": self.obstacle, "obstacle_name": self.obstacle_name, "alpha": self.alpha,
-                "pos_enu_m": list(self.pos_enu_m)}
-
-
-@dataclass(frozen=True)
-class PlanRecord:
-    """One planning call.
-
-    ``t_start_s``: the tick (and the state's time); ``solve_time_s``: measured wall clock of ``plan()``;
-    ``latency_s = solve_time_s * compute_scale``; ``t_apply_s``: the plant-step time it took effect (or would
-    have, for a rejected plan); ``status``: a ``PlanStatus`` name, ``"REJECTED"`` (malformed) or ``"ERROR"``
-    (exception); ``applied``: reached the vehicle; ``overrun``: ``latency_s > planner_period_s``.
-    """
-
-    index: int
-    t_start_s: float
-    solve_time_s: float
-    latency_s: float
-    t_apply_s: float
-    status: str
-    applied: bool
-    overrun: bool
-    iterations: int = 0
-    min_alpha: float = math.inf
-    n_obstacles: int = 0
-    ticks_skipped: int = 0
-    message: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"index": self.index, "t_start_s": self.t_start_s, "solve_time_s": self.solve_time_s,
-                "latency_s": self.latency_s, "t_apply_s": self.t_apply_s, "status": self.status,
-                "applied": self.applied, "overrun": self.overrun, "iterations": self.iterations,
-                "min_alpha": _json_float(self.min_alpha), "n_obstacles": self.n_obstacles,
-                "ticks_skipped": self.ticks_skipped, "message": self.message}
-
-
-def _json_float(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-@dataclass
-class FlightResult:
-    """Outcome, metrics and the ground-truth trajectory of one lockstep flight.
-
-    Trajectory arrays are per plant sample ``k`` (time ``t_s[k] = k / plant_rate_hz``): ``pos_enu_m (K, 3)``,
-    ``quat_wxyz (K, 4)`` (body FLU -> world ENU), ``vel_enu_mps (K, 3)``, ``setpoint_pos_enu_m (K, 3)`` (the
-    position setpoint applied during ``[t_k, t_k+1)``) and ``plan_index (K,)`` (index into ``plans`` of the plan
-    in force then, -1 before the first one).
-    """
-
-    scenario: str
-    seed: int
-    planner: str
-    outcome: str
-    reached_goal: bool
-    nav_time_s: float | None
-    collision: CollisionEvent | None
-    flight_time_s: float
-    cost: float
-    cost_state: float
-    cost_input: float
-    cost_weights: dict[str, list[float]]
-    cost_weights_source: str
-    compute_scale: float
-    planner_period_s: float
-    plant_rate_hz: float
-    plans: list[PlanRecord]
-    deadline_overruns: int
-    skipped_ticks: int
-    planner_errors: int
-    rejected_plans: int
-    final_pos_enu_m: np.ndarray
-    final_goal_distance_m: float
-    t_s: np.ndarray
-    pos_enu_m: np.ndarray
-    quat_wxyz: np.ndarray
-    vel_enu_mps: np.ndarray
-    setpoint_pos_enu_m: np.ndarray
-    plan_index: np.ndarray
-    obstacles: list[Polytope]
-    robot_parts: list[Polytope]
-    goal_enu_m: np.ndarray
-    goal_tolerance_m: float
-    start_enu_m: np.ndarray
-    bounds_enu_m: np.ndarray
-    reference_t_s: np.ndarray
-    reference_pos_enu_m: np.ndarray
-    wall_time_s: float = 0.0
-    collision_samples: int = 0
-    options: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def success(self) -> bool:
-        return self.outcome == "success"
-
-    @property
-    def collided(self) -> bool:
-        return self.collision is not None
-
-    @property
-    def timed_out(self) -> bool:
-        return self.outcome == "timeout"
-
-    @property
-    def solve_times_s(self) -> np.ndarray:
-        """Measured wall-clock compute time of every planning call (n_plans,)."""
-        return np.array([r.solve_time_s for r in self.plans])
-
-    @property
-    def status_counts(self) -> dict[str, int]:
-        return dict(Counter(r.status for r in self.plans))
-
-    def metrics(self) -> dict[str, Any]:
-        """Scalar metrics (JSON-ready)."""
-        st = self.solve_times_s
-        stats: dict[str, Any] = {"n": int(st.size)}
-        if st.size:
-            stats.update({"median_s": float(np.median(st)), "mean_s": float(np.mean(st)),
-                          "p90_s": float(np.percentile(st, 90)), "max_s": float(np.max(st)),
-                          "min_s": float(np.min(st))})
-        return {
-            "success": self.success,
-            "collision": self.collided,
-            "reached_goal": self.reached_goal,
-            "timeout": self.timed_out,
-            "nav_time_s": self.nav_time_s,
-            "flight_time_s": self.flight_time_s,
-            "cost": self.cost,
-            "cost_state": self.cost_state,
-            "cost_input": self.cost_input,
-            "final_goal_distance_m": self.final_goal_distance_m,
-            "n_plans": len(self.plans),
-            "status_counts": self.status_counts,
-            "deadline_overruns": self.deadline_overruns,
-            "skipped_ticks": self.skipped_ticks,
-            "planner_errors": self.planner_errors,
-            "rejected_plans": self.rejected_plans,
-            "collision_samples": self.collision_samples,
-            "solve_time": stats,
-            "wall_time_s": self.wall_time_s,
-        }
-
-    def to_dict(self) -> dict[str, Any]:
-        """The content of ``flight.json``: outcome, metrics, configuration, per-plan records."""
-        return {
-            "schema": "flightstack.flight/1",
-            "scenario": self.scenario,
-            "seed": self.seed,
-            "planner": self.planner,
-            "outcome": self.outcome,
-            "metrics": self.metrics(),
-            "collision_event": None if self.collision is None else self.collision.to_dict(),
-            "config": {
-                "compute_scale": self.compute_scale,
-                "planner_period_s": self.planner_period_s,
-                "plant_rate_hz": self.plant_rate_hz,
-                "goal_tolerance_m": self.goal_tolerance_m,
-                "cost_weights": self.cost_weights,
-                "cost_weights_source": self.cost_weights_source,
-                **self.options,
-            },
-            "final_pos_enu_m": [float(v) for v in self.final_pos_enu_m],
-            "solve_times_s": [float(v) for v in self.solve_times_s],
-            "plans": [r.to_dict() for r in self.plans],
-        }
-
-    def summary_text(self) -> str:
-        """A few lines for humans."""
-        m = self.metrics()
-        lines = [f"{self.scenario} seed {self.seed} planner {self.planner}: {self.outcome.upper()}"]
-        if self.reached_goal:
-            lines.append(f"  reached the goal at t = {self.nav_time_s:.2f} s")
-        if self.collision is not None:
-            c = self.collision
-            lines.append(f"  collision at t = {c.t_s:.3f} s: part {c.part_name} vs obstacle {c.obstacle_name} "
-                         f"(alpha* = {c.alpha:.3f}) at {np.round(c.pos_enu_m, 2).tolist()}")
-        lines.append(f"  flown {self.flight_time_s:.2f} s, final distance to goal {self.final_goal_distance_m:.2f} m, "
-                     f"cost {self.cost:.1f} (state {self.cost_state:.1f}, input {self.cost_input:.1f})")
-        st = m["solve_time"]
-        if st["n"]:
-            lines.append(f"  {st['n']} plans, solve time median {1e3 * st['median_s']:.1f} ms, max "
-                         f"{1e3 * st['max_s']:.1f} ms (x{self.compute_scale:g}); overruns {self.deadline_overruns}, "
-                         f"skipped ticks {self.skipped_ticks}")
-        lines.append(f"  statuses {m['status_counts']}; errors {self.planner_errors}, rejected {self.rejected_plans}")
-        return "\n".join(lines)
-
-    def save(self, directory: str | Path) -> Path:
-        """Write ``flight.json``, ``trajectory.npz`` and ``world.json`` into ``directory`` (created)."""
-        from sim.flight_io import save_flight
-
-        return save_flight(self, directory)
-
-
-# ------------------------------------------------------------------------------------------ helpers
-def quat_wxyz_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) body -> world from quaternions (..., 4) (w, x, y, z); normalised."""
-    q = np.asarray(q, dtype=float)
-    xyzw = np.concatenate([q[..., 1:], q[..., :1]], axis=-1).reshape(-1, 4)
-    return Rotation.from_quat(xyzw).as_matrix().reshape(q.shape[:-1] + (3, 3))
-
-
-def rpy_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
-    """ZYX Euler angles (roll, pitch, yaw) (3,) of a body -> world quaternion (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in q)
-    yaw, pitch, roll = Rotation.from_quat([x, y, z, w]).as_euler("ZYX")
-    return np.array([roll, pitch, yaw])
-
-
-def _weights_from(obj: Any) -> dict[str, np.ndarray] | None:
-    for holder in (obj, getattr(obj, "qp", None), getattr(obj, "config", None), getattr(obj, "cfg", None)):
-        if holder is None:
-            continue
-        qs, qu = getattr(holder, "Q_s", None), getattr(holder, "Q_u", None)
-        if qs is not None and qu is not None:
-            uh = getattr(holder, "u_hover", None)
-            return {"Q_s": np.asarray(qs, float), "Q_u": np.asarray(qu, float),
-                    "u_hover": np.asarray(DEFAULT_COST_WEIGHTS["u_hover"] if uh is None else uh, float)}
-    return None
-
-
-def _as_diag(name: str, w: Any, n: int) -> np.ndarray:
-    a = np.asarray(w, dtype=float)
-    if a.shape == (n, n):
-        a = np.diag(a).copy()
-    if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(a < 0):
-        raise LockstepError(f"cost_weights[{name!r}]: expected {n} finite weights >= 0 (or an (n, n) diagonal "
-                            f"matrix), got {np.asarray(w).tolist()}")
-    return a
-
-
-def _resolve_weights(planner: Any, cost_weights: dict | None) -> tuple[dict[str, np.ndarray], str]:
-    if cost_weights is not None:
-        src, raw = "argument", dict(cost_weights)
-    else:
-        found = _weights_from(planner)
-        src, raw = ("planner", found) if found is not None else ("default", dict(DEFAULT_COST_WEIGHTS))
-    raw.setdefault("u_hover", DEFAULT_COST_WEIGHTS["u_hover"])
-    unknown = set(raw) - {"Q_s", "Q_u", "u_hover"}
-    if unknown or "Q_s" not in raw or "Q_u" not in raw:
-        raise LockstepError(f"cost_weights: expected keys 'Q_s', 'Q_u' (and optional 'u_hover'), got {sorted(raw)}")
-    w = {"Q_s": _as_diag("Q_s", raw["Q_s"], STATE_DIM), "Q_u": _as_diag("Q_u", raw["Q_u"], INPUT_DIM)}
-    uh = np.asarray(raw["u_hover"], float)
-    if uh.shape != (INPUT_DIM,) or not np.all(np.isfinite(uh)):
-        raise LockstepError(f"cost_weights['u_hover']: expected {INPUT_DIM} finite numbers, got {uh.tolist()}")
-    w["u_hover"] = uh
-    return w, src
 
 
 def _plan_problem(plan: Any) -> str | None:
@@ -471,8 +212,7 @@ def fly(
     parts = list(_default_parts() if robot_parts is None else robot_parts)
     if not parts or not all(isinstance(q, Polytope) for q in parts):
         raise LockstepError("robot_parts: expected a non-empty list of Polytope")
-    weights, weights_src = _resolve_weights(planner, cost_weights)
-    from flightstack.collision import first_collision
+    weights, weights_src = resolve_cost_weights(planner, cost_weights, LockstepError)
 
     obstacles = list(scenario.obstacles)
     goal = np.asarray(scenario.goal_enu_m, float)
@@ -520,6 +260,9 @@ def fly(
     hold = TrajectorySetpoint.hold(start, yaw0)
     end_step = n_max
 
+    def sample_time(k: int) -> float:
+        return k / rate_hz
+
     def check_block(upto: int) -> CollisionEvent | None:
         """Collision-check samples [checked, upto]; returns the first collision (or None)."""
         nonlocal checked, collision_samples
@@ -528,25 +271,21 @@ def fly(
             return None
         R = quat_wxyz_to_rotation(np.array(quat[lo:hi]))
         P = np.array(pos[lo:hi])
-        hit = first_collision(parts, obstacles, R, P)
+        ev = collision_event(parts, obstacles, R, P, sample_time, offset=lo)
         checked = hi
-        if hit is None:
+        if ev is None:
             return None
-        k = lo + hit.k
         if not stop_on_collision:
-            # count colliding samples of this block (first_collision again on the rest, bounded by the block)
+            # count colliding samples of this block (the test again on the rest, bounded by the block)
             collision_samples += 1
-            rest = k + 1
+            rest = ev.step + 1
             while rest < hi:
-                h2 = first_collision(parts, obstacles, R[rest - lo:], P[rest - lo:])
-                if h2 is None:
+                ev2 = collision_event(parts, obstacles, R[rest - lo:], P[rest - lo:], sample_time, offset=rest)
+                if ev2 is None:
                     break
                 collision_samples += 1
-                rest = rest + h2.k + 1
-        return CollisionEvent(step=k, t_s=k / rate_hz, part=hit.part,
-                              part_name=parts[hit.part].name or f"part{hit.part}", obstacle=hit.obstacle,
-                              obstacle_name=obstacles[hit.obstacle].name or f"#{hit.obstacle}",
-                              alpha=float(hit.alpha), pos_enu_m=tuple(float(v) for v in pos[k]))
+                rest = ev2.step + 1
+        return ev
 
     def call_record(method: str, *args: Any, **kwargs: Any) -> None:
         fn = getattr(record, method, None) if record is not None else None
@@ -680,12 +419,7 @@ def fly(
     rejected = sum(r.status == "REJECTED" for r in kept)
     cost_s, cost_u = _navigation_cost(ts[:K], pos[:K], vel[:K], quat[:K], plan_idx[:K], plans, plan_objs, ref,
                                       weights, spp, planner_period_s)
-    if collision is not None:
-        outcome = "collision"
-    elif reached:
-        outcome = "success"
-    else:
-        outcome = "timeout"
+    outcome = outcome_of(collision is not None, reached)
     final = pos[K - 1]
     if collision is not None:
         call_record("log_event", collision.t_s, f"collision: {collision.part_name} vs {collision.obstacle_name} "
@@ -715,33 +449,20 @@ def fly(
     return result
 
 
-def _navigation_cost(
-    ts: list[float],
-    pos: list[np.ndarray],
-    vel: list[np.ndarray],
-    quat: list[np.ndarray],
-    plan_idx: list[int],
-    plans: list[PlanRecord],
-    plan_objs: list[Plan],
-    ref: Any,
-    weights: dict[str, np.ndarray],
-    spp: int,
-    period: float,
-) -> tuple[float, float]:
-    """Navigation cost over the control steps of the given samples (see the module docstring)."""
+
+
+def _navigation_cost(ts: list[float], pos: list[np.ndarray], vel: list[np.ndarray], quat: list[np.ndarray],
+                     plan_idx: list[int], plans: list[PlanRecord], plan_objs: list[Plan], ref: Any,
+                     weights: dict[str, np.ndarray], spp: int, period: float) -> tuple[float, float]:
+    """The judge's navigation cost (:func:`sim.judge.navigation_cost`) over the control steps of the flown samples,
+    with the input each step's plan in force scheduled for it."""
     by_record = {}
     j = 0
     for r in plans:
         if r.applied:
             by_record[r.index] = plan_objs[j]
             j += 1
-    cs = cu = 0.0
-    for n in range(0, len(ts), spp):
-        s = np.concatenate([pos[n], vel[n], rpy_from_quat_wxyz(quat[n])])
-        e = s - ref.window(ts[n], period, 1)[0]
-        e[YAW] = math.remainder(float(e[YAW]), math.tau)
-        cs += float(np.sum(weights["Q_s"] * e * e))
-        plan = by_record.get(int(plan_idx[n]))
-        du = _scheduled_input(plan, ts[n], weights["u_hover"]) - weights["u_hover"]
-        cu += float(np.sum(weights["Q_u"] * du * du))
-    return cs, cu
+    steps = range(0, len(ts), spp)
+    inputs = [_scheduled_input(by_record.get(int(plan_idx[n])), ts[n], weights["u_hover"]) for n in steps]
+    return navigation_cost([ts[n] for n in steps], [pos[n] for n in steps], [vel[n] for n in steps],
+                           [quat[n] for n in steps], inputs, ref, weights, period)
