@@ -3,7 +3,7 @@
 One trial = one method flying ``make_scenario(scenario, seed)`` (the seeded paper world with its own random
 reference) through :func:`sim.lockstep.fly` with measured compute latency times ``compute_scale``; the same seeds
 for every method. Success = the goal reached within the time limit with no collision (the exact scale test at
-plant rate, inside ``fly``).
+plant rate, inside ``fly``; the judge: :mod:`sim.judge`).
 
 Run folder layout (``out_dir``):
 
@@ -116,17 +116,14 @@ def run_trial(
         res = fly(sc, planner, compute_scale=compute_scale, max_time_s=max_time_s)
         m = res.metrics()
         plans = res.plans
+        rec.update(res.verdict.record())  # the judge's keys (sim.judge): outcome, goal, collision, cost
         rec.update({
-            "success": bool(res.success), "collision": bool(res.collided), "reached_goal": bool(res.reached_goal),
-            "timeout": bool(res.timed_out), "outcome": res.outcome, "nav_time_s": res.nav_time_s,
-            "cost": float(res.cost), "cost_state": float(res.cost_state), "cost_input": float(res.cost_input),
-            "flight_time_s": float(res.flight_time_s), "final_goal_distance_m": float(res.final_goal_distance_m),
+            "flight_time_s": float(res.flight_time_s),
             "compute": _stats([p.solve_time_s for p in plans]),
             "latency": _stats([p.latency_s for p in plans]),
             "n_plans": len(plans), "deadline_overruns": int(res.deadline_overruns),
             "skipped_ticks": int(res.skipped_ticks), "status_counts": m["status_counts"],
             "planner_errors": int(res.planner_errors), "rejected_plans": int(res.rejected_plans),
-            "collision_event": None if res.collision is None else res.collision.to_dict(),
             "solve_times_s": [round(float(p.solve_time_s), 6) for p in plans],
             "plan_n_obstacles": [int(p.n_obstacles) for p in plans],
             "plan_t_s": [round(float(p.t_start_s), 3) for p in plans],

@@ -52,7 +52,7 @@ def cpu_path(request, monkeypatch):
 def headless_cli_env(tmp_path):
     """Environment for a CLI child process: a private HOME/XDG under tmp_path (as the SITL children get) and no
     display (headless)."""
-    from flightstack.commands.sitl import child_env
+    from flightstack.sitl.processes import child_env
 
     env = child_env(tmp_path / "home")
     env.pop("DISPLAY", None)

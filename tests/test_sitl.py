@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightstack.commands.sitl import free_port, parse_fault, run_sitl
+from flightstack.sitl import SitlResult, parse_fault, run_sitl
+from flightstack.sitl.processes import free_port
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -27,21 +28,21 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def fly(tmp_path: Path, *faults: str, overrides: dict | None = None, autopilot_args: list[str] | None = None,
-        timeout_s: float = 120.0, pilot_start: bool = False) -> dict:
+        timeout_s: float = 120.0, pilot_start: bool = False) -> SitlResult:
     return run_sitl("wall", 0, planner=PLANNER, planner_options=dict(PLANNER_OPTIONS), overrides=overrides or {},
                     faults=[parse_fault(f) for f in faults], work=tmp_path / "work", timeout_s=timeout_s,
                     autopilot_args=list(autopilot_args or []), pilot_start=pilot_start, zenoh_port=0)
 
 
-def transitions(r: dict) -> list[str]:
-    return [t["to"] for t in r["onboard_transitions"]]
+def transitions(r: SitlResult) -> list[str]:
+    return [t["to"] for t in r.onboard_transitions]
 
 
-def armed_events(r: dict) -> list[dict]:
-    return [e for e in r["autopilot_events"] if e["event"] == "armed"]
+def armed_events(r: SitlResult) -> list[dict]:
+    return [e for e in r.autopilot_events if e["event"] == "armed"]
 
 
-def assert_safe_end(r: dict) -> None:
+def assert_safe_end(r: SitlResult) -> None:
     """No collision (exact test on the ground truth), armed once, and the vehicle landed or holding.
 
     The resume-in-front-of-the-wall collisions these fault tests used to report as XFAIL (1 in 5 and 1 in 8 runs)
@@ -49,21 +50,21 @@ def assert_safe_end(r: dict) -> None:
     vehicle climbed and rolled off its plan), and a stop request over the wall skipped the landing-spot relocation
     and landed on its top. Measured after the fixes: 0 collisions in 6 telemetry-freeze and 5 restart runs.
     """
-    assert r["problems"] == [], r["problems"]
+    assert r.problems == [], r.problems
     assert len(armed_events(r)) == 1, armed_events(r)
-    final = r["autopilot_final"]
+    final = r.autopilot_final
     if final["landed_state"] != "ON_GROUND":
         assert final["mode"] in ("HOLD", "POSCTL", "OFFBOARD", "LAND"), final
         assert final["pos_enu_m"][2] > 0.3, final
     # a string, not the dict: pytest cuts a dict's repr at ~240 characters, and the position and phase matter
-    assert r["collision"] is False, (
-        f"collision {json.dumps(r['collision_event'])}; tracking started at autopilot t = "
-        f"{r['track_start_autopilot_t_s']} s; faults {json.dumps(r['faults'])}; autopilot modes "
-        f"{[(e['t_s'], e['new']) for e in r['autopilot_events'] if e['event'] == 'mode']}")
+    assert r.collision is False, (
+        f"collision {json.dumps(r.collision_event)}; tracking started at autopilot t = "
+        f"{r.track_start_autopilot_t_s} s; faults {json.dumps(r.faults)}; autopilot modes "
+        f"{[(e['t_s'], e['new']) for e in r.autopilot_events if e['event'] == 'mode']}")
 
 
-def _onboard_log(r: dict, name: str = "onboard.log") -> str:
-    return (Path(r["work_dir"]) / name).read_text()
+def _onboard_log(r: SitlResult, name: str = "onboard.log") -> str:
+    return (Path(r.work_dir) / name).read_text()
 
 
 def test_sitl_cli_wall_takeoff_track_avoid_land(tmp_path, headless_cli_env):
@@ -112,10 +113,24 @@ def test_sitl_cli_wall_takeoff_track_avoid_land(tmp_path, headless_cli_env):
     _check_bus_and_recording(r, save / "sitl" / "flight.rrd")
     assert r["reached_goal"] and r["nav_time_s"] is not None and np.isfinite(r["cost"])
     assert "SUCCESS" in out
+    _check_phase_lines(out, r)
     # issue requirement: 10 Hz loop deadline misses < 1% on this machine (the escape now shares budget_s; measured
     # 0 of ~180 ticks)
     miss = r["deadline_miss_fraction"]
     assert miss < 0.01, (r["deadline_misses"], r["loop_iterations"])
+
+
+def _check_phase_lines(out: str, r: dict) -> None:
+    """The flight's phases were printed as they happened, in flight order, the verdict last, before the summary
+    (``make demo`` runs this command: it is not silent for a minute)."""
+    marks = ["sitl[uav1]: processes up", "sitl[uav1]: armed", "sitl[uav1]: takeoff", "sitl[uav1]: tracking\n",
+             "m to the goal, ", "sitl[uav1]: landing", "sitl[uav1]: verdict: SUCCESS", "sitl wall seed 0 planner"]
+    at = [out.find(m) for m in marks]
+    assert all(i >= 0 for i in at) and at == sorted(at), list(zip(marks, at, strict=True))
+    assert r["phases"][-1].startswith("sitl[uav1]: verdict: SUCCESS") and len(r["phases"]) >= 7, r["phases"]
+    # progress while tracking: about every 2 s, the distance to the goal shrinking
+    dist = [float(line.split(": ")[2].split(" m")[0]) for line in r["phases"] if "m to the goal" in line]
+    assert len(dist) >= 3 and dist[-1] < dist[0], dist
 
 
 def _listen_as_outside_tool(endpoint: str, proc: subprocess.Popen, max_s: float = 200.0) -> dict:
@@ -177,12 +192,12 @@ def test_sitl_telemetry_freeze_stale_obstacles_link_loss_and_return(tmp_path):
         i = tr.index(f"FAILSAFE/{fault}", i)
         assert "TRACK/none" in tr[i:], (fault, tr)  # resumed tracking after each fault cleared
         i += 1
-    assert r["relay"]["down_replayed"] > 10  # the stale replay happened (and was detected: 2nd telemetry_timeout)
+    assert r.relay["down_replayed"] > 10  # the stale replay happened (and was detected: 2nd telemetry_timeout)
     # the autopilot's own offboard-loss failsafe held the vehicle; we re-entered OFFBOARD afterwards
-    modes = [(e["new"], e["source"]) for e in r["autopilot_events"] if e["event"] == "mode"]
+    modes = [(e["new"], e["source"]) for e in r.autopilot_events if e["event"] == "mode"]
     assert ("HOLD", "failsafe") in modes and modes.index(("HOLD", "failsafe")) < len(modes) - 1
-    assert r["relay"]["down_dropped"] > 0 and r["relay"]["up_dropped"] > 0
-    assert r["landed"] and r["onboard_exit_code"] in (0, 1)
+    assert r.relay["down_dropped"] > 0 and r.relay["up_dropped"] > 0
+    assert r.landed and r.onboard_exit_code in (0, 1)
     assert "flightstack run: " in _onboard_log(r).splitlines()[-1]
     assert_safe_end(r)
 
@@ -191,21 +206,21 @@ def test_sitl_pilot_start_then_pilot_mode_change_stops_commanding(tmp_path):
     """mission.start = 'pilot' (the deployed default): we never arm or select OFFBOARD ourselves; the pilot does.
     Then the pilot switches to POSCTL mid-track: we stop commanding at once and never take control back."""
     r = fly(tmp_path, "pilot-mode@3:POSCTL", "sigterm@7", pilot_start=True)
-    cmds = [c["cmd"] for c in r["onboard_commands"]]
+    cmds = [c["cmd"] for c in r.onboard_commands]
     assert ["arm"] not in cmds and ["set_mode", "offboard"] not in cmds, cmds
     assert "waiting for the pilot" in _onboard_log(r)
     tr = transitions(r)
     assert "FAILSAFE/pilot_override" in tr, tr
-    t_mode = next(e["t_s"] for e in r["autopilot_events"] if e["event"] == "mode" and e["new"] == "POSCTL")
-    sp = np.asarray(r["setpoint_t"])
+    t_mode = next(e["t_s"] for e in r.autopilot_events if e["event"] == "mode" and e["new"] == "POSCTL")
+    sp = np.asarray(r.setpoint_t)
     # the mock announces a mode change with an immediate HEARTBEAT (PX4 itself waits for its 1 Hz beat, so
     # there the reaction takes up to ~1.1 s): we stop within a loop tick or two of learning it
     late = sp[sp > t_mode + 0.3]
     assert late.size == 0, f"{late.size} setpoints arrived after the pilot took over (first at {late[:1]})"
-    t_over = next(t["t"] for t in r["onboard_transitions"] if t["to"] == "FAILSAFE/pilot_override")
-    assert not [c for c in r["onboard_commands"] if c["t"] > t_over + 0.5], r["onboard_commands"]
-    assert r["onboard_exit_code"] == 0 and "pilot has control" in r["onboard_outcome"]
-    final = r["autopilot_final"]
+    t_over = next(t["t"] for t in r.onboard_transitions if t["to"] == "FAILSAFE/pilot_override")
+    assert not [c for c in r.onboard_commands if c["t"] > t_over + 0.5], r.onboard_commands
+    assert r.onboard_exit_code == 0 and "pilot has control" in r.onboard_outcome
+    final = r.autopilot_final
     assert final["mode"] == "POSCTL" and final["armed"] and final["landed_state"] != "ON_GROUND"
     assert_safe_end(r)
 
@@ -231,14 +246,14 @@ def test_sitl_crash_restart_in_air_resumes_without_rearming_then_sigterm_lands(t
             autopilot_args=["--failsafe-hold", "30"])
     log2 = _onboard_log(r, "onboard2.log")
     assert "already in the air" in log2 and "resumed tracking after restart" in log2, log2[-2000:]
-    cmds = [c["cmd"][0] for c in r["onboard_commands"]]  # the restarted process's commands
+    cmds = [c["cmd"][0] for c in r.onboard_commands]  # the restarted process's commands
     assert "arm" not in cmds and "takeoff" not in cmds and "land" in cmds, cmds
     tr = transitions(r)
     assert "TRACK/none" in tr and tr[-1] == "DONE/none", tr
     # SIGTERM while tracking: hold, then land (unless the resumed flight had already landed at the goal)
-    assert "FAILSAFE/stop_requested" in tr or "goal" in r["onboard_outcome"], tr
-    assert r["onboard_exit_code"] == 0 and ("stop request" in r["onboard_outcome"] or "goal" in r["onboard_outcome"])
-    assert r["landed"] and not r["autopilot_final"]["armed"]
+    assert "FAILSAFE/stop_requested" in tr or "goal" in r.onboard_outcome, tr
+    assert r.onboard_exit_code == 0 and ("stop request" in r.onboard_outcome or "goal" in r.onboard_outcome)
+    assert r.landed and not r.autopilot_final["armed"]
     assert_safe_end(r)
 
 
@@ -248,7 +263,7 @@ def test_sitl_unsafe_plans_hold_then_land(tmp_path):
     r = fly(tmp_path, overrides={"planner.min_plan_alpha": 1000.0, "failsafe.hold_timeout_s": 3.0})
     tr = transitions(r)
     assert "FAILSAFE/planner" in tr and "LAND/none" in tr, tr
-    assert r["onboard_exit_code"] == 1 and r["landed"]
+    assert r.onboard_exit_code == 1 and r.landed
     log = _onboard_log(r)
     assert "consecutive fallback or unsafe plans" in log and "held 3 s in FAILSAFE (planner)" in log
     assert log.splitlines()[-1] == "flightstack run: landed (held 3 s in FAILSAFE (planner)) (exit 1)"

@@ -1,4 +1,4 @@
-"""`flightstack sitl --seeds`: a batch of full SITL flights, resumable, with a summary (commands.sitl_batch).
+"""`flightstack sitl --seeds`: a batch of full SITL flights, resumable, with a summary (flightstack.sitl.batch).
 
 The end-to-end test flies two real-time `wall` flights (the mock autopilot, perception and onboard processes on
 127.0.0.1), interrupts the batch after the first and resumes it.
@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 from flightstack.cli import main
-from flightstack.commands.sitl import free_port
-from flightstack.commands.sitl_batch import batch_markdown, parse_seeds, summarize_batch
+from flightstack.sitl.batch import batch_markdown, parse_seeds, summarize_batch
+from flightstack.sitl.processes import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -12,16 +12,16 @@ import numpy as np
 import pytest
 
 from flightstack.bus import FleetView, PlanPublisher, StatePublisher, open_session, zenoh_config
-from flightstack.commands.sitl_fleet import (
+from flightstack.geometry.robot import quadrotor_body
+from flightstack.onboard.config import ConfigError, config_from_dict
+from flightstack.onboard.fleet_obstacles import FleetObstacles, obstacle_id
+from flightstack.planners.base import Plan, PlanStatus
+from flightstack.sitl.fleet import (
     crossing_scenarios,
     reference_crossing_time_s,
     run_sitl_fleet,
     vehicle_separation,
 )
-from flightstack.geometry.robot import quadrotor_body
-from flightstack.onboard.config import ConfigError, config_from_dict
-from flightstack.onboard.fleet_obstacles import FleetObstacles, obstacle_id
-from flightstack.planners.base import Plan, PlanStatus
 
 
 def _free_tcp_port() -> int:

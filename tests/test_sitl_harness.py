@@ -14,21 +14,16 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from flightstack.commands.sitl import (  # noqa: E402
-    BusHub,
-    Child,
-    MavlinkRelay,
-    autopilot_t0_monotonic,
-    cost_weights_of,
-    free_port,
-    mavlink_msgid,
-    navigation_cost,
-    parse_fault,
-    run_sitl,
-    send_pilot_mode,
-)
+from flightstack.geometry.robot import quadrotor_body  # noqa: E402
 from flightstack.link.connection import mavlink_dialect  # noqa: E402
 from flightstack.planners.base import Reference  # noqa: E402
+from flightstack.sitl.faults import parse_fault  # noqa: E402
+from flightstack.sitl.harness import run_sitl  # noqa: E402
+from flightstack.sitl.hub import BusHub  # noqa: E402
+from flightstack.sitl.processes import Child, free_port  # noqa: E402
+from flightstack.sitl.relay import MavlinkRelay, mavlink_msgid, send_pilot_mode  # noqa: E402
+from flightstack.sitl.result import applied_input_at, autopilot_t0_monotonic  # noqa: E402
+from sim.judge import cost_weights_from_config, judge_trajectory  # noqa: E402
 
 
 def test_parse_fault():
@@ -143,23 +138,31 @@ def test_clock_alignment_sources():
 
 
 def test_navigation_cost_zero_on_the_reference_and_grows_with_error():
+    """SITL's judgement of the cost (sim.judge on the autopilot's clock, the applied plans' first inputs)."""
     t = np.linspace(0, 4, 401)
     ref = Reference(t_s=t, pos_enu_m=np.stack([0 * t, t, 1 + 0 * t], 1),
                     vel_enu_mps=np.stack([0 * t, 1 + 0 * t, 0 * t], 1), yaw_rad=0 * t)
-    w = cost_weights_of(None)
+    w = cost_weights_from_config(None)
     t_ap = t + 10.0  # the autopilot's clock runs 10 s ahead of mission time
     pos = ref.pos_enu_m.copy()
     vel = ref.vel_enu_mps.copy()
     quat = np.tile([1.0, 0, 0, 0], (len(t), 1))
+
+    def cost(p: np.ndarray, records: list[dict]) -> tuple[float, float]:
+        v = judge_trajectory(t_ap, p, quat, vel, parts=quadrotor_body(), obstacles=[], goal_enu_m=[50.0, 50, 50],
+                             goal_tolerance_m=0.5, reference=ref, weights=w, track_t0_s=10.0, cost_until_s=3.0,
+                             input_at=applied_input_at(records, w["u_hover"]))
+        assert v.outcome == "timeout" and v.nav_time_s is None
+        return v.cost_state, v.cost_input
+
     hover = [{"t_mission_s": 0.0, "applied": True, "u0": list(w["u_hover"])}]
-    cs, cu = navigation_cost(t_ap, pos, vel, quat, 10.0, 3.0, ref, hover, w)
+    cs, cu = cost(pos, hover)
     assert cs < 1e-9 and cu < 1e-12
-    pos2 = pos + np.array([0.5, 0, 0])
-    cs2, _ = navigation_cost(t_ap, pos2, vel, quat, 10.0, 3.0, ref, hover, w)
+    cs2, _ = cost(pos + np.array([0.5, 0, 0]), hover)
     n_steps = 31  # 0.0, 0.1, ..., 3.0
     assert math.isclose(cs2, n_steps * w["Q_s"][0] * 0.25, rel_tol=1e-9)
     tilt = [{"t_mission_s": 1.0, "applied": True, "u0": [0.1, 0.0, 0.0, float(w["u_hover"][3])]}]
-    _, cu3 = navigation_cost(t_ap, pos, vel, quat, 10.0, 3.0, ref, tilt, w)
+    _, cu3 = cost(pos, tilt)
     assert math.isclose(cu3, 21 * w["Q_u"][0] * 0.01, rel_tol=1e-9)  # from t = 1.0 on: 21 steps
 
 

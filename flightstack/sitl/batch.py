@@ -1,6 +1,7 @@
-"""`flightstack sitl --seeds A-B --save DIR`: many full SITL flights in a row, one per seed, with a summary.
+"""A SITL batch (`flightstack sitl --seeds A-B --save DIR`): many full SITL flights in a row, one per seed, with a
+summary.
 
-Each seed is one `flightstack sitl` flight (:func:`flightstack.commands.sitl.run_sitl`: the mock autopilot, the
+Each seed is one `flightstack sitl` flight (:func:`flightstack.sitl.harness.run_sitl`: the mock autopilot, the
 perception and the onboard process as separate processes on 127.0.0.1, in real time), so a batch measures what
 the lockstep benchmark cannot: the whole stack's rate over many worlds. The batch folder holds
 
@@ -22,6 +23,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+
+from flightstack.sitl.result import SitlResult
 
 logger = logging.getLogger(__name__)
 
@@ -58,8 +61,10 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def flight_record(seed: int, result: dict[str, Any], flight_dir: Path) -> dict[str, Any]:
-    """The batch line of one flight: outcome, why it failed, and the loop's timing figures."""
+def flight_record(seed: int, sitl_result: SitlResult | dict[str, Any], flight_dir: Path) -> dict[str, Any]:
+    """The batch line of one flight (a :class:`SitlResult` or its ``to_dict()``): outcome, why it failed, and the
+    loop's timing figures."""
+    result = sitl_result.to_dict() if isinstance(sitl_result, SitlResult) else sitl_result
     st = result.get("solve_time_s") or {}
     reasons = []
     if result.get("collision"):
@@ -168,8 +173,8 @@ def write_batch_outputs(out: Path, options: dict[str, Any], records: Sequence[di
     return summary
 
 
-def run_batch(out: Path, seeds: Sequence[int], *, resume: bool, fly: Callable[[int, Path], dict[str, Any]],
-              save: Callable[[Path, dict[str, Any]], None], options: dict[str, Any],
+def run_batch(out: Path, seeds: Sequence[int], *, resume: bool, fly: Callable[[int, Path], SitlResult],
+              save: Callable[[Path, SitlResult], None], options: dict[str, Any],
               progress: Callable[[str], None] | None = None) -> tuple[dict[str, Any], bool]:
     """Fly ``seeds`` one after another into ``out``; returns ``(summary, interrupted)``.
 

@@ -1,12 +1,12 @@
-"""`flightstack sitl --fleet crossing`: two vehicles on crossing routes, each with its own mock autopilot,
-perception and onboard process, on one Zenoh session; judged on both autopilots' ground truth.
+"""A fleet SITL flight (`flightstack sitl --fleet crossing`): two vehicles on crossing routes, each with its own
+mock autopilot, perception and onboard process, on one Zenoh session; judged on both autopilots' ground truth.
 
 Processes (all on 127.0.0.1): per vehicle ``uav1``, ``uav2`` a mock PX4 autopilot (own UDP ports, own ground-truth
 feed), a perception process (the world's obstacles in the sensing box around that vehicle's TRUE pose) and an
 onboard process (``flightstack run``) with ``[fleet] enabled``: it publishes its state and plans and, with
 ``avoid_vehicles`` (default), plans around the other vehicle as a box moving along the other's latest plan.
 
-Zenoh: the hub (:class:`flightstack.commands.sitl.BusHub`) listens on ``tcp/127.0.0.1:<zenoh_port>``; as in the
+Zenoh: the hub (:class:`flightstack.sitl.hub.BusHub`) listens on ``tcp/127.0.0.1:<zenoh_port>``; as in the
 single-vehicle SITL, the processes that exchange data also link directly (gossip scouting is off): each
 perception listens on its own port (its autopilot and onboard connect), and uav1's onboard listens on a port that
 uav2's onboard connects to (plans and states both ways).
@@ -15,7 +15,7 @@ Start: both onboard processes use ``mission.start = "pilot"``; when both wait fo
 the pilot's ground station) selects OFFBOARD and arms both autopilots at the same time, so both take off and
 start their references together and the routes cross at the same time (reference time ``crossing_time_s``).
 
-Judgement per vehicle: :func:`flightstack.commands.sitl.analyse` (goal reached, landed, no collision with the
+Judgement per vehicle: :func:`flightstack.sitl.result.analyse` (goal reached, landed, no collision with the
 world's obstacles by the exact scale test). Between the vehicles (:func:`vehicle_separation`): both trajectories
 on the common monotonic clock, sampled at 50 Hz; the centre distance, and the exact test that the bodies keep
 ``clearance_m``: every part of one vehicle against every part of the other grown by ``clearance_m`` (faces pushed
@@ -31,10 +31,28 @@ import math
 import socket
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from flightstack.sitl.hub import BusHub
+from flightstack.sitl.onboard_config import sitl_sections, write_checked_onboard_config
+from flightstack.sitl.phases import PhaseReporter
+from flightstack.sitl.processes import (
+    PERCEPTION_RATE_HZ,
+    PILOT_WAIT_PATTERN,
+    TRACK_PATTERN,
+    TRUTH_RATE_HZ,
+    Child,
+    check_zenoh_port,
+    child_env,
+    free_port,
+    stop_children,
+)
+from flightstack.sitl.relay import send_pilot_arm, send_pilot_mode
+from flightstack.sitl.result import analyse, autopilot_t0_monotonic
 
 logger = logging.getLogger(__name__)
 
@@ -86,7 +104,7 @@ def vehicle_separation(trajs: list[dict[str, np.ndarray]], t0_mono: list[float],
     clearance was violated), whether the bodies touched (alpha* < 1 against the true parts) and counts."""
     from flightstack.collision import min_scale_batch
     from flightstack.geometry import Polytope
-    from sim.lockstep import quat_wxyz_to_rotation
+    from sim.judge import quat_wxyz_to_rotation
 
     a, b = trajs
     lo = max(a["t"][0] + t0_mono[0], b["t"][0] + t0_mono[1])
@@ -139,36 +157,21 @@ def vehicle_separation(trajs: list[dict[str, np.ndarray]], t0_mono: list[float],
 def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm",
                    planner_options: dict[str, Any] | None = None, avoid_vehicles: bool = True,
                    overrides: dict[str, Any] | None = None, timeout_s: float | None = None, nice: int = 0,
-                   zenoh_port: int = 0, clearance_m: float = DEFAULT_CLEARANCE_M, seed: int = 0) -> dict[str, Any]:
+                   zenoh_port: int = 0, clearance_m: float = DEFAULT_CLEARANCE_M, seed: int = 0,
+                   progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Fly the two-vehicle ``scenario_name`` (``crossing``) in ``work``; returns the result (per-vehicle
-    :func:`~flightstack.commands.sitl.analyse` results under ``vehicles``, ``separation``, ``success``).
+    :func:`~flightstack.sitl.result.analyse` verdicts under ``vehicles``, ``separation``, ``success``).
+    ``progress(line)`` hears each vehicle's phases as they happen (default: the log).
 
     Raises:
         ValueError: unknown scenario, bad overrides / onboard config, a port outside 0..65535.
     """
-    from flightstack.commands.sitl import (
-        PERCEPTION_RATE_HZ,
-        PILOT_WAIT_PATTERN,
-        TRACK_PATTERN,
-        TRUTH_RATE_HZ,
-        BusHub,
-        Child,
-        analyse,
-        autopilot_t0_monotonic,
-        child_env,
-        free_port,
-        send_pilot_command,
-        send_pilot_mode,
-        stop_children,
-        write_checked_onboard_config,
-    )
     from flightstack.geometry.robot import quadrotor_body
     from flightstack.onboard.mission import mission_from_scenario, save_mission
 
     if scenario_name not in FLEET_SCENARIOS:
         raise ValueError(f"--fleet {scenario_name!r}: expected one of {', '.join(FLEET_SCENARIOS)}")
-    if isinstance(zenoh_port, bool) or not isinstance(zenoh_port, int) or not 0 <= zenoh_port <= 65535:
-        raise ValueError(f"--zenoh-port: got {zenoh_port!r}, expected a port 0..65535 (0 = a free port)")
+    check_zenoh_port(zenoh_port)
     wall0 = time.monotonic()
     scenarios, obstacles = crossing_scenarios()
     t_cross = reference_crossing_time_s(scenarios)
@@ -186,19 +189,12 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
         save_mission(mission_from_scenario(sc), d / "mission.json")
         ap_port, ob_port = free_port(), free_port()
         perc_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-        sections: dict[str, dict[str, Any]] = {
-            "vehicle": {"name": v},
-            "link": {"url": f"udpin://127.0.0.1:{ob_port}", "autopilot": "px4"},
-            "mission": {"file": "mission.json", "start": "pilot", "takeoff_alt_m": float(sc.start_enu_m[2]),
-                        "goal_tolerance_m": float(sc.goal_tolerance_m)},
-            "planner": {"name": planner, "options": dict(planner_options or {})},
-            "timing": {"preoffboard_s": 1.2},
-            "obstacles": {"source": "zenoh", "connect": [endpoint, perc_ep] + ([fleet_ep] if k else []),
-                          "listen": [] if k else [fleet_ep], "publish": True},
-            "fleet": {"enabled": True, "avoid_vehicles": bool(avoid_vehicles)},
-            "record": {"rrd_path": "flight.rrd", "summary_path": "onboard_summary.json"},
-            "systemd": {"notify": False},
-        }
+        sections = sitl_sections(vehicle=v, link_url=f"udpin://127.0.0.1:{ob_port}", autopilot="px4", start="pilot",
+                                 takeoff_alt_m=float(sc.start_enu_m[2]), goal_tolerance_m=float(sc.goal_tolerance_m),
+                                 planner=planner, planner_options=dict(planner_options or {}),
+                                 connect=[endpoint, perc_ep] + ([fleet_ep] if k else []),
+                                 listen=[] if k else [fleet_ep],
+                                 extra={"fleet": {"enabled": True, "avoid_vehicles": bool(avoid_vehicles)}})
         write_checked_onboard_config(d / "onboard.toml", sections, overrides or {}, label=v)
         setups.append({"vehicle": v, "dir": d, "scenario": sc, "ap_port": ap_port, "ob_port": ob_port,
                        "perc_ep": perc_ep})
@@ -206,8 +202,11 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
     hub = None
     ob_rcs: dict[str, int | None] = {}
     events: list[dict[str, Any]] = []
+    say = progress or logger.info
+    reporters: list[PhaseReporter] = []
     try:
         hub = BusHub(endpoint, VEHICLES[0])
+        reporters = [PhaseReporter(hub, s["vehicle"], s["scenario"].goal_enu_m, say) for s in setups]
         for s in setups:
             v, d, sc = s["vehicle"], s["dir"], s["scenario"]
             s["perception"] = Child(f"perception-{v}", [
@@ -235,13 +234,15 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
                 logger.error("fleet SITL: %s exited early", ", ".join(dead))
                 events.append({"event": "exited early", "who": dead})
                 break
+            for rep in reporters:
+                rep.poll()
             if not started and all(s["onboard"].matched2_at is not None for s in setups):
                 started = True  # the pilot's ground station: OFFBOARD, then arm, both vehicles together
                 for s in setups:
                     send_pilot_mode(s["ap_port"], "OFFBOARD")
                 time.sleep(0.3)
                 for s in setups:
-                    send_pilot_command(s["ap_port"], 400, (1.0,))
+                    send_pilot_arm(s["ap_port"])
                 events.append({"event": "pilot start (OFFBOARD + arm) sent to both", "t_s": time.monotonic() - wall0})
             ts = [s["onboard"].matched_at for s in setups]
             if track_t0 is None and all(t is not None for t in ts):
@@ -255,6 +256,8 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
         for s in setups:
             ob_rcs[s["vehicle"]] = s["onboard"].wait(45.0)
         time.sleep(0.5)  # the autopilots record a little more ground truth
+        for rep in reporters:
+            rep.poll()
     finally:
         bus_seen = stop_children(children, hub)
     vehicles: dict[str, Any] = {}
@@ -275,7 +278,7 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
                 traj = {k: z[k] for k in z.files}
         except (OSError, json.JSONDecodeError, ValueError) as exc:
             problems.append(f"{v}: autopilot record missing ({exc}); log tail:\n{s['autopilot'].tail()}")
-        r = analyse(d, s["scenario"], ob, ap, traj)
+        r = analyse(s["scenario"], ob, ap, traj).to_dict()
         r["onboard_rc"] = ob_rcs.get(v)
         r["fleet"] = ob.get("fleet")
         r["plans"] = ob.get("plans")
@@ -295,6 +298,7 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
         "separation": sep, "success": bool(flown and sep.get("ok") and not problems),
         "reference_crossing_time_s": t_cross, "zenoh_endpoint": endpoint, "bus_received": bus_seen,
         "events": events, "problems": problems, "wall_s": time.monotonic() - wall0, "work_dir": str(work),
+        "phases": [line for rep in reporters for line in rep.lines],
     }
 
 
