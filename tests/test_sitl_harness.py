@@ -268,3 +268,34 @@ def test_child_stop_reaches_the_processes_it_started(tmp_path, stubborn):
             break
         time.sleep(0.05)
     assert not _alive(grandchild)
+
+
+def test_sitl_flies_the_deployed_config_but_for_its_own_keys(tmp_path):
+    """SITL's onboard config is deploy/jetson/flightstack.toml with only the keys a SITL run must set (link,
+    Zenoh endpoints, mission, record paths, vehicle) and the user's planner options changed."""
+    import tomllib
+
+    from flightstack.onboard.config import load_config
+    from flightstack.sitl.onboard_config import (
+        DEPLOYED_CONFIG,
+        SITL_KEYS,
+        sitl_sections,
+        write_checked_onboard_config,
+    )
+
+    deployed = load_config(DEPLOYED_CONFIG).to_dict()
+    kw = dict(vehicle="uav1", link_url="udpin://127.0.0.1:14999", autopilot="px4", start="auto", takeoff_alt_m=1.0,
+              goal_tolerance_m=0.5, planner="scale_admm", connect=["tcp/127.0.0.1:7447"], listen=[])
+    write_checked_onboard_config(tmp_path / "onboard.toml", sitl_sections(planner_options={}, **kw), {})
+    flown = tomllib.loads((tmp_path / "onboard.toml").read_text())
+    assert flown["planner"]["options"] == deployed["planner"]["options"]
+    changed = {f"{sec}.{k}" for sec, table in deployed.items() for k, v in table.items() if flown[sec][k] != v}
+    assert changed <= set(SITL_KEYS), changed - set(SITL_KEYS)
+    # the user's options update the deployed ones; --set comes last; a null is a clear error naming the key
+    s = sitl_sections(planner_options={"budget_s": 0.05}, **kw)
+    assert s["planner"]["options"] == {**deployed["planner"]["options"], "budget_s": 0.05}
+    write_checked_onboard_config(tmp_path / "b.toml", s, {"timing.preoffboard_s": 1.5})
+    assert tomllib.loads((tmp_path / "b.toml").read_text())["timing"]["preoffboard_s"] == 1.5
+    with pytest.raises(ValueError, match=r"planner.options: TOML has no null"):
+        write_checked_onboard_config(tmp_path / "c.toml", sitl_sections(planner_options={}, **kw),
+                                     {"planner.options": {"reference_lead_s": None}})

@@ -34,7 +34,7 @@ class SitlVerdict:
     deadline_misses: int | None
     loop_iterations: int | None
     deadline_miss_fraction: float | None
-    loop_jitter_s: Any
+    loop_jitter_s: dict[str, Any] | None
     solve_time_s: dict[str, Any]
     max_setpoint_gap_s: float | None
     max_setpoint_gap_any_s: float | None
