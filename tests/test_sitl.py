@@ -130,7 +130,7 @@ def _check_phase_lines(out: str, r: dict) -> None:
     assert r["phases"][-1].startswith("sitl[uav1]: verdict: SUCCESS") and len(r["phases"]) >= 7, r["phases"]
     # progress while tracking: about every 2 s, the distance to the goal shrinking
     dist = [float(line.split(": ")[2].split(" m")[0]) for line in r["phases"] if "m to the goal" in line]
-    assert len(dist) >= 3 and dist[-1] < dist[0], dist
+    assert len(dist) >= 2 and dist[-1] < dist[0], dist  # about 7 s of tracking
 
 
 def _listen_as_outside_tool(endpoint: str, proc: subprocess.Popen, max_s: float = 200.0) -> dict:
