@@ -14,21 +14,16 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from flightstack.commands.sitl import (  # noqa: E402
-    BusHub,
-    Child,
-    MavlinkRelay,
-    autopilot_t0_monotonic,
-    cost_weights_of,
-    free_port,
-    mavlink_msgid,
-    navigation_cost,
-    parse_fault,
-    run_sitl,
-    send_pilot_mode,
-)
+from flightstack.geometry.robot import quadrotor_body  # noqa: E402
 from flightstack.link.connection import mavlink_dialect  # noqa: E402
 from flightstack.planners.base import Reference  # noqa: E402
+from flightstack.sitl.faults import parse_fault  # noqa: E402
+from flightstack.sitl.harness import run_sitl  # noqa: E402
+from flightstack.sitl.hub import BusHub  # noqa: E402
+from flightstack.sitl.processes import Child, free_port  # noqa: E402
+from flightstack.sitl.relay import MavlinkRelay, mavlink_msgid, send_pilot_mode  # noqa: E402
+from flightstack.sitl.result import applied_input_at, autopilot_t0_monotonic  # noqa: E402
+from sim.judge import cost_weights_from_config, judge_trajectory  # noqa: E402
 
 
 def test_parse_fault():
@@ -143,23 +138,31 @@ def test_clock_alignment_sources():
 
 
 def test_navigation_cost_zero_on_the_reference_and_grows_with_error():
+    """SITL's judgement of the cost (sim.judge on the autopilot's clock, the applied plans' first inputs)."""
     t = np.linspace(0, 4, 401)
     ref = Reference(t_s=t, pos_enu_m=np.stack([0 * t, t, 1 + 0 * t], 1),
                     vel_enu_mps=np.stack([0 * t, 1 + 0 * t, 0 * t], 1), yaw_rad=0 * t)
-    w = cost_weights_of(None)
+    w = cost_weights_from_config(None)
     t_ap = t + 10.0  # the autopilot's clock runs 10 s ahead of mission time
     pos = ref.pos_enu_m.copy()
     vel = ref.vel_enu_mps.copy()
     quat = np.tile([1.0, 0, 0, 0], (len(t), 1))
+
+    def cost(p: np.ndarray, records: list[dict]) -> tuple[float, float]:
+        v = judge_trajectory(t_ap, p, quat, vel, parts=quadrotor_body(), obstacles=[], goal_enu_m=[50.0, 50, 50],
+                             goal_tolerance_m=0.5, reference=ref, weights=w, track_t0_s=10.0, cost_until_s=3.0,
+                             input_at=applied_input_at(records, w["u_hover"]))
+        assert v.outcome == "timeout" and v.nav_time_s is None
+        return v.cost_state, v.cost_input
+
     hover = [{"t_mission_s": 0.0, "applied": True, "u0": list(w["u_hover"])}]
-    cs, cu = navigation_cost(t_ap, pos, vel, quat, 10.0, 3.0, ref, hover, w)
+    cs, cu = cost(pos, hover)
     assert cs < 1e-9 and cu < 1e-12
-    pos2 = pos + np.array([0.5, 0, 0])
-    cs2, _ = navigation_cost(t_ap, pos2, vel, quat, 10.0, 3.0, ref, hover, w)
+    cs2, _ = cost(pos + np.array([0.5, 0, 0]), hover)
     n_steps = 31  # 0.0, 0.1, ..., 3.0
     assert math.isclose(cs2, n_steps * w["Q_s"][0] * 0.25, rel_tol=1e-9)
     tilt = [{"t_mission_s": 1.0, "applied": True, "u0": [0.1, 0.0, 0.0, float(w["u_hover"][3])]}]
-    _, cu3 = navigation_cost(t_ap, pos, vel, quat, 10.0, 3.0, ref, tilt, w)
+    _, cu3 = cost(pos, tilt)
     assert math.isclose(cu3, 21 * w["Q_u"][0] * 0.01, rel_tol=1e-9)  # from t = 1.0 on: 21 steps
 
 
@@ -265,3 +268,34 @@ def test_child_stop_reaches_the_processes_it_started(tmp_path, stubborn):
             break
         time.sleep(0.05)
     assert not _alive(grandchild)
+
+
+def test_sitl_flies_the_deployed_config_but_for_its_own_keys(tmp_path):
+    """SITL's onboard config is deploy/jetson/flightstack.toml with only the keys a SITL run must set (link,
+    Zenoh endpoints, mission, record paths, vehicle) and the user's planner options changed."""
+    import tomllib
+
+    from flightstack.onboard.config import load_config
+    from flightstack.sitl.onboard_config import (
+        DEPLOYED_CONFIG,
+        SITL_KEYS,
+        sitl_sections,
+        write_checked_onboard_config,
+    )
+
+    deployed = load_config(DEPLOYED_CONFIG).to_dict()
+    kw = dict(vehicle="uav1", link_url="udpin://127.0.0.1:14999", autopilot="px4", start="auto", takeoff_alt_m=1.0,
+              goal_tolerance_m=0.5, planner="scale_admm", connect=["tcp/127.0.0.1:7447"], listen=[])
+    write_checked_onboard_config(tmp_path / "onboard.toml", sitl_sections(planner_options={}, **kw), {})
+    flown = tomllib.loads((tmp_path / "onboard.toml").read_text())
+    assert flown["planner"]["options"] == deployed["planner"]["options"]
+    changed = {f"{sec}.{k}" for sec, table in deployed.items() for k, v in table.items() if flown[sec][k] != v}
+    assert changed <= set(SITL_KEYS), changed - set(SITL_KEYS)
+    # the user's options update the deployed ones; --set comes last; a null is a clear error naming the key
+    s = sitl_sections(planner_options={"budget_s": 0.05}, **kw)
+    assert s["planner"]["options"] == {**deployed["planner"]["options"], "budget_s": 0.05}
+    write_checked_onboard_config(tmp_path / "b.toml", s, {"timing.preoffboard_s": 1.5})
+    assert tomllib.loads((tmp_path / "b.toml").read_text())["timing"]["preoffboard_s"] == 1.5
+    with pytest.raises(ValueError, match=r"planner.options: TOML has no null"):
+        write_checked_onboard_config(tmp_path / "c.toml", sitl_sections(planner_options={}, **kw),
+                                     {"planner.options": {"reference_lead_s": None}})
