@@ -52,8 +52,9 @@ from typing import Any
 import numpy as np
 
 from flightstack.geometry import Polytope
+from flightstack.plan_check import plan_problem
 from flightstack.planners.obstacle_select import select_obstacles
-from flightstack.types import INPUT_DIM, STATE_DIM, Plan, PlanStatus, TrajectorySetpoint, VehicleState
+from flightstack.types import Plan, PlanStatus, TrajectorySetpoint, VehicleState
 from sim.flight_result import FlightResult, PlanRecord
 from sim.judge import (
     DEFAULT_COST_WEIGHTS,
@@ -82,36 +83,9 @@ __all__ = [
     "rpy_from_quat_wxyz",
 ]
 
-#: Plan statuses that may reach the vehicle.
-_USABLE = {PlanStatus.CONVERGED, PlanStatus.MAX_ITERATIONS, PlanStatus.DEADLINE, PlanStatus.FALLBACK_SHIFTED,
-           PlanStatus.FALLBACK_BRAKE, PlanStatus.TRUNCATED}
-
-
 class LockstepError(ValueError):
     """Invalid arguments to :func:`fly` (the message names the argument, the value and what was expected)."""
 
-
-
-def _plan_problem(plan: Any) -> str | None:
-    """Why a plan cannot reach the vehicle (None if it can)."""
-    if not isinstance(plan, Plan):
-        return f"expected a Plan, got {type(plan).__name__}"
-    try:
-        status = PlanStatus(plan.status)
-    except ValueError:
-        return f"status: unknown value {plan.status!r}"
-    if status not in _USABLE:
-        return f"status {status.name}"
-    S, U = np.asarray(plan.states), np.asarray(plan.inputs)
-    if S.ndim != 2 or S.shape[1] != STATE_DIM or S.shape[0] < 2:
-        return f"states: expected shape (T+1 >= 2, {STATE_DIM}), got {S.shape}"
-    if U.shape != (S.shape[0] - 1, INPUT_DIM):
-        return f"inputs: expected shape ({S.shape[0] - 1}, {INPUT_DIM}), got {U.shape}"
-    if not (np.all(np.isfinite(S)) and np.all(np.isfinite(U))):
-        return "non-finite states or inputs"
-    if not (math.isfinite(plan.t0_s) and math.isfinite(plan.dt_s) and plan.dt_s > 0):
-        return f"t0_s/dt_s: expected finite t0 and dt > 0, got {plan.t0_s}, {plan.dt_s}"
-    return None
 
 
 def _scheduled_input(plan: Plan | None, t_s: float, u_hover: np.ndarray) -> np.ndarray:
@@ -358,7 +332,7 @@ def fly(
                 status, problem = "ERROR", err_msg
                 logger.warning("planner error at t=%.2f s: %s", t, err_msg)
             else:
-                problem = _plan_problem(plan)
+                problem = plan_problem(plan, check_inputs=True)
                 valid_status = isinstance(plan, Plan) and plan.status in {int(s) for s in PlanStatus}
                 status = PlanStatus(plan.status).name if valid_status else "REJECTED"
                 if problem is not None and status != PlanStatus.FAILED.name:

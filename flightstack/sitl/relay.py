@@ -115,5 +115,7 @@ def send_pilot_mode(autopilot_port: int, mode_name: str, autopilot: str = "px4")
 
 
 def send_pilot_arm(autopilot_port: int) -> None:
-    """The pilot arms: MAV_CMD_COMPONENT_ARM_DISARM (400) with param1 = 1."""
-    send_pilot_command(autopilot_port, 400, (1.0,))
+    """The pilot arms: MAV_CMD_COMPONENT_ARM_DISARM with param1 = 1."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    send_pilot_command(autopilot_port, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
