@@ -1,4 +1,4 @@
-"""Committed trajectories: every plan sent continues into a verified braking stop, and that is the fallback."""
+"""Committed trajectories and the fallback chain: the previous plan's states shifted, converging onto them, braking."""
 
 from __future__ import annotations
 
@@ -129,35 +129,6 @@ def test_fallback_flies_the_previous_plans_states_while_the_vehicle_is_on_them(t
         assert abs(nxt.states[-1, 0] - first.states[-1, 0]) > 0.1  # ... and off the previous path
 
 
-def test_plans_are_accepted_only_with_a_safe_stop_and_the_committed_stop_is_the_fallback() -> None:
-    """A wall 6.5 m ahead of a vehicle flying at 4 m/s: the reference runs through it. Every plan sent is, with its
-    braking tail, collision-free by the HiGHS reference; a plan whose horizon is free but whose stop is not is
-    refused ("no safe stop"), and the fallback is the committed trajectory's remainder (the same states)."""
-    wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, 7.0, 1.0), name="wall")]
-    ref = _straight((0, 0, 1), (0, 40, 1), 10.0)  # 4 m/s north, straight through the wall
-    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False, stop_check=True))
-    s = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
-    refused = shifted = 0
-    for k in range(8):
-        plan = pl.plan(VehicleState(0.1 * k, s[0:3], s[3:6], s[6:9]), ref, wall)
-        c = pl._committed
-        assert c is not None and c.states.shape[0] >= plan.states.shape[0] + pl.config.stop_steps - k
-        assert _exact_min_alpha(wall, c.states) >= 1.0 - 1e-6  # the whole committed trajectory, through its stop
-        refused += "no safe stop" in plan.message
-        if plan.status == PlanStatus.FALLBACK_SHIFTED:
-            shifted += 1
-            j = int(round((0.1 * k - c.t0_s) / 0.1))
-            np.testing.assert_allclose(plan.states, c.states[j : j + plan.states.shape[0]])
-        s = plan.states[1]  # the vehicle flies the plan exactly
-    assert refused >= 1 and shifted >= 1
-    assert s[1] < 7.0 - 0.15 - 0.2  # still in front of the wall's face (body half-width ~0.2 m)
-    # without the stop check the same first plan is accepted as it is (the paper's acceptance)
-    off = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape=False))  # stop_check is opt-in
-    s0 = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
-    first = off.plan(VehicleState(0.0, s0[0:3], s0[3:6], s0[6:9]), ref, wall)
-    assert "no safe stop" not in first.message
-
-
 def test_fallback_off_the_committed_path_converges_onto_it() -> None:
     """fallback_converge (default): 0.5 m/s off the committed path (beyond fallback_track_tol_mps) the fallback is the
     committed remainder plus the tracking error decaying from the measured offset, which starts at the measured state,
@@ -185,7 +156,7 @@ def test_fallback_off_the_committed_path_converges_onto_it() -> None:
 
 
 def test_converging_candidate_is_the_second_order_error_response() -> None:
-    """ScaleADMMPlanner._converging: the exact discretisation of e'' = -2 zeta omega e' - omega^2 e (checked against
+    """FallbackChain.converging: the exact discretisation of e'' = -2 zeta omega e' - omega^2 e (checked against
     an independent ODE integration), added to the remainder's positions and velocities."""
     from scipy.integrate import solve_ivp
 
@@ -197,7 +168,7 @@ def test_converging_candidate_is_the_second_order_error_response() -> None:
     s0 = rem[0].copy()
     s0[0:3] += (0.3, -0.1, 0.05)
     s0[3:6] += (-0.4, 0.2, 0.0)
-    out = pl._converging(s0, rem)
+    out = pl.fallback.converging(s0, rem)
     w, z = 3.0, 0.6
     e0 = np.concatenate([s0[0:3] - rem[0, 0:3], s0[3:6] - rem[0, 3:6]])
     sol = solve_ivp(lambda t, y: np.concatenate([y[3:], -2 * z * w * y[3:] - w * w * y[:3]]), (0.0, 1.6), e0,

@@ -13,11 +13,12 @@ import torch
 from flightstack.collision.dual_qp import build_dual_qp, constraint_residuals
 from flightstack.collision.scale import min_scale
 from flightstack.geometry import Polytope
-from flightstack.planners import scale_admm as scale_admm_module
+from flightstack.planners import admm_iteration as admm_iteration_module
+from flightstack.planners.admm_iteration import ADMMStats as _Stats
 from flightstack.planners.base import PlanStatus, Reference, VehicleState
 from flightstack.planners.reference_nlp import solve_reference_nlp
 from flightstack.planners.registry import make_planner, planner_names, resolve_name
-from flightstack.planners.scale_admm import ScaleADMMConfig, ScaleADMMPlanner, _Stats
+from flightstack.planners.scale_admm import ScaleADMMConfig, ScaleADMMPlanner
 
 
 def _straight(p0, p1, duration_s: float) -> Reference:
@@ -231,6 +232,7 @@ def test_warm_start_remaps_obstacles_by_name() -> None:
     st1 = VehicleState(0.1, s[0:3], s[3:6], s[6:9])
     # the world list reordered and a new obstacle "c": the warm start must follow the names
     s1 = torch.as_tensor(st1.as_vector())
+    pl.optimizer._warm = pl._warm  # what the supervisor hands the optimizer on the next call
     init = pl._initial_iterate(s1, st1.t_s, pl._geometry([c, b, a]), ("c", "b", "a"))
     for key in ("a", "b"):
         j_old, j_new = keys0.index(key), ("c", "b", "a").index(key)
@@ -350,13 +352,13 @@ def test_escape_shares_the_budget_and_rotates_the_candidates_it_had_no_time_for(
     """The escape never runs past the plan's deadline: with no time left it tries nothing, says so, and
     reserves time on the next tick (``_escape_pending``); the guides are tried in rotating order."""
     pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape_after=3))
-    with caplog.at_level(logging.INFO, logger="flightstack.planners.scale_admm"):
+    with caplog.at_level(logging.INFO, logger="flightstack.planners.admm_escape"):
         out, labels = _escape_call(pl, time.perf_counter() - 1.0)  # deadline already passed
     assert out is None and pl._escape_pending and pl._escape_next == 0
     assert len(labels) >= 3 and f"{', '.join(labels)}: no time left" in caplog.text, caplog.text
-    pl._escape_next = 2  # rotation: the third guide goes first
+    pl.optimizer._escape_next = 2  # rotation: the third guide goes first
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="flightstack.planners.scale_admm"):
+    with caplog.at_level(logging.INFO, logger="flightstack.planners.admm_escape"):
         out, _ = _escape_call(pl, time.perf_counter() + 60.0)
     assert out is not None and not pl._escape_pending and pl._escape_next == 0  # accepted: rotation restarts
     tried = caplog.text.split("(own plan cost 1000000000.0): ")[1]
@@ -381,42 +383,12 @@ def test_blocked_tick_reserves_the_escape_share_for_the_escape() -> None:
     [("horizon", 0, "an int >= 1"), ("horizon", 2.5, "an int >= 1"), ("max_iterations", True, "an int >= 1"),
      ("max_obstacles", -1, "an int >= 0"), ("budget_s", 0.0, "> 0"), ("sigma", float("nan"), "> 0"),
      ("escape_gain", -1.0, "> 0"), ("alpha_margin", -0.1, ">= 0"), ("obstacle_inflation_m", float("inf"), ">= 0"),
-     ("min_iterations", 30, "max_iterations"), ("escape_share", 0.0, "(0, 1)"), ("dtype", "float16", "one of")],
+     ("min_iterations", 30, "max_iterations"), ("escape_share", 0.0, "(0, 1"), ("dtype", "float16", "one of")],
 )
 def test_config_rejects_out_of_range_fields_naming_them(field, value, expect) -> None:
     with pytest.raises(ValueError, match=rf"ScaleADMMConfig\.{field}: .*expected .*{re.escape(expect)}"):
         ScaleADMMConfig(**{field: value})
     assert ScaleADMMConfig(budget_s=30).budget_s == 30  # ints are fine where floats are expected
-
-
-def test_unsafe_plan_is_truncated_to_its_safe_part_with_a_braking_tail() -> None:
-    """A plan that flies into a wall late in the horizon: the fallback keeps its first steps (identical states)
-    and brakes from there; the result is collision-free by the HiGHS reference, and its status says so (opt-in:
-    ``truncate_unsafe_plans``; off, the fallback is the shifted plan or braking from now)."""
-    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, truncate_unsafe_plans=True))
-    wall = [Polytope.box((2.0, 0.15, 2.0), (0.0, 2.4, 1.0), name="wall")]  # across +y, face 2.25 m ahead
-    s0 = np.array([0.0, 0.0, 1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0])
-    u = np.tile(pl.model.hover_input().numpy(), (pl.horizon, 1))  # coast at 2 m/s: touches the wall after ~1 s
-    states = pl.model.rollout_np(s0, u)
-    geom = pl._geometry(wall)
-    report = pl._check(states, geom)
-    assert not report.safe
-    k_safe = int(np.flatnonzero(report.alpha_steps[1:] < 1.0)[0])
-    out = pl._truncated(states, u, report, geom)
-    assert out is not None
-    (st, uu), rep, j = out
-    assert rep.safe and 1 <= j <= k_safe and st.shape == states.shape and uu.shape == u.shape
-    np.testing.assert_allclose(st[: j + 1], states[: j + 1])  # the plan itself up to step j
-    np.testing.assert_allclose(pl.model.rollout_np(s0, uu), st, atol=1e-9)  # dynamically consistent
-    assert _exact_alpha(pl, wall, st).min() >= 1.0
-    assert np.linalg.norm(st[-1, 3:6]) < 0.5  # braked
-    st2, _, status, rep2, msg, _ = pl._fallback(s0, 0.0, geom, (states, u, report))
-    expected = PlanStatus.TRUNCATED if j >= (pl.horizon + 1) // 2 else PlanStatus.FALLBACK_BRAKE
-    assert status == expected and rep2.safe and "the new plan for" in msg, msg
-    assert not PlanStatus.TRUNCATED.is_fallback
-    off = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0))
-    _, _, status_off, _, msg_off, _ = off._fallback(s0, 0.0, off._geometry(wall), (states, u, report))
-    assert status_off == PlanStatus.FALLBACK_BRAKE and "the new plan for" not in msg_off, msg_off
 
 
 def _fly_past(planner: ScaleADMMPlanner, obstacles: list[Polytope], ref: Reference, ticks: int):
@@ -458,8 +430,8 @@ def test_convergence_needs_the_active_set_to_cover_the_final_states(monkeypatch)
     assert pl._active_set_grows(it, geom)  # the box's triples enter
     # the next dual update reuses the set computed at these states; new states compute it again
     calls = []
-    real = scale_admm_module.scale_lower_bound
-    monkeypatch.setattr(scale_admm_module, "scale_lower_bound", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = admm_iteration_module.scale_lower_bound
+    monkeypatch.setattr(admm_iteration_module, "scale_lower_bound", lambda *a, **k: calls.append(1) or real(*a, **k))
     np.testing.assert_array_equal(pl.active_triples(it, geom).numpy(), it.active_mask.nonzero().squeeze(1).numpy())
     assert calls == []
     it.states = it.states.clone()

@@ -6,19 +6,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
 from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorModel
+from flightstack.planners.config_fields import config_from_dict
 from flightstack.planners.safety import PartsPack
 
-__all__ = ["PlannerSetup", "check_optional_nonnegative", "config_from_dict", "planner_setup"]
-
-C = TypeVar("C")
-
+__all__ = ["PlannerSetup", "check_optional_nonnegative", "planner_setup"]
 
 def check_optional_nonnegative(owner: str, value: object) -> None:
     """Raise ``ValueError`` naming ``owner`` (e.g. ``"RDAConfig.reference_lead_s"``) unless ``value`` is None or a
@@ -26,15 +24,6 @@ def check_optional_nonnegative(owner: str, value: object) -> None:
     if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
                               or not math.isfinite(value) or value < 0):
         raise ValueError(f"{owner}: {value!r}, expected None or a finite number >= 0")
-
-
-def config_from_dict(cls: type[C], d: dict[str, Any]) -> C:
-    """``cls(**d)`` for a config dataclass; lists become tuples; unknown keys raise ``ValueError`` naming them."""
-    known = set(cls.__dataclass_fields__)  # type: ignore[attr-defined]
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown option(s) {unknown}; known: {sorted(known)}")
-    return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
 
 @dataclass(frozen=True)

@@ -1,14 +1,6 @@
-"""Committed trajectories: every plan a vehicle is sent continues into a verified braking stop.
-
-A receding-horizon plan that is collision-free over its own horizon can still end fast and pointed at an
-obstacle just beyond it; the next tick then has no safe plan and brakes from wherever the vehicle is, often too
-late (measured in the paper world: most collisions happened during such braking fallbacks, with the braking
-trajectory itself already unsafe). The planner therefore accepts a plan only when the plan followed by a braking
-tail from its last state (:func:`with_stop`) is collision-free, and keeps that whole trajectory as the
-*committed* one (:class:`CommittedTrajectory`). When a later plan fails, the committed trajectory's remainder is
-the fallback: its states were verified when it was accepted, the autopilot keeps tracking them (setpoints are
-the plan's states), and it ends at rest.
-"""
+"""The committed trajectory: the last plan sent, which the fallback chain (:mod:`flightstack.planners.fallback`)
+continues by braking from its end (:func:`with_stop`) and samples at a later tick (:meth:`CommittedTrajectory.
+remainder`): the states the autopilot was tracking, shifted to now."""
 
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ from flightstack.planners.base import MovingObstacle, obstacle_snapshot
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["snapshot_obstacles"]
+__all__ = ["note_snapshots", "snapshot_obstacles"]
 
 _LOGGED: set[str] = set()
 
@@ -30,3 +30,11 @@ def snapshot_obstacles(obstacles: Sequence[Polytope | MovingObstacle], t_s: floa
         logger.info("%s: moving obstacles are planned around as snapshots at the state time (motion not modelled)",
                     planner)
     return out
+
+
+def note_snapshots(planner: str) -> None:
+    """Log once per ``planner`` name (INFO) that it plans around moving obstacles as snapshots."""
+    if planner not in _LOGGED:
+        _LOGGED.add(planner)
+        logger.info("%s: moving obstacles are planned around as snapshots at the state time (motion not modelled)",
+                    planner)

@@ -16,9 +16,10 @@ obstacle data) is built once per obstacle-count bucket (``obstacle_buckets``, ob
 dummy box whose constraints are slack) and face count ``obstacle_faces`` (obstacles padded by repeating a face),
 then re-solved with new parameters. Warm start: the previous solution shifted by the elapsed steps, duals remapped
 by obstacle key; new obstacles get a separating-face guess. IPOPT is capped by ``max_iter`` and ``max_wall_time_s``;
-the planner returns when IPOPT returns (no deadline of its own, as in the paper: the lockstep loop charges the
-compute time). No safety filter (as the original): a converged plan is sent; a failed solve sends the previous
-plan shifted, else a braking trajectory; the exact ``min_alpha`` along the sent plan is reported.
+the optimizer returns when IPOPT returns (no deadline of its own, as in the paper: the lockstep loop charges the
+compute time). :class:`OBCAPlanner` is :class:`OBCAOptimizer` under the one supervisor
+(:class:`~flightstack.planners.supervisor.SupervisedPlanner`: obstacle selection, reference governor, exact
+acceptance check and fallback chain; ``supervision="bare"`` sends the IPOPT plan as the original OBCA does).
 """
 
 from __future__ import annotations
@@ -35,16 +36,19 @@ from scipy.optimize import nnls
 
 from flightstack.geometry import Polytope
 from flightstack.models import QuadrotorModel
-from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, PlanStatus, Reference, VehicleState
-from flightstack.planners.baseline_setup import check_optional_nonnegative, config_from_dict, planner_setup
-from flightstack.planners.moving import snapshot_obstacles
-from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
-from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, reference_window
-from flightstack.planners.safety import ObstaclePack, brake_trajectory, check_trajectory, shifted_inputs
+from flightstack.params import ParamError, param
+from flightstack.planners.base import PlanStatus
+from flightstack.planners.baseline_setup import planner_setup
+from flightstack.planners.config_fields import config_from_dict, validate_fields
+from flightstack.planners.moving import note_snapshots
+from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M
+from flightstack.planners.reference_governor import DEFAULT_LEAD_S
+from flightstack.planners.safety import shifted_inputs
+from flightstack.planners.supervisor import Candidate, Problem, SupervisedPlanner
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["OBCAConfig", "OBCAPlanner", "obca_certificate_residuals"]
+__all__ = ["OBCAConfig", "OBCAOptimizer", "OBCAPlanner", "obca_certificate_residuals"]
 
 _DEFAULT_QS = (4.0, 4.0, 4.0, 0.5, 0.5, 0.5, 0.1, 0.1, 0.5)  # = ScaleADMMConfig defaults (same cost)
 _DEFAULT_QU = (0.5, 0.5, 0.2, 0.05)
@@ -54,62 +58,49 @@ _ITER_STATUSES = {"Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded", "M
 
 @dataclass(frozen=True)
 class OBCAConfig:
-    """Settings of :class:`OBCAPlanner` (same horizon, step and cost as the proposed planner by default)."""
+    """Settings of :class:`OBCAPlanner` (same horizon, step and cost as the proposed planner by default); the
+    supervisor's fields (:class:`~flightstack.planners.supervisor.SupervisorConfig`) not listed here take its
+    defaults."""
 
-    horizon: int = 16
-    dt_s: float = 0.1
-    Q_s: tuple[float, ...] = _DEFAULT_QS
-    Q_u: tuple[float, ...] = _DEFAULT_QU
-    Q_terminal: tuple[float, ...] | None = None
-    d_min_m: float = 0.05  # required signed distance per part and obstacle
-    sensing_box_m: tuple[float, float, float] = PAPER_SENSING_BOX_M
-    max_obstacles: int = 32
-    obstacle_buckets: tuple[int, ...] = (1, 2, 4, 6, 8, 12, 16, 24, 32)
-    obstacle_faces: int = 8  # obstacles padded to this many faces (more faces: next multiple of 4)
-    state_bounds: bool = True
-    max_iter: int = 150
-    max_wall_time_s: float = 5.0
-    tol: float = 1e-4
-    acceptable_tol: float = 1e-2
-    max_constraint_violation: float = 1e-3  # a capped (not converged) iterate is used if it is this feasible
-    warm_start: bool = True
-    report_min_alpha: bool = True  # exact alpha* along the sent plan (reporting only, no filter)
-    linear_solver: str = "mumps"
-    # the reference governor, as the proposed planner's (same default, so the benchmark's methods see the same
-    # reference): tracked from at most this far ahead of the vehicle's projection; None = time-indexed
-    reference_lead_s: float | None = DEFAULT_LEAD_S
+    horizon: int = param(16, lo=1, doc="prediction horizon T (steps)")
+    dt_s: float = param(0.1, lo=0.0, lo_open=True, unit="s", doc="prediction step")
+    Q_s: tuple[float, ...] = param(_DEFAULT_QS, lo=0.0, doc="state tracking weights (9)")
+    Q_u: tuple[float, ...] = param(_DEFAULT_QU, lo=0.0, doc="input weights from hover (4)")
+    Q_terminal: tuple[float, ...] | None = param(None, lo=0.0, doc="terminal state weights (9); None = Q_s")
+    d_min_m: float = param(0.05, lo=0.0, unit="m", doc="required signed distance per part and obstacle")
+    sensing_box_m: tuple[float, float, float] = param(PAPER_SENSING_BOX_M, lo=0.0, lo_open=True, unit="m",
+                                                      doc="sensing box (x, y, z sizes) centred on the vehicle")
+    max_obstacles: int = param(32, lo=0, doc="at most this many obstacles (the nearest) enter the NLP")
+    obstacle_buckets: tuple[int, ...] = param((1, 2, 4, 6, 8, 12, 16, 24, 32), lo=1,
+                                              doc="obstacle counts an NLP is built for (increasing)")
+    obstacle_faces: int = param(8, lo=4, doc="obstacles padded to this many faces (more: next multiple of 4)")
+    state_bounds: bool = param(True, doc="hard speed/tilt bounds of the model")
+    max_iter: int = param(150, lo=1, doc="IPOPT iteration cap")
+    max_wall_time_s: float = param(5.0, lo=0.0, lo_open=True, unit="s", doc="IPOPT wall-time cap")
+    tol: float = param(1e-4, lo=0.0, lo_open=True, doc="IPOPT tolerance")
+    acceptable_tol: float = param(1e-2, lo=0.0, lo_open=True, doc="IPOPT acceptable tolerance")
+    max_constraint_violation: float = param(1e-3, lo=0.0, lo_open=True,
+                                            doc="a capped (not converged) iterate is used if it is this feasible")
+    warm_start: bool = param(True, doc="warm-start from the previous solution (shifted, duals remapped)")
+    linear_solver: str = param("mumps", doc="IPOPT linear solver")
+    reference_lead_s: float | None = param(DEFAULT_LEAD_S, lo=0.0, unit="s",
+                                           doc="reference governor as the proposed planner's; None = time-indexed")
+    supervision: str = param("full", choices=("full", "bare"),
+                             doc="full: exact acceptance check and fallback chain; bare: send the plan as is")
 
     def __post_init__(self) -> None:
+        validate_fields(self)
+
         def bad(name: str, expect: str) -> None:
-            raise ValueError(f"OBCAConfig.{name}: {getattr(self, name)!r}, expected {expect}")
+            raise ParamError(f"OBCAConfig.{name}: {getattr(self, name)!r}, expected {expect}")
 
-        check_optional_nonnegative("OBCAConfig.reference_lead_s", self.reference_lead_s)
-
-        if not (isinstance(self.horizon, int) and self.horizon >= 1):
-            bad("horizon", "an int >= 1")
-        for name in ("dt_s", "max_wall_time_s", "tol", "acceptable_tol", "max_constraint_violation"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                bad(name, "a finite number > 0")
-        if not (isinstance(self.d_min_m, int | float) and math.isfinite(self.d_min_m) and self.d_min_m >= 0):
-            bad("d_min_m", "a finite number >= 0")
-        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
-            bad("max_iter", "an int >= 1")
-        if not (isinstance(self.max_obstacles, int) and self.max_obstacles >= 0):
-            bad("max_obstacles", "an int >= 0")
-        if not self.obstacle_buckets or list(self.obstacle_buckets) != sorted(set(self.obstacle_buckets)) or min(
-            self.obstacle_buckets
-        ) < 1:
+        if not self.obstacle_buckets or list(self.obstacle_buckets) != sorted(set(self.obstacle_buckets)):
             bad("obstacle_buckets", "increasing positive ints")
         if self.obstacle_buckets[-1] < self.max_obstacles:
             bad("obstacle_buckets", f"a last bucket >= max_obstacles ({self.max_obstacles})")
-        if not (isinstance(self.obstacle_faces, int) and self.obstacle_faces >= 4):
-            bad("obstacle_faces", "an int >= 4")
         for name, n in (("Q_s", 9), ("Q_u", 4), ("Q_terminal", 9)):
             v = getattr(self, name)
-            if v is None and name == "Q_terminal":
-                continue
-            if len(v) != n or not all(math.isfinite(float(x)) and float(x) >= 0 for x in v):
+            if v is not None and len(v) != n:
                 bad(name, f"{n} finite weights >= 0")
 
     @classmethod
@@ -198,8 +189,8 @@ def obca_certificate_residuals(
     return out
 
 
-class OBCAPlanner:
-    """OBCA MPC by casadi + IPOPT (see the module docstring).
+class OBCAOptimizer:
+    """OBCA MPC by casadi + IPOPT (see the module docstring): ``solve(problem, warm) -> Candidate``.
 
     Args:
         config: :class:`OBCAConfig`, a dict of its fields, or None for the defaults.
@@ -217,7 +208,6 @@ class OBCAPlanner:
     ) -> None:
         setup = planner_setup(OBCAConfig, config, parts, model)
         self.config = cfg = setup.config
-        self.governor = ReferenceGovernor(cfg.reference_lead_s)
         self.model = setup.model
         self.dt_s = cfg.dt_s
         self.horizon = cfg.horizon
@@ -226,15 +216,11 @@ class OBCAPlanner:
         self.Q_s, self.Q_u, self.Q_terminal, self.u_hover = setup.Q_s, setup.Q_u, setup.Q_terminal, setup.u_hover
         self._solvers: dict[tuple[int, int], _Solver] = {}
         self._warm: _Warm | None = None
-        self._last_plan: Plan | None = None
         self.last_solution: dict[str, Any] | None = None
 
-    # ------------------------------------------------------------------ public API
     def reset(self) -> None:
-        """Forget warm-start data and the previous plan (built NLPs are kept)."""
-        self.governor.reset()
+        """Forget the last solution (built NLPs are kept)."""
         self._warm = None
-        self._last_plan = None
         self.last_solution = None
 
     def bucket(self, m: int) -> int:
@@ -251,24 +237,21 @@ class OBCAPlanner:
             self._solver(self.bucket(m), self.config.obstacle_faces)
         return time.perf_counter() - t0
 
-    def plan(self, state: VehicleState, reference: Reference, obstacles: list[Polytope | MovingObstacle]) -> Plan:
-        """Plan from ``state`` along ``reference`` around ``obstacles``; never raises on solver trouble.
+    def solve(self, problem: Problem, warm: _Warm | None) -> Candidate:
+        """One NLP solve from the warm start; never raises on solver trouble (``Candidate.failure``).
 
-        Moving obstacles are NOT modelled over the horizon: each is frozen where it is at ``state.t_s`` (a
-        snapshot; logged once at INFO, :func:`~flightstack.planners.moving.snapshot_obstacles`)."""
-        t_start = time.perf_counter()
+        Moving obstacles are NOT modelled over the horizon: each is planned around where it is at the state time
+        (a snapshot; logged once at INFO)."""
         cfg = self.config
-        T = self.horizon
-        s0 = np.asarray(state.as_vector(), dtype=float)
-        if s0.shape != (STATE_DIM,) or not np.all(np.isfinite(s0)):
-            raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
-        obstacles = snapshot_obstacles(obstacles, state.t_s, self.name)  # moving ones frozen at t_s (see moving.py)
-        sel = select_obstacles(obstacles, s0[0:3], cfg.sensing_box_m, cfg.max_obstacles)
-        chosen = [obstacles[j] for j in sel.indices]
-        s_ref = reference_window(reference, state.t_s, self.dt_s, T + 1, float(s0[YAW]), self.governor, s0[0:3])
+        self._warm = warm
+        s0 = problem.s0
+        chosen, keys = problem.scene.obstacles, problem.scene.keys
+        if any(mv is not None for mv in problem.scene.movers):
+            note_snapshots(self.name)
+        s_ref = problem.s_ref
         m = len(chosen)
         F = max([cfg.obstacle_faces] + [int(math.ceil(o.n_faces / 4) * 4) for o in chosen])
-        info: dict[str, Any] = {"n_obstacles": m, "n_in_box": sel.n_in_box, "obstacle_keys": sel.keys}
+        info: dict[str, Any] = {}
         Mb = 0 if m == 0 else self.bucket(m)
         is_new = (Mb, F) not in self._solvers
         sol_obj = self._solver(Mb, F)
@@ -283,7 +266,7 @@ class OBCAPlanner:
             else:
                 A_all[j], b_all[j] = _dummy_obstacle(F, s0[0:3])
         p = np.concatenate([s0, s_ref[1:].T.reshape(-1, order="F"), A_all.reshape(-1), b_all.reshape(-1)])
-        x0 = self._initial_guess(s0, state.t_s, sol_obj, A_all, b_all, sel.keys)
+        x0 = self._initial_guess(s0, problem.t_s, sol_obj, A_all, b_all, keys)
         t_solve0 = time.perf_counter()
         try:
             res = sol_obj.solver(x0=x0, p=p, lbx=sol_obj.lbx, ubx=sol_obj.ubx, lbg=sol_obj.lbg, ubg=sol_obj.ubg)
@@ -310,35 +293,19 @@ class OBCAPlanner:
         else:
             status = PlanStatus.FAILED
         message = f"IPOPT {ipopt_status} after {iters} iterations (max violation {viol:.2e})"
+        with torch.no_grad():
+            states = self.model.rollout(torch.as_tensor(s0), torch.as_tensor(U)).numpy()
         if status != PlanStatus.FAILED:
-            inputs = U
-            with torch.no_grad():
-                states = self.model.rollout(torch.as_tensor(s0), torch.as_tensor(inputs)).numpy()
-            self._warm = _Warm(state.t_s, S, U, tuple(sel.keys), lam[:, :m].copy(), [q[:m].copy() for q in mu])
-        else:
-            states, inputs, status, fb = self._fallback(s0, state.t_s)
-            message = f"{message}; {fb}"
-            logger.info("obca: %s", message)
-        min_alpha = math.inf
-        t_check = time.perf_counter()
-        if cfg.report_min_alpha and m:
-            rep = check_trajectory(self.parts_pack, ObstaclePack.from_obstacles(chosen, 6), self.model, states)
-            min_alpha = float(rep.min_alpha)
-        check_s = time.perf_counter() - t_check
+            warm = _Warm(problem.t_s, S, U, tuple(keys), lam[:, :m].copy(), [q[:m].copy() for q in mu])
         self.last_solution = {"states": S, "inputs": U, "lam": lam[:, :m], "mu": [q[:m] for q in mu],
                               "obstacles": chosen, "ipopt_status": ipopt_status, "violation": viol}
-        total = time.perf_counter() - t_start
-        plan = Plan(
-            t0_s=state.t_s, dt_s=self.dt_s, states=states, inputs=inputs, status=status, iterations=iters,
-            residuals={"max_constraint_violation": viol},
-            timings_s={"build": build_s, "solve": solve_s, "check": check_s, "total": total},
-            n_lcps=0, min_alpha=min_alpha, message=message,
-        )
         info.update({"ipopt_status": ipopt_status, "n_variables": sol_obj.n_x})
-        plan.info = info
-        if status in (PlanStatus.CONVERGED, PlanStatus.MAX_ITERATIONS, PlanStatus.FALLBACK_SHIFTED):
-            self._last_plan = plan
-        return plan
+        return Candidate(
+            states=states, inputs=U, status=status, iterations=iters,
+            failure=message if status == PlanStatus.FAILED else "", label="OBCA plan", summary=f"({message})",
+            message=message, residuals={"max_constraint_violation": viol},
+            timings_s={"build": build_s, "solve": solve_s}, info=info, warm=warm,
+        )
 
     # ------------------------------------------------------------------ NLP
     def _solver(self, M: int, F: int) -> _Solver:
@@ -482,15 +449,15 @@ class OBCAPlanner:
                     mu[i][j, t], _ = nnls(np.asarray(part.A).T, v)
         return np.concatenate([S[1:].reshape(-1), U.reshape(-1), lam.reshape(-1)] + [q.reshape(-1) for q in mu])
 
-    def _fallback(self, s0: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray, PlanStatus, str]:
-        T = self.horizon
-        prev = self._last_plan
-        if prev is not None:
-            k = int(round((t_s - prev.t0_s) / self.dt_s))
-            if 0 <= k < T:
-                u = shifted_inputs(prev.inputs, k, tail=self.u_hover)
-                with torch.no_grad():
-                    st = self.model.rollout(torch.as_tensor(s0), torch.as_tensor(u)).numpy()
-                return st, u, PlanStatus.FALLBACK_SHIFTED, f"fallback: previous plan shifted by {k}"
-        st, u = brake_trajectory(self.model, s0, T)
-        return st, u, PlanStatus.FALLBACK_BRAKE, "fallback: braking trajectory"
+
+class OBCAPlanner(SupervisedPlanner):
+    """The OBCA baseline: :class:`OBCAOptimizer` under the supervisor (same arguments)."""
+
+    def __init__(
+        self,
+        config: OBCAConfig | dict[str, Any] | None = None,
+        parts: list[Polytope] | None = None,
+        model: QuadrotorModel | None = None,
+    ) -> None:
+        opt = OBCAOptimizer(config, parts, model)
+        super().__init__(opt, rebuild=lambda cfg: OBCAPlanner(cfg, opt.parts, opt.model))

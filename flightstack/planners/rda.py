@@ -30,8 +30,9 @@ multipliers; the first primal step of an MPC call uses the warm-started duals, n
 Stopping as RDA: primal residual ``||(H, I - z)||_2`` and mean dual change ``||d lam||^2 + ||d mu||^2`` over the
 (i, j) problems both below ``iter_threshold``, or ``max_iterations``. RDA's adaptive distance variable
 (``min_sd <= dis <= max_sd`` with a reward) is fixed at ``d_min_m`` here (the state QP carries no extra
-variables). No deadline and no safety filter (as the original); a failed QP sends the previous plan shifted, else
-a braking trajectory; the exact ``min_alpha`` along the sent plan is reported.
+variables). No deadline of its own (as the original). :class:`RDAPlanner` is :class:`RDAOptimizer` under the one
+supervisor (:class:`~flightstack.planners.supervisor.SupervisedPlanner`: obstacle selection, reference governor,
+exact acceptance check and fallback chain; ``supervision="bare"`` sends the ADMM plan as the original RDA does).
 """
 
 from __future__ import annotations
@@ -53,17 +54,20 @@ import torch
 
 from flightstack.geometry import Polytope
 from flightstack.models import QuadrotorModel
-from flightstack.planners.base import STATE_DIM, YAW, MovingObstacle, Plan, PlanStatus, Reference, VehicleState
-from flightstack.planners.baseline_setup import check_optional_nonnegative, config_from_dict, planner_setup
-from flightstack.planners.moving import snapshot_obstacles
-from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, select_obstacles
-from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, reference_window
-from flightstack.planners.safety import ObstaclePack, brake_trajectory, check_trajectory, shifted_inputs
+from flightstack.params import ParamError, param
+from flightstack.planners.base import PlanStatus
+from flightstack.planners.baseline_setup import planner_setup
+from flightstack.planners.config_fields import config_from_dict, validate_fields
+from flightstack.planners.moving import note_snapshots
+from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M
+from flightstack.planners.reference_governor import DEFAULT_LEAD_S
+from flightstack.planners.safety import shifted_inputs
+from flightstack.planners.supervisor import Candidate, Problem, SupervisedPlanner
 from flightstack.solvers.state_qp import tracking_cost
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RDAConfig", "RDAPlanner", "RDADualSOCP", "rda_residuals"]
+__all__ = ["RDAConfig", "RDAOptimizer", "RDAPlanner", "RDADualSOCP", "rda_residuals"]
 
 _DEFAULT_QS = (4.0, 4.0, 4.0, 0.5, 0.5, 0.5, 0.1, 0.1, 0.5)  # = ScaleADMMConfig defaults (same cost)
 _DEFAULT_QU = (0.5, 0.5, 0.2, 0.05)
@@ -71,60 +75,41 @@ _DEFAULT_QU = (0.5, 0.5, 0.2, 0.05)
 
 @dataclass(frozen=True)
 class RDAConfig:
-    """Settings of :class:`RDAPlanner`."""
+    """Settings of :class:`RDAPlanner`; the supervisor's fields (:class:`~flightstack.planners.supervisor.
+    SupervisorConfig`) not listed here take its defaults."""
 
-    horizon: int = 16
-    dt_s: float = 0.1
-    sigma: float = 300.0  # ADMM penalty on I and H (paper: 300)
-    Q_s: tuple[float, ...] = _DEFAULT_QS
-    Q_u: tuple[float, ...] = _DEFAULT_QU
-    Q_terminal: tuple[float, ...] | None = None
-    d_min_m: float = 0.05
-    max_iterations: int = 5
-    iter_threshold: float = 0.2  # RDA's stopping threshold on both residuals
-    threads: int = 0  # 0: os.cpu_count()
-    socp_grouping: str = "horizon"  # "horizon": one SOCP per (part, obstacle); "step": per (part, obstacle, step)
-    obstacle_faces: int = 8
-    part_faces: int = 10
-    sensing_box_m: tuple[float, float, float] = PAPER_SENSING_BOX_M
-    max_obstacles: int = 32
-    state_bounds: bool = True
-    warm_start: bool = True
-    report_min_alpha: bool = True
-    qp_eps_abs: float = 1e-7
-    qp_eps_rel: float = 1e-8
-    # the reference governor, as the proposed planner's (same default, so the benchmark's methods see the same
-    # reference): tracked from at most this far ahead of the vehicle's projection; None = time-indexed
-    reference_lead_s: float | None = DEFAULT_LEAD_S
+    horizon: int = param(16, lo=1, doc="prediction horizon T (steps)")
+    dt_s: float = param(0.1, lo=0.0, lo_open=True, unit="s", doc="prediction step")
+    sigma: float = param(300.0, lo=0.0, lo_open=True, doc="ADMM penalty on I and H (paper: 300)")
+    Q_s: tuple[float, ...] = param(_DEFAULT_QS, lo=0.0, doc="state tracking weights (9)")
+    Q_u: tuple[float, ...] = param(_DEFAULT_QU, lo=0.0, doc="input weights from hover (4)")
+    Q_terminal: tuple[float, ...] | None = param(None, lo=0.0, doc="terminal state weights (9); None = Q_s")
+    d_min_m: float = param(0.05, lo=0.0, unit="m", doc="required signed distance per part and obstacle")
+    max_iterations: int = param(5, lo=1, doc="ADMM iteration cap")
+    iter_threshold: float = param(0.2, lo=0.0, lo_open=True, doc="RDA's stopping threshold on both residuals")
+    threads: int = param(0, lo=0, doc="dual SOCP worker threads; 0 = os.cpu_count()")
+    socp_grouping: str = param("horizon", choices=("horizon", "step"),
+                               doc="horizon: one SOCP per (part, obstacle); step: per (part, obstacle, step)")
+    obstacle_faces: int = param(8, lo=1, doc="obstacles padded to at least this many faces")
+    part_faces: int = param(10, lo=1, doc="robot parts padded to at least this many faces")
+    sensing_box_m: tuple[float, float, float] = param(PAPER_SENSING_BOX_M, lo=0.0, lo_open=True, unit="m",
+                                                      doc="sensing box (x, y, z sizes) centred on the vehicle")
+    max_obstacles: int = param(32, lo=0, doc="at most this many obstacles (the nearest) enter the ADMM")
+    state_bounds: bool = param(True, doc="hard speed/tilt bounds of the model")
+    warm_start: bool = param(True, doc="warm-start from the previous iterate (shifted, remapped by obstacle)")
+    qp_eps_abs: float = param(1e-7, lo=0.0, lo_open=True, doc="piqp absolute tolerance")
+    qp_eps_rel: float = param(1e-8, lo=0.0, lo_open=True, doc="piqp relative tolerance")
+    reference_lead_s: float | None = param(DEFAULT_LEAD_S, lo=0.0, unit="s",
+                                           doc="reference governor as the proposed planner's; None = time-indexed")
+    supervision: str = param("full", choices=("full", "bare"),
+                             doc="full: exact acceptance check and fallback chain; bare: send the plan as is")
 
     def __post_init__(self) -> None:
-        def bad(name: str, expect: str) -> None:
-            raise ValueError(f"RDAConfig.{name}: {getattr(self, name)!r}, expected {expect}")
-
-        check_optional_nonnegative("RDAConfig.reference_lead_s", self.reference_lead_s)
-
-        if not (isinstance(self.horizon, int) and self.horizon >= 1):
-            bad("horizon", "an int >= 1")
-        for name in ("dt_s", "sigma", "iter_threshold"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                bad(name, "a finite number > 0")
-        if not (isinstance(self.d_min_m, int | float) and math.isfinite(self.d_min_m) and self.d_min_m >= 0):
-            bad("d_min_m", "a finite number >= 0")
-        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
-            bad("max_iterations", "an int >= 1")
-        if not (isinstance(self.threads, int) and self.threads >= 0):
-            bad("threads", "an int >= 0")
-        if self.socp_grouping not in ("horizon", "step"):
-            bad("socp_grouping", "'horizon' or 'step'")
-        if not (isinstance(self.max_obstacles, int) and self.max_obstacles >= 0):
-            bad("max_obstacles", "an int >= 0")
+        validate_fields(self)
         for name, n in (("Q_s", 9), ("Q_u", 4), ("Q_terminal", 9)):
             v = getattr(self, name)
-            if v is None and name == "Q_terminal":
-                continue
-            if len(v) != n or not all(math.isfinite(float(x)) and float(x) >= 0 for x in v):
-                bad(name, f"{n} finite weights >= 0")
+            if v is not None and len(v) != n:
+                raise ParamError(f"RDAConfig.{name}: {v!r}, expected {n} finite weights >= 0")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RDAConfig:
@@ -215,8 +200,8 @@ def rda_residuals(G, h, A, b, R, p, lam, mu, d_min):
     return Im, Hm
 
 
-class RDAPlanner:
-    """RDA MPC (see the module docstring).
+class RDAOptimizer:
+    """RDA MPC (see the module docstring): ``solve(problem, warm) -> Candidate``.
 
     Args:
         config: :class:`RDAConfig`, a dict of its fields, or None for the defaults.
@@ -234,7 +219,6 @@ class RDAPlanner:
     ) -> None:
         setup = planner_setup(RDAConfig, config, parts, model)
         self.config = cfg = setup.config
-        self.governor = ReferenceGovernor(cfg.reference_lead_s)
         self.model = setup.model
         self.dt_s = cfg.dt_s
         self.horizon = cfg.horizon
@@ -254,15 +238,11 @@ class RDAPlanner:
         self._pool: ThreadPoolExecutor | None = None
         self._local = threading.local()
         self._warm: _Iterate | None = None
-        self._last_plan: Plan | None = None
         self.last_iterate: _Iterate | None = None
 
-    # ------------------------------------------------------------------ public API
     def reset(self) -> None:
-        """Forget warm-start data and the previous plan (compiled SOCPs and the pool are kept)."""
-        self.governor.reset()
+        """Forget the last iterate (compiled SOCPs and the pool are kept)."""
         self._warm = None
-        self._last_plan = None
         self.last_iterate = None
 
     def close(self) -> None:
@@ -275,27 +255,24 @@ class RDAPlanner:
         with contextlib.suppress(Exception):
             self.close()
 
-    def plan(self, state: VehicleState, reference: Reference, obstacles: list[Polytope | MovingObstacle]) -> Plan:
-        """Plan from ``state`` along ``reference`` around ``obstacles``; never raises on solver trouble.
+    def solve(self, problem: Problem, warm: _Iterate | None) -> Candidate:
+        """The ADMM from the warm start (RDA's order); never raises on solver trouble (``Candidate.failure``).
 
-        Moving obstacles are NOT modelled over the horizon: each is frozen where it is at ``state.t_s`` (a
-        snapshot; logged once at INFO, :func:`~flightstack.planners.moving.snapshot_obstacles`)."""
-        t_start = time.perf_counter()
+        Moving obstacles are NOT modelled over the horizon: each is planned around where it is at the state time
+        (a snapshot; logged once at INFO)."""
         cfg = self.config
-        T = self.horizon
-        s0 = np.asarray(state.as_vector(), dtype=float)
-        if s0.shape != (STATE_DIM,) or not np.all(np.isfinite(s0)):
-            raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
-        obstacles = snapshot_obstacles(obstacles, state.t_s, self.name)  # moving ones frozen at t_s (see moving.py)
-        sel = select_obstacles(obstacles, s0[0:3], cfg.sensing_box_m, cfg.max_obstacles)
-        chosen = [obstacles[j] for j in sel.indices]
+        self._warm = warm
+        s0 = problem.s0
+        chosen, keys = problem.scene.obstacles, problem.scene.keys
+        if any(mv is not None for mv in problem.scene.movers):
+            note_snapshots(self.name)
         M = len(chosen)
         F = max([cfg.obstacle_faces] + [o.n_faces for o in chosen])
         AB = [_pad(np.asarray(o.A), np.asarray(o.b), F) for o in chosen]
         A = np.stack([a for a, _ in AB]) if M else np.zeros((0, F, 3))
         b = np.stack([v for _, v in AB]) if M else np.zeros((0, F))
-        s_ref = reference_window(reference, state.t_s, self.dt_s, T + 1, float(s0[YAW]), self.governor, s0[0:3])
-        it = self._initial_iterate(s0, state.t_s, M, F, sel.keys)
+        s_ref = problem.s_ref
+        it = self._initial_iterate(s0, problem.t_s, M, F, keys)
         dual_s = state_s = mult_s = 0.0
         n_socps = 0
         socp_fail = 0
@@ -329,37 +306,25 @@ class RDAPlanner:
                 status = PlanStatus.CONVERGED
                 break
         self.last_iterate = it
+        inputs = it.inputs.copy()
+        with torch.no_grad():
+            states = self.model.rollout(torch.tensor(s0), torch.tensor(inputs)).numpy()
         if failure:
-            states, inputs, status, fb = self._fallback(s0, state.t_s)
-            message = f"state QP failed ({failure}); {fb}"
-            logger.info("rda: %s", message)
+            message = f"state QP failed ({failure})"
+            status = PlanStatus.FAILED
         else:
-            inputs = it.inputs.copy()
-            with torch.no_grad():
-                states = self.model.rollout(torch.tensor(s0), torch.tensor(inputs)).numpy()
             message = f"{status.name.lower()} after {k_done} ADMM iterations (primal {r_pri:.3g}, dual {r_dual:.3g})"
-            it.t0_s = state.t_s
-            self._warm = it if cfg.warm_start else None
+            it.t0_s = problem.t_s
+            warm = it if cfg.warm_start else None
         if socp_fail:
             message += f"; {socp_fail} dual SOCPs not solved"
-        min_alpha = math.inf
-        t_check = time.perf_counter()
-        if cfg.report_min_alpha and M:
-            rep = check_trajectory(self.parts_pack, ObstaclePack.from_obstacles(chosen, 6), self.model, states)
-            min_alpha = float(rep.min_alpha)
-        check_s = time.perf_counter() - t_check
-        total = time.perf_counter() - t_start
-        plan = Plan(
-            t0_s=state.t_s, dt_s=self.dt_s, states=states, inputs=inputs, status=status, iterations=k_done,
+        return Candidate(
+            states=states, inputs=inputs, status=status, iterations=k_done, failure=message if failure else "",
+            label="RDA plan", summary=f"({message})", message=message,
             residuals={"primal": r_pri, "dual": r_dual},
-            timings_s={"dual": dual_s, "state": state_s, "multiplier": mult_s, "check": check_s, "total": total},
-            n_lcps=0, min_alpha=min_alpha, message=message,
+            timings_s={"dual": dual_s, "state": state_s, "multiplier": mult_s},
+            info={"n_socps": n_socps, "socp_failures": socp_fail, "threads": self.threads}, warm=warm,
         )
-        plan.info = {"n_obstacles": M, "n_in_box": sel.n_in_box, "obstacle_keys": sel.keys,
-                     "n_socps": n_socps, "socp_failures": socp_fail, "threads": self.threads}
-        if not status.is_fallback or status == PlanStatus.FALLBACK_SHIFTED:
-            self._last_plan = plan
-        return plan
 
     # ------------------------------------------------------------------ ADMM steps
     def _socp(self, K: int, F: int) -> RDADualSOCP:
@@ -544,15 +509,19 @@ class RDAPlanner:
             it.has_duals = True
         return it
 
-    def _fallback(self, s0: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray, PlanStatus, str]:
-        T = self.horizon
-        prev = self._last_plan
-        if prev is not None:
-            k = int(round((t_s - prev.t0_s) / self.dt_s))
-            if 0 <= k < T:
-                u = shifted_inputs(prev.inputs, k, tail=self.u_hover)
-                with torch.no_grad():
-                    st = self.model.rollout(torch.as_tensor(s0), torch.as_tensor(u)).numpy()
-                return st, u, PlanStatus.FALLBACK_SHIFTED, f"fallback: previous plan shifted by {k}"
-        st, u = brake_trajectory(self.model, s0, T)
-        return st, u, PlanStatus.FALLBACK_BRAKE, "fallback: braking trajectory"
+
+class RDAPlanner(SupervisedPlanner):
+    """The RDA baseline: :class:`RDAOptimizer` under the supervisor (same arguments)."""
+
+    def __init__(
+        self,
+        config: RDAConfig | dict[str, Any] | None = None,
+        parts: list[Polytope] | None = None,
+        model: QuadrotorModel | None = None,
+    ) -> None:
+        opt = RDAOptimizer(config, parts, model)
+        super().__init__(opt, rebuild=lambda cfg: RDAPlanner(cfg, opt.parts, opt.model))
+
+    def close(self) -> None:
+        """Shut the optimizer's thread pool down."""
+        self.optimizer.close()

@@ -1,0 +1,409 @@
+"""One supervisor for every planner: a planner is an optimizer plus :class:`SupervisedPlanner`.
+
+Per ``plan(state, reference, obstacles)`` call the supervisor
+
+1. validates the state, freezes moving obstacles at the state time for the selection, selects the obstacles in the
+   sensing box (:mod:`~flightstack.planners.obstacle_select`) and packs them (:class:`Scene`);
+2. governs the reference (:mod:`~flightstack.planners.reference_governor`) into the tracked window ``s_ref``;
+3. calls the optimizer, ``optimizer.solve(problem, warm) -> Candidate`` (:class:`Problem`, :class:`Candidate`);
+4. checks the candidate with the exact alpha* (:mod:`~flightstack.planners.safety`; the optimizer may have run
+   that check itself through ``problem.check``, then its report is reused);
+5. replaces an unusable candidate (solver failure or unsafe) by the one fallback chain
+   (:mod:`~flightstack.planners.fallback`: the previous plan's states shifted to now, converging onto them, the
+   previous inputs re-rolled, braking; the NOT SAFE choice when nothing is safe);
+6. builds the :class:`~flightstack.types.Plan`.
+
+``supervision="bare"`` (the paper's plain MPC, for comparisons): the candidate is sent as the optimizer returned
+it (no acceptance check, no fallback); the exact alpha* along it is still reported in ``Plan.min_alpha``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from flightstack.geometry import Polytope
+from flightstack.params import param
+from flightstack.planners.base import (
+    STATE_DIM,
+    YAW,
+    MovingObstacle,
+    Plan,
+    PlanStatus,
+    Reference,
+    VehicleState,
+    obstacle_snapshot,
+)
+from flightstack.planners.config_fields import validate_fields
+from flightstack.planners.contingency import CommittedTrajectory
+from flightstack.planners.fallback import FallbackChain
+from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, ObstacleSelection, select_obstacles
+from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, reference_window
+from flightstack.planners.safety import ObstaclePack, PartsPack, SafetyReport, check_trajectory
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["Candidate", "Optimizer", "Problem", "Scene", "SupervisedPlanner", "SupervisorConfig", "make_scene"]
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """What the supervisor does; an optimizer's config may carry any of these fields (same names) to set them."""
+
+    supervision: str = param("full", choices=("full", "bare"),
+                             doc="full: exact acceptance check and fallback chain; bare: send the candidate as is")
+    sensing_box_m: tuple[float, float, float] = param(PAPER_SENSING_BOX_M, lo=0.0, lo_open=True, unit="m",
+                                                      doc="sensing box (x, y, z sizes) centred on the vehicle")
+    max_obstacles: int = param(32, lo=0, doc="at most this many obstacles (the nearest) go to the optimizer")
+    obstacle_faces: int = param(6, lo=1, doc="obstacles are padded to at least this many faces (stable shapes)")
+    reference_lead_s: float | None = param(DEFAULT_LEAD_S, lo=0.0, unit="s",
+                                           doc="reference tracked at most this far ahead of the vehicle's "
+                                               "projection onto it; None = time-indexed")
+    safety_margin: float = param(0.0, lo=0.0, doc="a plan is accepted when alpha* >= 1 + safety_margin")
+    safety_exact_lp: bool = param(True, doc="re-solve the deciding triples of the check with the exact LP")
+    safety_lp_band: float = param(0.02, lo=0.0, doc="triples within this of the threshold get the exact LP")
+    safety_inflation_m: float = param(0.0, lo=0.0, unit="m", doc="the check tests the obstacles grown by this")
+    safety_substeps: int = param(2, lo=1, doc="poses checked per step (interpolated between samples; 1 = samples)")
+    fallback_tracks_states: bool = param(True, doc="the fallback flies the previous plan's states shifted to now "
+                                                   "(as the autopilot tracks them); False = its inputs re-rolled")
+    fallback_track_tol_m: float = param(0.3, lo=0.0, unit="m",
+                                        doc="the vehicle is on the previous plan within this position error")
+    fallback_track_tol_mps: float = param(0.3, lo=0.0, unit="m/s",
+                                          doc="... and this velocity error")
+    fallback_converge: bool = param(True, doc="off the previous plan: a candidate converging onto it as the "
+                                              "autopilot's position loop would")
+    fallback_converge_omega_radps: float = param(2.5, lo=0.0, lo_open=True, unit="rad/s",
+                                                 doc="natural frequency of the converging error model")
+    fallback_converge_zeta: float = param(0.8, lo=0.0, lo_open=True, doc="damping ratio of the converging model")
+    fallback_converge_max_m: float = param(1.0, lo=0.0, unit="m", doc="converge only from within this offset")
+    fallback_converge_max_mps: float = param(1.5, lo=0.0, unit="m/s", doc="... and this velocity offset")
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if len(self.sensing_box_m) != 3:
+            raise ValueError(f"{type(self).__name__}.sensing_box_m: {self.sensing_box_m!r}, expected 3 sizes (m)")
+
+    @classmethod
+    def from_config(cls, config: Any) -> SupervisorConfig:
+        """The fields of ``config`` (an optimizer's config) that carry a supervisor setting, defaults for the
+        rest."""
+        return cls(**{f.name: getattr(config, f.name) for f in fields(cls) if hasattr(config, f.name)})
+
+
+@dataclass
+class Scene:
+    """The selected obstacles of one call: ``obstacles`` (as they are at ``t0_s``), their ``keys``, ``movers``
+    (per obstacle its motion, None = static), ``pack`` (padded arrays; with moving obstacles ``pack.trans (T, M, 3)``
+    holds their translations at the predicted steps t = 1..T) and ``check_pack`` (the obstacles the exact check
+    tests when they are grown by ``safety_inflation_m``, else None)."""
+
+    obstacles: list[Polytope]
+    keys: tuple[str, ...]
+    movers: tuple[MovingObstacle | None, ...]
+    t0_s: float
+    pack: ObstaclePack
+    check_pack: ObstaclePack | None = None
+    selection: ObstacleSelection | None = None
+
+    @property
+    def M(self) -> int:
+        return len(self.obstacles)
+
+    def translations(self, t_s: np.ndarray) -> np.ndarray | None:
+        """Translations ``(S, M, 3)`` of the obstacles at times ``t_s (S,)`` relative to the state time; None when
+        all are static."""
+        if not any(m is not None for m in self.movers):
+            return None
+        t_s = np.asarray(t_s, dtype=float)
+        out = np.zeros((t_s.shape[0], self.M, 3))
+        for j, m in enumerate(self.movers):
+            if m is not None:
+                out[:, j] = m.translation_at(t_s) - m.translation_at(self.t0_s)[None]
+        return out
+
+
+def make_scene(chosen: list[Polytope], movers: list[MovingObstacle | None] | None, t0_s: float, dt_s: float,
+               horizon: int, obstacle_faces: int, keys: tuple[str, ...] | None = None,
+               selection: ObstacleSelection | None = None,
+               grow: Callable[[Polytope], Polytope] | None = None) -> Scene:
+    """A :class:`Scene` of the obstacles ``chosen`` (as they are at ``t0_s``; ``movers[j]`` obstacle j's motion,
+    None = static) padded to ``obstacle_faces``; with moving obstacles the pack holds their translations at the
+    ``horizon`` predicted steps of ``dt_s``; ``grow(obstacle)``: the obstacles the exact check tests instead."""
+    pack = ObstaclePack.from_obstacles(chosen, obstacle_faces)
+    check_pack = None
+    if grow is not None and chosen:
+        check_pack = ObstaclePack.from_obstacles([grow(o) for o in chosen], obstacle_faces)
+    scene = Scene(list(chosen), tuple(keys) if keys is not None else tuple(o.name for o in chosen),
+                  tuple(movers) if movers is not None else (), float(t0_s), pack, check_pack, selection)
+    tr = scene.translations(t0_s + dt_s * np.arange(1, horizon + 1))
+    if tr is not None:
+        scene.pack = pack.with_translations(tr)
+    return scene
+
+
+@dataclass
+class Problem:
+    """One MPC step for an optimizer: the measured state ``s0 (9,)`` at ``t_s``, the governed reference window
+    ``s_ref (T+1, 9)``, the ``scene``, the previous plan sent (``prev_plan``, None after a reset), the call's start
+    and deadline (``time.perf_counter`` seconds), and the supervisor's exact check ``check(states, t_offset_steps=0)
+    -> SafetyReport`` with its expected duration ``check_time_s()``."""
+
+    t_s: float
+    s0: np.ndarray
+    s_ref: np.ndarray
+    scene: Scene
+    prev_plan: Plan | None
+    t_start_s: float
+    deadline_s: float
+    check: Callable[..., SafetyReport]
+    check_time_s: Callable[[], float]
+
+
+@dataclass
+class Candidate:
+    """An optimizer's answer: ``states (T+1, 9)`` (the inputs rolled out through the prediction model from
+    ``s0``), ``inputs (T, 4)``, ``status`` (CONVERGED, MAX_ITERATIONS, DEADLINE or FAILED), ``iterations``,
+    ``failure`` (non-empty: no usable candidate), ``report`` (the exact check of ``states`` when the optimizer ran
+    it), ``label`` / ``summary`` / ``message`` (texts: "ADMM plan", "after 12 iterations (CONVERGED)", what an
+    accepted plan says), ``note`` (appended to an accepted plan's message), counters, and ``warm``: what the
+    optimizer continues from on the next call (the supervisor hands it back)."""
+
+    states: np.ndarray
+    inputs: np.ndarray
+    status: PlanStatus
+    iterations: int = 0
+    failure: str = ""
+    report: SafetyReport | None = None
+    label: str = "plan"
+    summary: str = ""
+    message: str = ""
+    note: str = ""
+    residuals: dict[str, float] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    n_lcps: int = 0
+    info: dict[str, Any] = field(default_factory=dict)
+    warm: Any = None
+
+
+class Optimizer(Protocol):
+    """What the supervisor calls. ``config`` (a dataclass; supervisor fields of the same name are read from it),
+    ``model`` (prediction model), ``parts`` (robot parts, body frame), ``dt_s``, ``horizon``, ``name``."""
+
+    name: str
+    dt_s: float
+    horizon: int
+    config: Any
+
+    def solve(self, problem: Problem, warm: Any) -> Candidate:
+        """One MPC step; never raises on solver trouble (``Candidate.failure``)."""
+        ...
+
+    def reset(self) -> None:
+        """Forget what the optimizer keeps between calls (new flight)."""
+        ...
+
+
+class SupervisedPlanner:
+    """A planner: ``optimizer`` under the supervisor (module docstring). ``plan()`` / ``reset()`` / ``name`` /
+    ``dt_s`` / ``horizon`` / ``config`` / ``model`` / ``parts`` / ``last_safety`` / ``with_config()``; other
+    attributes are the optimizer's."""
+
+    def __init__(self, optimizer: Any, config: SupervisorConfig | None = None,
+                 rebuild: Callable[[Any], Any] | None = None) -> None:
+        self.optimizer = optimizer
+        self.supervisor_config = config or SupervisorConfig.from_config(optimizer.config)
+        self._rebuild = rebuild
+        sc = self.supervisor_config
+        self.governor = ReferenceGovernor(sc.reference_lead_s)
+        self.parts_pack = getattr(optimizer, "parts_pack", None) or PartsPack.from_parts(list(optimizer.parts))
+        self.fallback = FallbackChain(optimizer.model, optimizer.horizon, optimizer.dt_s, sc, self._timed_check)
+        self.last_safety: SafetyReport | None = None
+        self._warm: Any = None
+        self._last_plan: Plan | None = None
+        self._committed: CommittedTrajectory | None = None
+        self._grown_cache: dict[int, tuple[Polytope, float, Polytope]] = {}
+        self._check_s: float | None = None
+        self._check_total_s = 0.0
+
+    # ------------------------------------------------------------------ the planner API
+    name = property(lambda self: self.optimizer.name)
+    dt_s = property(lambda self: self.optimizer.dt_s)
+    horizon = property(lambda self: self.optimizer.horizon)
+    config = property(lambda self: self.optimizer.config)
+    model = property(lambda self: self.optimizer.model)
+    parts = property(lambda self: self.optimizer.parts)
+
+    @property
+    def bare(self) -> bool:
+        return self.supervisor_config.supervision == "bare"
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "optimizer":  # not set yet (during __init__ or unpickling)
+            raise AttributeError(name)
+        return getattr(self.optimizer, name)
+
+    def reset(self) -> None:
+        """Forget warm-start data and the previous plan (new flight)."""
+        self._warm = None
+        self._last_plan = None
+        self._committed = None
+        self.fallback.reset()
+        self.governor.reset()
+        self.last_safety = None
+        self.optimizer.reset()
+
+    def with_config(self, **changes: Any) -> SupervisedPlanner:
+        """A new planner with some settings changed (same parts and model)."""
+        if self._rebuild is None:
+            raise TypeError(f"{self.name}: no with_config")
+        return self._rebuild(replace(self.config, **changes))
+
+    def plan(self, state: VehicleState, reference: Reference, obstacles: list[Polytope | MovingObstacle]) -> Plan:
+        """Plan from ``state`` along ``reference`` around ``obstacles`` (world polytopes or moving obstacles);
+        never raises on solver trouble (reported in the Plan's status and message); raises ``ValueError`` on a
+        malformed state."""
+        t_start = time.perf_counter()
+        opt = self.optimizer
+        sc = self.supervisor_config
+        s0 = np.asarray(state.as_vector(), dtype=float)
+        if s0.shape != (STATE_DIM,) or not np.all(np.isfinite(s0)):
+            raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
+        scene = self.scene(obstacles, s0, state.t_s)
+        s_ref = self._reference(reference, state.t_s, s0)
+        self._check_total_s = 0.0
+        budget = getattr(opt.config, "budget_s", None)
+        deadline = t_start + (float(budget) if budget is not None else math.inf)
+        problem = Problem(state.t_s, s0, s_ref, scene, self._last_plan, t_start, deadline,
+                          lambda states, t_offset_steps=0: self._timed_check(states, scene, t_offset_steps),
+                          self.check_time_s)
+        t_setup = time.perf_counter() - t_start
+        cand = opt.solve(problem, self._warm)
+        states, inputs, status, report = cand.states, cand.inputs, cand.status, cand.report
+        full: tuple[np.ndarray, np.ndarray] | None = None
+        message = ""
+        if self.bare:
+            if report is None and scene.M:
+                report = self._timed_check(states, scene)
+            message = f"solver failure: {cand.failure}" if cand.failure else cand.message
+            self._warm = cand.warm
+        else:
+            if cand.failure:
+                message = f"solver failure: {cand.failure}"
+            else:
+                if report is None:
+                    report = self._timed_check(states, scene)
+                if not report.safe:
+                    message = f"{cand.label} unsafe {cand.summary}: {report.message}"
+            if message:
+                states, inputs, status, report, fb_msg, full = self.fallback.choose(
+                    s0, state.t_s, scene, self._last_plan, self._committed)
+                message = f"{message}; {fb_msg}"
+                logger.warning("%s: %s", opt.name, message)
+            else:
+                message = f"{cand.message}; {report.message}{cand.note}"
+                full = (states, inputs)
+            self._warm = cand.warm
+            if full is not None:  # else (the previous plan's remainder was sent) the committed one stays
+                self._committed = CommittedTrajectory(state.t_s, opt.dt_s, full[0], full[1])
+        self.last_safety = report
+        t_safety = self._check_total_s  # every exact check of the call (the optimizer's, the fallback's)
+        total = time.perf_counter() - t_start
+        tm = dict(cand.timings_s)
+        solver_s = sum(v for k, v in tm.items() if k in ("dual", "state", "multiplier"))
+        tm.update({"safety": t_safety, "setup": t_setup,
+                   "other": max(0.0, total - solver_s - t_safety), "total": total})
+        info: dict[str, Any] = {
+            "n_obstacles": scene.M,
+            "n_in_box": scene.selection.n_in_box if scene.selection is not None else scene.M,
+            "obstacle_keys": scene.keys,
+        }
+        info.update(cand.info)
+        info["safety_exact_lps"] = 0 if report is None else report.n_exact
+        cost = getattr(opt, "tracking_cost", None)
+        if callable(cost):
+            info["tracking_cost"] = cost(states, inputs, s_ref)
+        info["reference_delay_s"] = self.governor.delay_s
+        info["supervision"] = sc.supervision
+        plan = Plan(
+            t0_s=state.t_s, dt_s=opt.dt_s, states=states, inputs=inputs, status=status,
+            iterations=cand.iterations, residuals=dict(cand.residuals), timings_s=tm, n_lcps=cand.n_lcps,
+            min_alpha=float(report.min_alpha) if report is not None else (math.inf if not scene.M else -math.inf),
+            message=message, info=info,
+        )
+        self._last_plan = plan  # what the vehicle flies (the next plan's input-rate reference, the fallback's base)
+        return plan
+
+    # ------------------------------------------------------------------ obstacles and the exact check
+    def scene(self, obstacles: list[Polytope | MovingObstacle], s0: np.ndarray, t_s: float) -> Scene:
+        """Select and pack the obstacles of a call at the state ``s0 (9,)`` and time ``t_s``: moving obstacles are
+        selected (and named) by where they are at ``t_s``; the optimizer and the check see them where they are at
+        every predicted step."""
+        sc = self.supervisor_config
+        snaps = [obstacle_snapshot(o, t_s) for o in obstacles]
+        sel = select_obstacles(snaps, s0[0:3], sc.sensing_box_m, sc.max_obstacles)
+        chosen = [snaps[j] for j in sel.indices]
+        movers = [o if isinstance(o, MovingObstacle) and not o.is_static else None for o in obstacles]
+        return self.scene_of(chosen, [movers[j] for j in sel.indices], t_s, sel.keys, sel)
+
+    def scene_of(self, chosen: list[Polytope], movers: list[MovingObstacle | None] | None = None, t0_s: float = 0.0,
+                 keys: tuple[str, ...] | None = None, selection: ObstacleSelection | None = None) -> Scene:
+        """A :class:`Scene` of the obstacles ``chosen`` (as they are at ``t0_s``; ``movers[j]`` obstacle j's motion,
+        None = static)."""
+        sc = self.supervisor_config
+        grow = (lambda o: self._grown(o, sc.safety_inflation_m)) if sc.safety_inflation_m > 0 else None
+        return make_scene(chosen, movers, t0_s, self.dt_s, self.horizon, sc.obstacle_faces, keys, selection, grow)
+
+    def _reference(self, reference: Reference, t0_s: float, s0: np.ndarray) -> np.ndarray:
+        """The reference window ``(T+1, 9)`` from the governed reference time, yaw unwrapped near ``s0``'s."""
+        return reference_window(reference, t0_s, self.dt_s, self.horizon + 1, float(s0[YAW]), self.governor,
+                                s0[0:3])
+
+    def _grown(self, obstacle: Polytope, delta_m: float) -> Polytope:
+        """``obstacle`` with every face pushed out by ``delta_m`` (cached per obstacle object)."""
+        key = id(obstacle)
+        hit = self._grown_cache.get(key)
+        if hit is not None and hit[0] is obstacle and hit[1] == delta_m:
+            return hit[2]
+        grown = Polytope(obstacle.A, obstacle.b + delta_m, name=obstacle.name)
+        if len(self._grown_cache) > 4096:
+            self._grown_cache.clear()
+        self._grown_cache[key] = (obstacle, delta_m, grown)
+        return grown
+
+    def check(self, states: np.ndarray, scene: Scene, t_offset_steps: int = 0) -> SafetyReport:
+        """The exact safety check of ``states`` (the first one ``t_offset_steps`` steps after the state time); an
+        error inside it counts as unsafe (reported, never raised)."""
+        sc = self.supervisor_config
+        try:
+            n_t, sub = states.shape[0], sc.safety_substeps
+            # moving obstacles: where they are at every checked pose (samples and sub-steps, as check_trajectory
+            # interpolates the poses)
+            tr = scene.translations(scene.t0_s + self.dt_s * (t_offset_steps + np.arange((n_t - 1) * sub + 1) / sub))
+            pack = (scene.check_pack or scene.pack).with_translations(None)
+            return check_trajectory(
+                self.parts_pack, pack, self.model, states, sc.safety_margin,
+                lp_band=sc.safety_lp_band, exact_lp=sc.safety_exact_lp, substeps=sub, translations=tr,
+            )
+        except (ValueError, RuntimeError, FloatingPointError) as exc:
+            logger.exception("%s: safety check failed", self.name)
+            n = states.shape[0]
+            return SafetyReport(False, -math.inf, np.full(n, -math.inf), 0, None, f"safety check failed: {exc}")
+
+    def check_time_s(self) -> float:
+        """Expected duration of one exact safety check (running mean of the measured ones)."""
+        return 0.005 if self._check_s is None else self._check_s
+
+    def _timed_check(self, states: np.ndarray, scene: Scene, t_offset_steps: int = 0) -> SafetyReport:
+        """:meth:`check`, timed for :meth:`check_time_s`."""
+        t0 = time.perf_counter()
+        rep = self.check(states, scene, t_offset_steps)
+        dt = time.perf_counter() - t0
+        self._check_s = dt if self._check_s is None else 0.7 * self._check_s + 0.3 * dt
+        self._check_total_s += dt
+        return rep
