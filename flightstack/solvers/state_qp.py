@@ -64,7 +64,6 @@ class StateQPResult:
         tracking_cost: the tracking part only (state, input and input-rate terms; see :func:`tracking_cost`).
         eq_duals: (T, 9) multipliers of the dynamics rows (piqp sign convention).
         bound_duals_lower, bound_duals_upper: (n_z,) multipliers of the box bounds on ``z``.
-        state_slack: (T, n_s) slack of the soft state bounds on ``s_1..s_T`` (zeros with hard bounds).
     """
 
     states: np.ndarray
@@ -77,7 +76,6 @@ class StateQPResult:
     eq_duals: np.ndarray
     bound_duals_lower: np.ndarray
     bound_duals_upper: np.ndarray
-    state_slack: np.ndarray
 
     @property
     def solved(self) -> bool:
@@ -147,11 +145,6 @@ class StateInputQP:
         s_min, s_max: (n_s,) state box (inf allowed); u_min, u_max: (n_u,) input box.
         u_hover: (n_u,) input the ``Q_u`` cost is measured from (default ``(0, 0, 0, 9.80665)`` when n_u == 4, else 0).
         R_du: (n_u,) optional input-rate weights.
-        soft_state_bounds: make the finite state bounds soft: slacks ``eps_t >= 0`` with
-            ``s_min - eps_t <= s_t <= s_max + eps_t`` and cost ``soft_l1_weight * sum(eps) + soft_l2_weight *
-            ||eps||^2`` (an exact penalty: no violation whenever the hard problem is feasible and the l1 weight
-            exceeds its multipliers). Input bounds stay hard. Keeps the QP feasible when ``s0`` or a poor
-            linearisation leaves the state box unreachable.
         eps_abs, eps_rel, max_iter: piqp settings.
     """
 
@@ -170,9 +163,6 @@ class StateInputQP:
         u_max=None,
         u_hover=None,
         R_du=None,
-        soft_state_bounds: bool = False,
-        soft_l1_weight: float = 1e3,
-        soft_l2_weight: float = 1e2,
         eps_abs: float = 1e-8,
         eps_rel: float = 1e-9,
         max_iter: int = 200,
@@ -205,48 +195,13 @@ class StateInputQP:
             self.u_hover = _vec("u_hover", u_hover, nu)
         self.eps_abs, self.eps_rel, self.max_iter = float(eps_abs), float(eps_rel), int(max_iter)
 
-        self.soft_state_bounds = bool(soft_state_bounds)
-        self.soft_l1_weight, self.soft_l2_weight = float(soft_l1_weight), float(soft_l2_weight)
-        if self.soft_state_bounds and not (self.soft_l1_weight >= 0 and self.soft_l2_weight > 0):
-            raise StateQPError(
-                f"soft_l1_weight/soft_l2_weight: ({soft_l1_weight!r}, {soft_l2_weight!r}), expected >= 0 and > 0"
-            )
-        self._soft_idx = (
-            np.flatnonzero(np.isfinite(self.s_min) | np.isfinite(self.s_max))
-            if self.soft_state_bounds
-            else np.zeros(0, dtype=np.int64)
-        )
-        self.n_eps = T * self._soft_idx.size
-        self.n_z = T * (ns + nu) + self.n_eps
+        self.n_z = T * (ns + nu)
         self._build_pattern()
-        s_lo, s_hi = self.s_min.copy(), self.s_max.copy()
-        s_lo[self._soft_idx] = -inf
-        s_hi[self._soft_idx] = inf
-        self.x_l = np.concatenate([np.tile(s_lo, T), np.tile(self.u_min, T), np.zeros(self.n_eps)])
-        self.x_u = np.concatenate([np.tile(s_hi, T), np.tile(self.u_max, T), np.full(self.n_eps, inf)])
-        self._x_bounds_relaxed = False
-        self.n_relaxed = 0  # solves whose hard state bounds were widened (``relax_to``)
+        self.x_l = np.concatenate([np.tile(self.s_min, T), np.tile(self.u_min, T)])
+        self.x_u = np.concatenate([np.tile(self.s_max, T), np.tile(self.u_max, T)])
         self._solver: piqp.SparseSolver | None = None
         self.n_setups = 0
         self.n_updates = 0
-
-    def _state_box(self, relax_to: np.ndarray | None, margin: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Variable bounds for this solve: the plain ones, or the hard state bounds widened where ``relax_to
-        (T, n_s)`` (states at t = 1..T that must stay feasible) lies outside them, to contain it with ``margin``."""
-        if relax_to is None:
-            return self.x_l, self.x_u
-        T, ns = self.T, self.n_s
-        lo = self.x_l[: T * ns].reshape(T, ns)
-        hi = self.x_u[: T * ns].reshape(T, ns)
-        m = np.zeros(ns) if margin is None else margin
-        new_hi = np.where(relax_to > hi, relax_to + m[None], hi)
-        new_lo = np.where(relax_to < lo, relax_to - m[None], lo)
-        if np.array_equal(new_hi, hi) and np.array_equal(new_lo, lo):
-            return self.x_l, self.x_u
-        self.n_relaxed += 1
-        x_l, x_u = self.x_l.copy(), self.x_u.copy()
-        x_l[: T * ns], x_u[: T * ns] = new_lo.ravel(), new_hi.ravel()
-        return x_l, x_u
 
     # ------------------------------------------------------------------ structure
     def _su(self, t: int) -> int:  # offset of s_t, t = 1..T
@@ -285,9 +240,6 @@ class StateInputQP:
             for t in range(1, T):  # coupling (u_{t-1}, u_t), upper triangle
                 rows.append(self._uu(t - 1) + dn)
                 cols.append(self._uu(t) + dn)
-        e0 = T * (ns + nu)
-        rows.append(e0 + np.arange(self.n_eps))  # slack diagonal
-        cols.append(e0 + np.arange(self.n_eps))
         self._P, self._P_perm = self._csc_with_perm(np.concatenate(rows), np.concatenate(cols), (self.n_z, self.n_z))
 
         rows, cols = [], []
@@ -304,28 +256,6 @@ class StateInputQP:
             rows.append(t * ns + ib.ravel())
             cols.append(self._uu(t) + jb.ravel())
         self._Aeq, self._Aeq_perm = self._csc_with_perm(np.concatenate(rows), np.concatenate(cols), (T * ns, self.n_z))
-
-        # soft state bounds: rows (s_t[k] - eps <= s_max[k]) and (s_t[k] + eps >= s_min[k])
-        self._G = self._h_l = self._h_u = None
-        if self.n_eps:
-            nk = self._soft_idx.size
-            tt = np.repeat(np.arange(1, T + 1), nk)
-            kk = np.tile(self._soft_idx, T)
-            sc = (tt - 1) * ns + kk
-            ec = e0 + np.arange(self.n_eps)
-            r = np.arange(self.n_eps)
-            g_rows = np.concatenate([2 * r, 2 * r, 2 * r + 1, 2 * r + 1])
-            g_cols = np.concatenate([sc, ec, sc, ec])
-            g_vals = np.concatenate(
-                [np.ones(self.n_eps), -np.ones(self.n_eps), np.ones(self.n_eps), np.ones(self.n_eps)]
-            )
-            self._G = sp.csc_matrix((g_vals, (g_rows, g_cols)), shape=(2 * self.n_eps, self.n_z))
-            self._h_l = np.empty(2 * self.n_eps)
-            self._h_u = np.empty(2 * self.n_eps)
-            self._h_l[0::2] = -np.inf
-            self._h_u[0::2] = self.s_max[kk]
-            self._h_l[1::2] = self.s_min[kk]
-            self._h_u[1::2] = np.inf
 
     # ------------------------------------------------------------------ data
     def _assemble(self, s0, A, B, c, s_ref, H_extra, g_extra, u_prev):
@@ -347,7 +277,6 @@ class StateInputQP:
         p_vals.append(du.ravel())
         if self.R_du is not None and T > 1:
             p_vals.append(np.tile(-2.0 * self.R_du, T - 1))
-        p_vals.append(np.full(self.n_eps, 2.0 * self.soft_l2_weight))
         pv = np.concatenate(p_vals)
         self._P.data[:] = pv[self._P_perm]
 
@@ -359,7 +288,7 @@ class StateInputQP:
         if self.R_du is not None and u_prev is not None:
             q_u[0] += -2.0 * self.R_du * u_prev
             const += float(np.sum(self.R_du * u_prev**2))
-        self._q = np.concatenate([q_s.ravel(), q_u.ravel(), np.full(self.n_eps, self.soft_l1_weight)])
+        self._q = np.concatenate([q_s.ravel(), q_u.ravel()])
         self._const = const
 
         av = np.concatenate([np.ones(T * ns), -A[1:].ravel(), -B.ravel()])
@@ -378,17 +307,10 @@ class StateInputQP:
         H_extra=None,
         g_extra=None,
         u_prev=None,
-        relax_to=None,
-        relax_margin=None,
     ) -> StateQPResult:
         """Solve the QP for ``s0 (n_s,)``, ``A (T, n_s, n_s)``, ``B (T, n_s, n_u)``, ``c (T, n_s)``,
         ``s_ref (T+1, n_s)`` (row 0 unused), optional ``H_extra (T, n_s, n_s)`` (PSD, on ``s_1..s_T``, symmetrised),
         ``g_extra (T, n_s)`` and ``u_prev (n_u,)`` (the input applied before ``u_0``, for ``R_du``).
-
-        ``relax_to (T, n_s)``: states at t = 1..T (e.g. a braking rollout of the model from ``s0``) that must stay
-        feasible; where they lie outside the hard state box, that step's bound is widened to contain them, plus
-        ``relax_margin (n_s,)``. For a measured state faster or more tilted than the box allows (else the hard QP is
-        infeasible on every tick until the vehicle is back inside by itself). Soft-bounded entries are unaffected.
 
         numpy arrays or torch tensors (converted to float64 numpy). Raises :class:`StateQPError` on bad shapes or
         non-finite data; a failed solve is reported through ``status``, never raised.
@@ -403,10 +325,7 @@ class StateInputQP:
         H_extra = None if H_extra is None else _arr("H_extra", H_extra, (T, ns, ns))
         g_extra = None if g_extra is None else _arr("g_extra", g_extra, (T, ns))
         u_prev = None if u_prev is None else _arr("u_prev", u_prev, (nu,))
-        relax_to = None if relax_to is None else _arr("relax_to", relax_to, (T, ns))
-        relax_margin = None if relax_margin is None else _arr("relax_margin", relax_margin, (ns,))
         self._assemble(s0, A, B, c, s_ref, H_extra, g_extra, u_prev)
-        x_l, x_u = self._state_box(relax_to, relax_margin)
 
         if self._solver is None:
             solver = piqp.SparseSolver()
@@ -415,16 +334,12 @@ class StateInputQP:
             st.eps_abs = self.eps_abs
             st.eps_rel = self.eps_rel
             st.max_iter = self.max_iter
-            solver.setup(self._P, self._q, self._Aeq, self._beq, self._G, self._h_l, self._h_u, x_l, x_u)
+            solver.setup(self._P, self._q, self._Aeq, self._beq, None, None, None, self.x_l, self.x_u)
             self._solver = solver
             self.n_setups += 1
         else:
-            if x_l is not self.x_l or self._x_bounds_relaxed:  # relaxed now, or relaxed last time
-                self._solver.update(P=self._P, c=self._q, A=self._Aeq, b=self._beq, x_l=x_l, x_u=x_u)
-            else:
-                self._solver.update(P=self._P, c=self._q, A=self._Aeq, b=self._beq)
+            self._solver.update(P=self._P, c=self._q, A=self._Aeq, b=self._beq)
             self.n_updates += 1
-        self._x_bounds_relaxed = x_l is not self.x_l
         status = self._solver.solve()
         res = self._solver.result
         z = np.array(res.x, dtype=np.float64)
@@ -432,9 +347,6 @@ class StateInputQP:
         S[0] = s0
         S[1:] = z[: T * ns].reshape(T, ns)
         U = z[T * ns : T * (ns + nu)].reshape(T, nu)
-        slack = np.zeros((T, ns))
-        if self.n_eps:
-            slack[:, self._soft_idx] = z[T * (ns + nu) :].reshape(T, -1)
         obj = float(0.5 * z @ (self._P @ z + self._P.T @ z - self._P.diagonal() * z) + self._q @ z + self._const)
         name = _STATUS_NAMES.get(status, str(status))
         if name != "solved":
@@ -451,17 +363,13 @@ class StateInputQP:
             eq_duals=np.array(res.y, dtype=np.float64).reshape(T, ns),
             bound_duals_lower=np.array(res.z_bl, dtype=np.float64),
             bound_duals_upper=np.array(res.z_bu, dtype=np.float64),
-            state_slack=slack,
         )
 
     def qp_data(self) -> dict[str, Any]:
         """The last assembled QP in piqp form (``P`` upper triangle, ``c``, ``A``, ``b``, ``x_l``, ``x_u``,
-        ``const``, and with soft bounds ``G``, ``h_l``, ``h_u``): ``min 1/2 z^T P_sym z + c^T z + const``,
-        ``A z = b``, ``h_l <= G z <= h_u``, ``x_l <= z <= x_u``; ``z = (s_1..s_T, u_0..u_{T-1}, eps)``."""
+        ``const``): ``min 1/2 z^T P_sym z + c^T z + const``, ``A z = b``, ``x_l <= z <= x_u``;
+        ``z = (s_1..s_T, u_0..u_{T-1})``."""
         return {
-            "G": None if self._G is None else self._G.copy(),
-            "h_l": None if self._h_l is None else self._h_l.copy(),
-            "h_u": None if self._h_u is None else self._h_u.copy(),
             "P": self._P.copy(),
             "c": self._q.copy(),
             "A": self._Aeq.copy(),
