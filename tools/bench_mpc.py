@@ -10,6 +10,14 @@ with 2 poses per step, local-minimum escape) and ``active`` (paper_exact with on
 
 Usage: ``python tools/bench_mpc.py [--quick] [--steps K] [--device cpu|cuda|all] [--out tools/results]``.
 Writes ``bench_mpc.json`` (metadata via tools/_benchmeta.py, per-step records) and ``bench_mpc.md``.
+
+Tree comparison: ``python tools/bench_mpc.py --ref fdb4fce [--repeats 5]`` times the same MPC steps with this
+working tree and with ``--ref`` (checked out by ``git worktree`` into a temporary folder), each in fresh worker
+processes that alternate between repeats (machine drift spreads over both): the ``default`` corridor case at
+M = 32, T = 16 and the replay of tests/data/replay/paper3.npz (every planner call of a paper-world flight, in
+order). The compute budget is large there (``budget_s = 10``), so both trees run the same iterations (checked) and
+the wall time of ``plan()`` is comparable. Writes ``bench_mpc_trees.{json,md}``: per tree and case the median
+and IQR of the step time, the spread of the per-repeat medians, and the ratio this tree / ref.
 """
 
 from __future__ import annotations
@@ -41,14 +49,17 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+_ROOT = Path(__file__).resolve().parents[1]
+_WORKER_TREE = sys.argv[sys.argv.index("--worker") + 1] if "--worker" in sys.argv else str(_ROOT)
+sys.path.insert(0, _WORKER_TREE)  # a worker of the tree comparison imports the planner of its tree
 
 from flightstack.geometry import Polytope  # noqa: E402
 from flightstack.planners.base import Reference, VehicleState  # noqa: E402
 from flightstack.planners.scale_admm import ScaleADMMConfig, ScaleADMMPlanner  # noqa: E402
 
+sys.path.insert(0, str(_ROOT / "tools"))
 try:
-    from tools._benchmeta import bench_metadata  # noqa: E402
+    from _benchmeta import bench_metadata  # noqa: E402
 except ImportError:  # pragma: no cover - run from another working directory
     bench_metadata = None
 
@@ -81,9 +92,9 @@ def corridor(m: int, seed: int = 0) -> tuple[list[Polytope], Reference]:
     return obs, Reference(t, pos, vel, np.zeros(len(t)))
 
 
-def run_case(m: int, T: int, variant: str, steps: int, warmup: int, device: str) -> dict:
+def run_case(m: int, T: int, variant: str, steps: int, warmup: int, device: str, **changes) -> dict:
     obs, ref = corridor(m)
-    cfg = VARIANTS[variant](horizon=T, device=device)
+    cfg = VARIANTS[variant](horizon=T, device=device, **changes)
     pl = ScaleADMMPlanner(cfg)
     st = VehicleState(0.0, np.array([0.0, 0.0, 1.0]), np.array([0.0, 2.0, 0.0]), np.zeros(3))
     recs = []
@@ -168,6 +179,132 @@ def markdown(results: list[dict], meta: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ------------------------------------------------------------------------------------------ tree comparison
+REPLAY = _ROOT / "tests" / "data" / "replay" / "paper3.npz"
+
+
+def replay_case(path: Path) -> dict:
+    """Every planner event of a recorded flight (tests/data/replay) in order; the wall time of each plan() call."""
+    d = np.load(path)
+    names = json.loads(path.with_suffix(".json").read_text())["obs_names"]
+    ref = Reference(d["ref_t_s"], d["ref_pos_enu_m"], d["ref_vel_enu_mps"], d["ref_yaw_rad"])
+    obs, k = [], 0
+    for j, nf in enumerate(d["obs_nf"]):
+        cheb = (d["obs_cheb_center"][j].copy(), float(d["obs_cheb_radius"][j]))
+        obs.append(Polytope._trusted(d["obs_A"][k:k + nf].copy(), d["obs_b"][k:k + nf].copy(),
+                                     d["obs_center"][j].copy(), names[j], cheb))
+        k += int(nf)
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=1000.0, escape_budget_s=1000.0))
+    wall, iters, n = [], [], 0
+    for kind in d["event_kind"]:
+        if kind == 1:
+            pl.reset()
+            continue
+        s = d["state"][n]
+        lo, hi = d["obs_off"][n], d["obs_off"][n + 1]
+        vs = VehicleState(float(s[0]), s[1:4].copy(), s[4:7].copy(), s[7:10].copy())
+        t0 = time.perf_counter()
+        plan = pl.plan(vs, ref, [obs[j] for j in d["obs_idx"][lo:hi]])
+        wall.append(time.perf_counter() - t0)
+        iters.append(plan.iterations)
+        n += 1
+    return {"wall_s": wall[1:], "iterations": iters[1:]}  # the first call (setup, warm-up) left out
+
+
+def _worker() -> None:
+    """One repeat of the tree comparison with the planner of ``--worker TREE``: one JSON line."""
+    torch.set_num_threads(1)
+    logging.disable(logging.WARNING)
+    corridor_rec = run_case(32, 16, "default", 40, 3, "cpu", budget_s=10.0)["records"]
+    out = {"corridor M=32 T=16": {"wall_s": [r["wall_s"] for r in corridor_rec],
+                                  "iterations": [r["iterations"] for r in corridor_rec]},
+           "paper3 replay": replay_case(REPLAY)}
+    import flightstack
+
+    print(json.dumps({"cases": out, "flightstack": str(Path(flightstack.__file__).resolve())}))
+
+
+def compare_trees(ref: str, repeats: int, out: Path) -> int:
+    """This working tree against ``ref`` (module docstring); writes bench_mpc_trees.{json,md}."""
+    import subprocess
+    import tempfile
+
+    ref_sha = subprocess.run(["git", "rev-parse", ref], cwd=_ROOT, capture_output=True, text=True,
+                             check=True).stdout.strip()
+    t0 = time.perf_counter()
+    samples: dict[str, dict[str, list]] = {}
+    with tempfile.TemporaryDirectory(prefix="bench_mpc_") as tmp:
+        wt = Path(tmp) / "ref"
+        subprocess.run(["git", "worktree", "add", "--detach", str(wt), ref_sha], cwd=_ROOT, check=True,
+                       capture_output=True)
+        try:
+            trees = {"this tree": str(_ROOT), f"ref {ref_sha[:7]}": str(wt)}
+            for r in range(repeats):
+                for name in (list(trees) if r % 2 == 0 else list(reversed(trees))):
+                    res = subprocess.run([sys.executable, __file__, "--worker", trees[name]], capture_output=True,
+                                         text=True, check=True, timeout=1800)
+                    doc = json.loads(res.stdout.strip().splitlines()[-1])
+                    if not doc["flightstack"].startswith(str(Path(trees[name]).resolve())):
+                        raise RuntimeError(f"{name}: the worker imported {doc['flightstack']}, not its tree")
+                    rec = doc["cases"]
+                    for case, v in rec.items():
+                        s = samples.setdefault(name, {}).setdefault(case, {"wall_s": [], "repeat_medians_ms": [],
+                                                                           "iterations": None})
+                        s["wall_s"] += v["wall_s"]
+                        s["repeat_medians_ms"].append(1e3 * float(np.median(v["wall_s"])))
+                        if s["iterations"] is None:
+                            s["iterations"] = v["iterations"]
+                        elif s["iterations"] != v["iterations"]:
+                            raise RuntimeError(f"{name}, {case}: iterations differ between repeats")
+                    print(f"repeat {r + 1}/{repeats} {name}: " + ", ".join(
+                        f"{c} {1e3 * np.median(v['wall_s']):.2f} ms" for c, v in rec.items()), flush=True)
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(wt)], cwd=_ROOT, capture_output=True)
+    names = list(samples)
+    rows: dict[str, dict] = {}
+    for case in samples[names[0]]:
+        same = samples[names[0]][case]["iterations"] == samples[names[1]][case]["iterations"]
+        rows[case] = {"same_iterations": bool(same)}
+        for name in names:
+            a = 1e3 * np.asarray(samples[name][case]["wall_s"])
+            rm = samples[name][case]["repeat_medians_ms"]
+            rows[case][name] = {"n": int(a.size), "median_ms": float(np.median(a)),
+                                "p25_ms": float(np.percentile(a, 25)), "p75_ms": float(np.percentile(a, 75)),
+                                "p95_ms": float(np.percentile(a, 95)), "repeat_medians_ms": rm}
+        rows[case]["ratio_this_over_ref"] = rows[case][names[0]]["median_ms"] / rows[case][names[1]]["median_ms"]
+    meta = bench_metadata() if bench_metadata else {}
+    meta.update({"bench_wall_s": time.perf_counter() - t0, "ref_commit": ref_sha, "repeats": repeats,
+                 "torch_threads_in_workers": 1, "loadavg_end": list(os.getloadavg()),
+                 "note": "shared 2-core machine: other engineers ran tests at the same time (see loadavg)"})
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_mpc_trees.json").write_text(json.dumps({"metadata": meta, "results": rows}, indent=1))
+    lines = [
+        "# bench_mpc trees: MPC step time of the proposed planner, this tree vs the base commit",
+        "",
+        f"- this tree {meta.get('git_commit')} (dirty: {meta.get('git_dirty')}) vs ref {ref_sha}; {repeats} repeats"
+        " per tree in fresh processes, alternating; 1 torch / BLAS thread; budget_s 10 (no deadline decides)",
+        f"- cpu {meta.get('cpu_model')}, {meta.get('cpu_count')} cores, loadavg start {meta.get('loadavg')} end"
+        f" {meta['loadavg_end']}: {meta['note']}",
+        "- corridor: 40 warm-started steps of the `default` variant at M = 32, T = 16 (after 3 warm-up steps);"
+        " paper3 replay: every plan() call of tests/data/replay/paper3.npz in order (the first left out)",
+        "",
+        "| case | tree | steps | median ms | IQR | p95 | per-repeat medians (min - max) | this / ref "
+        "| same iterations |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for case, r in rows.items():
+        for name in names:
+            x = r[name]
+            lines.append(f"| {case} | {name} | {x['n']} | {x['median_ms']:.2f} | {x['p25_ms']:.2f} - "
+                         f"{x['p75_ms']:.2f} | {x['p95_ms']:.2f} | {min(x['repeat_medians_ms']):.2f} - "
+                         f"{max(x['repeat_medians_ms']):.2f} | "
+                         f"{r['ratio_this_over_ref']:.3f} | {r['same_iterations']} |")
+    lines.append("")
+    (out / "bench_mpc_trees.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="M in {4, 32}, T = 16, 12 steps")
@@ -177,7 +314,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", default="paper,default,active")
     ap.add_argument("--threads", type=int, default=1, help="torch and BLAS/OpenMP threads (default 1)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    ap.add_argument("--ref", default=None, help="compare this tree with that commit (e.g. fdb4fce)")
+    ap.add_argument("--repeats", type=int, default=5, help="tree comparison: worker runs per tree")
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker:
+        _worker()
+        return 0
+    if args.ref:
+        return compare_trees(args.ref, args.repeats, Path(args.out))
     logging.basicConfig(level=logging.ERROR)
     torch.set_num_threads(args.threads)
     Ms, Ts = ((4, 32), (16,)) if args.quick else ((4, 8, 16, 32), (8, 16, 24))
