@@ -22,8 +22,7 @@ from flightstack.planners.baseline_setup import check_optional_nonnegative
 
 __all__ = ["DEFAULT_LEAD_S", "ReferenceGovernor", "reference_window"]
 
-# the planners' default (reference_lead_s): measured on paper seeds 0-79 (compute_scale 1, 2 workers), 68/80
-# flights reached the goal against 64/80 with the time-indexed reference, max speed median 5.4 against 6.1 m/s
+# the planners' default reference_lead_s (s); why: docs/decisions/proposed-defaults.md
 DEFAULT_LEAD_S = 0.5
 
 

@@ -1,6 +1,8 @@
 """Planner registry: ``make_planner(name, **config)``.
 
-Names: ``scale_admm`` (alias ``proposed``, the paper's method), ``obca`` and ``rda`` (the baselines). Every planner
+Names: ``scale_admm`` (alias ``proposed``, the paper's method), ``obca`` and ``rda`` (the baselines); each is an
+optimizer under the one supervisor (:class:`~flightstack.planners.supervisor.SupervisedPlanner`; ``supervision=
+"bare"`` sends the optimizer's plan unchecked). Every planner
 class takes ``(config, parts=None, model=None)`` where ``config`` is its config dataclass; ``make_planner`` builds
 that dataclass from the keyword arguments (``parts=`` and ``model=`` are passed through), so unknown options raise a
 ``ValueError`` naming them. Planners are imported lazily (the baselines pull in casadi). New planners register with

@@ -14,8 +14,9 @@ Check (every plan, before it reaches the vehicle):
 A plan is safe when ``alpha* >= 1 + margin`` for every part, obstacle and predicted step ``t = 1..T`` (step 0 is
 the measured state; its alpha* is reported but no plan can change it).
 
-Fallbacks: the previous plan's inputs shifted by one step and rolled out from the current state, or a braking
-trajectory (decelerate to hover along the current heading with the model's tilt/thrust limits).
+Building blocks of the fallback chain (:mod:`flightstack.planners.fallback`): the previous plan's inputs shifted
+(:func:`shifted_inputs`) and rolled out from the current state (:func:`rollout_np`), and a braking trajectory
+(:func:`brake_trajectory`: decelerate to hover along the current heading with the model's tilt/thrust limits).
 """
 
 from __future__ import annotations
