@@ -232,7 +232,9 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
     ref_sha = subprocess.run(["git", "rev-parse", ref], cwd=_ROOT, capture_output=True, text=True,
                              check=True).stdout.strip()
     t0 = time.perf_counter()
+    load_start = list(os.getloadavg())
     samples: dict[str, dict[str, list]] = {}
+    runs: dict[str, dict[str, list[np.ndarray]]] = {}  # per tree and case: the step times of each repeat
     with tempfile.TemporaryDirectory(prefix="bench_mpc_") as tmp:
         wt = Path(tmp) / "ref"
         subprocess.run(["git", "worktree", "add", "--detach", str(wt), ref_sha], cwd=_ROOT, check=True,
@@ -251,6 +253,7 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
                         s = samples.setdefault(name, {}).setdefault(case, {"wall_s": [], "repeat_medians_ms": [],
                                                                            "iterations": None})
                         s["wall_s"] += v["wall_s"]
+                        runs.setdefault(name, {}).setdefault(case, []).append(np.asarray(v["wall_s"]))
                         s["repeat_medians_ms"].append(1e3 * float(np.median(v["wall_s"])))
                         if s["iterations"] is None:
                             s["iterations"] = v["iterations"]
@@ -272,8 +275,13 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
                                 "p25_ms": float(np.percentile(a, 25)), "p75_ms": float(np.percentile(a, 75)),
                                 "p95_ms": float(np.percentile(a, 95)), "repeat_medians_ms": rm}
         rows[case]["ratio_this_over_ref"] = rows[case][names[0]]["median_ms"] / rows[case][names[1]]["median_ms"]
+        # paired: the same call in the same repeat pair (both trees replay the same calls in the same order)
+        pair = np.concatenate([a / b for a, b in zip(runs[names[0]][case], runs[names[1]][case], strict=True)])
+        rows[case]["paired_ratio_median"] = float(np.median(pair))
+        rows[case]["paired_ratio_iqr"] = [float(np.percentile(pair, 25)), float(np.percentile(pair, 75))]
     meta = bench_metadata() if bench_metadata else {}
     meta.update({"bench_wall_s": time.perf_counter() - t0, "ref_commit": ref_sha, "repeats": repeats,
+                 "loadavg_start": load_start,
                  "torch_threads_in_workers": 1, "loadavg_end": list(os.getloadavg()),
                  "note": "shared 2-core machine: other engineers ran tests at the same time (see loadavg)"})
     out.mkdir(parents=True, exist_ok=True)
@@ -283,14 +291,16 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
         "",
         f"- this tree {meta.get('git_commit')} (dirty: {meta.get('git_dirty')}) vs ref {ref_sha}; {repeats} repeats"
         " per tree in fresh processes, alternating; 1 torch / BLAS thread; budget_s 10 (no deadline decides)",
-        f"- cpu {meta.get('cpu_model')}, {meta.get('cpu_count')} cores, loadavg start {meta.get('loadavg')} end"
+        f"- cpu {meta.get('cpu_model')}, {meta.get('cpu_count')} cores, loadavg start {load_start} end"
         f" {meta['loadavg_end']}: {meta['note']}",
         "- corridor: 40 warm-started steps of the `default` variant at M = 32, T = 16 (after 3 warm-up steps);"
         " paper3 replay: every plan() call of tests/data/replay/paper3.npz in order (the first left out)",
+        "- this / ref: ratio of the medians; paired: median (IQR) over the per-call ratios of the same call in the"
+        " same repeat pair (robust to the load drifting between repeats)",
         "",
         "| case | tree | steps | median ms | IQR | p95 | per-repeat medians (min - max) | this / ref "
-        "| same iterations |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| paired this / ref | same iterations |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for case, r in rows.items():
         for name in names:
@@ -298,7 +308,9 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
             lines.append(f"| {case} | {name} | {x['n']} | {x['median_ms']:.2f} | {x['p25_ms']:.2f} - "
                          f"{x['p75_ms']:.2f} | {x['p95_ms']:.2f} | {min(x['repeat_medians_ms']):.2f} - "
                          f"{max(x['repeat_medians_ms']):.2f} | "
-                         f"{r['ratio_this_over_ref']:.3f} | {r['same_iterations']} |")
+                         f"{r['ratio_this_over_ref']:.3f} | {r['paired_ratio_median']:.3f} "
+                         f"({r['paired_ratio_iqr'][0]:.2f} - {r['paired_ratio_iqr'][1]:.2f}) | "
+                         f"{r['same_iterations']} |")
     lines.append("")
     (out / "bench_mpc_trees.md").write_text("\n".join(lines))
     print("\n".join(lines))
