@@ -99,14 +99,15 @@ def run_case(m: int, T: int, variant: str, steps: int, warmup: int, device: str,
     st = VehicleState(0.0, np.array([0.0, 0.0, 1.0]), np.array([0.0, 2.0, 0.0]), np.zeros(3))
     recs = []
     for k in range(warmup + steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         plan = pl.plan(st, ref, obs)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         if k >= warmup:
             recs.append(
                 {
                     "t_s": round(st.t_s, 3),
                     "wall_s": wall,
+                    "cpu_s": cpu,
                     "status": plan.status.name,
                     "iterations": plan.iterations,
                     "n_lcps": plan.n_lcps,
@@ -195,7 +196,7 @@ def replay_case(path: Path) -> dict:
                                      d["obs_center"][j].copy(), names[j], cheb))
         k += int(nf)
     pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=1000.0, escape_budget_s=1000.0))
-    wall, iters, n = [], [], 0
+    wall, cpu, iters, n = [], [], [], 0
     for kind in d["event_kind"]:
         if kind == 1:
             pl.reset()
@@ -203,12 +204,13 @@ def replay_case(path: Path) -> dict:
         s = d["state"][n]
         lo, hi = d["obs_off"][n], d["obs_off"][n + 1]
         vs = VehicleState(float(s[0]), s[1:4].copy(), s[4:7].copy(), s[7:10].copy())
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         plan = pl.plan(vs, ref, [obs[j] for j in d["obs_idx"][lo:hi]])
         wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         iters.append(plan.iterations)
         n += 1
-    return {"wall_s": wall[1:], "iterations": iters[1:]}  # the first call (setup, warm-up) left out
+    return {"wall_s": wall[1:], "cpu_s": cpu[1:], "iterations": iters[1:]}  # the first call (setup) left out
 
 
 def _worker() -> None:
@@ -217,6 +219,7 @@ def _worker() -> None:
     logging.disable(logging.WARNING)
     corridor_rec = run_case(32, 16, "default", 40, 3, "cpu", budget_s=10.0)["records"]
     out = {"corridor M=32 T=16": {"wall_s": [r["wall_s"] for r in corridor_rec],
+                                  "cpu_s": [r["cpu_s"] for r in corridor_rec],
                                   "iterations": [r["iterations"] for r in corridor_rec]},
            "paper3 replay": replay_case(REPLAY)}
     import flightstack
@@ -235,6 +238,7 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
     load_start = list(os.getloadavg())
     samples: dict[str, dict[str, list]] = {}
     runs: dict[str, dict[str, list[np.ndarray]]] = {}  # per tree and case: the step times of each repeat
+    cpu_runs: dict[str, dict[str, list[np.ndarray]]] = {}  # the same, process CPU time
     with tempfile.TemporaryDirectory(prefix="bench_mpc_") as tmp:
         wt = Path(tmp) / "ref"
         subprocess.run(["git", "worktree", "add", "--detach", str(wt), ref_sha], cwd=_ROOT, check=True,
@@ -253,7 +257,9 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
                         s = samples.setdefault(name, {}).setdefault(case, {"wall_s": [], "repeat_medians_ms": [],
                                                                            "iterations": None})
                         s["wall_s"] += v["wall_s"]
+                        s.setdefault("cpu_s", []).extend(v["cpu_s"])
                         runs.setdefault(name, {}).setdefault(case, []).append(np.asarray(v["wall_s"]))
+                        cpu_runs.setdefault(name, {}).setdefault(case, []).append(np.asarray(v["cpu_s"]))
                         s["repeat_medians_ms"].append(1e3 * float(np.median(v["wall_s"])))
                         if s["iterations"] is None:
                             s["iterations"] = v["iterations"]
@@ -272,6 +278,7 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
             a = 1e3 * np.asarray(samples[name][case]["wall_s"])
             rm = samples[name][case]["repeat_medians_ms"]
             rows[case][name] = {"n": int(a.size), "median_ms": float(np.median(a)),
+                                "cpu_median_ms": float(1e3 * np.median(samples[name][case]["cpu_s"])),
                                 "p25_ms": float(np.percentile(a, 25)), "p75_ms": float(np.percentile(a, 75)),
                                 "p95_ms": float(np.percentile(a, 95)), "repeat_medians_ms": rm}
         rows[case]["ratio_this_over_ref"] = rows[case][names[0]]["median_ms"] / rows[case][names[1]]["median_ms"]
@@ -279,6 +286,10 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
         pair = np.concatenate([a / b for a, b in zip(runs[names[0]][case], runs[names[1]][case], strict=True)])
         rows[case]["paired_ratio_median"] = float(np.median(pair))
         rows[case]["paired_ratio_iqr"] = [float(np.percentile(pair, 25)), float(np.percentile(pair, 75))]
+        cp = np.concatenate([a / np.maximum(b, 1e-9) for a, b in zip(cpu_runs[names[0]][case],
+                                                                     cpu_runs[names[1]][case], strict=True)])
+        rows[case]["paired_cpu_ratio_median"] = float(np.median(cp))
+        rows[case]["paired_cpu_ratio_iqr"] = [float(np.percentile(cp, 25)), float(np.percentile(cp, 75))]
     meta = bench_metadata() if bench_metadata else {}
     meta.update({"bench_wall_s": time.perf_counter() - t0, "ref_commit": ref_sha, "repeats": repeats,
                  "loadavg_start": load_start,
@@ -296,20 +307,23 @@ def compare_trees(ref: str, repeats: int, out: Path) -> int:
         "- corridor: 40 warm-started steps of the `default` variant at M = 32, T = 16 (after 3 warm-up steps);"
         " paper3 replay: every plan() call of tests/data/replay/paper3.npz in order (the first left out)",
         "- this / ref: ratio of the medians; paired: median (IQR) over the per-call ratios of the same call in the"
-        " same repeat pair (robust to the load drifting between repeats)",
+        " same repeat pair (robust to the load drifting between repeats); CPU: the same for the process CPU time"
+        " of each call (time.process_time: excludes the time the process waited for a core)",
         "",
-        "| case | tree | steps | median ms | IQR | p95 | per-repeat medians (min - max) | this / ref "
-        "| paired this / ref | same iterations |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| case | tree | steps | median ms | IQR | p95 | per-repeat medians (min - max) | CPU median ms "
+        "| this / ref | paired this / ref | paired CPU this / ref | same iterations |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for case, r in rows.items():
         for name in names:
             x = r[name]
             lines.append(f"| {case} | {name} | {x['n']} | {x['median_ms']:.2f} | {x['p25_ms']:.2f} - "
                          f"{x['p75_ms']:.2f} | {x['p95_ms']:.2f} | {min(x['repeat_medians_ms']):.2f} - "
-                         f"{max(x['repeat_medians_ms']):.2f} | "
+                         f"{max(x['repeat_medians_ms']):.2f} | {x['cpu_median_ms']:.2f} | "
                          f"{r['ratio_this_over_ref']:.3f} | {r['paired_ratio_median']:.3f} "
                          f"({r['paired_ratio_iqr'][0]:.2f} - {r['paired_ratio_iqr'][1]:.2f}) | "
+                         f"{r['paired_cpu_ratio_median']:.3f} "
+                         f"({r['paired_cpu_ratio_iqr'][0]:.2f} - {r['paired_cpu_ratio_iqr'][1]:.2f}) | "
                          f"{r['same_iterations']} |")
     lines.append("")
     (out / "bench_mpc_trees.md").write_text("\n".join(lines))
