@@ -125,3 +125,23 @@ def test_bare_mode_sends_the_optimizers_candidate_unchanged() -> None:
     _, full = plans["full"]
     assert full.status.is_fallback and full.min_alpha >= 1.0, full.message
     assert "plan unsafe" in full.message
+
+
+def test_planner_configs_are_declarative_with_a_doc_line_per_field() -> None:
+    """One config style: every field of the planners' configs is a flightstack.params.param with its doc line and
+    is validated from that metadata (errors name the field, the value and the expectation)."""
+    from flightstack.params import param_table
+    from flightstack.planners.obca import OBCAConfig
+    from flightstack.planners.rda import RDAConfig
+    from flightstack.planners.scale_admm import ScaleADMMConfig
+
+    for cls in (ScaleADMMConfig, OBCAConfig, RDAConfig, SupervisorConfig):
+        rows = param_table(cls)
+        assert rows and all(r["doc"] for r in rows), [r["name"] for r in rows if not r["doc"]]
+        assert {r["name"] for r in param_table(SupervisorConfig)} <= {r["name"] for r in rows}
+        with pytest.raises(ParamError, match=rf"{cls.__name__}\.safety_margin: -1\.0, expected a finite number >= 0"):
+            cls(safety_margin=-1.0)
+    with pytest.raises(ParamError, match=r"RDAConfig\.socp_grouping: 'rows', expected one of 'horizon', 'step'"):
+        RDAConfig(socp_grouping="rows")
+    with pytest.raises(ParamError, match=r"ScaleADMMConfig\.Q_u: \(0\.5, -1\.0, 0\.2, 0\.05\), expected .* >= 0"):
+        ScaleADMMConfig(Q_u=(0.5, -1.0, 0.2, 0.05))

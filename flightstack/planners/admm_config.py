@@ -9,9 +9,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from flightstack.params import ParamError, param
-from flightstack.planners.config_fields import config_from_dict, validate_fields
-from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M
-from flightstack.planners.reference_governor import DEFAULT_LEAD_S
+from flightstack.planners.config_fields import config_from_dict
+from flightstack.planners.supervisor import SupervisorConfig
 
 __all__ = ["ScaleADMMConfig", "DTYPES"]
 
@@ -24,9 +23,11 @@ _MODEL_DRAG_PER_S = 0.1
 
 
 @dataclass(frozen=True)
-class ScaleADMMConfig:
-    """Settings of the proposed planner. Weights are diagonals: ``Q_s`` over ``(p (3), v (3), roll, pitch, yaw)``,
-    ``Q_u`` over ``(roll_cmd, pitch_cmd, yaw_rate_cmd, thrust_acc)`` measured from hover."""
+class ScaleADMMConfig(SupervisorConfig):
+    """Settings of the proposed planner: the supervisor's (:class:`~flightstack.planners.supervisor.
+    SupervisorConfig`: obstacles, reference governor, exact check, fallback chain) and the optimizer's below.
+    Weights are diagonals: ``Q_s`` over ``(p (3), v (3), roll, pitch, yaw)``, ``Q_u`` over ``(roll_cmd, pitch_cmd,
+    yaw_rate_cmd, thrust_acc)`` measured from hover."""
 
     # ---- the MPC problem
     horizon: int = param(16, lo=1, doc="prediction horizon T (steps; paper)")
@@ -62,33 +63,6 @@ class ScaleADMMConfig:
     qp_eps_rel: float = param(1e-8, lo=0.0, lo_open=True, doc="piqp relative tolerance of the state QP")
     dtype: str = param("float64", choices=DTYPES, doc="torch dtype of the ADMM tensors")
     device: str = param("cpu", doc="torch device of the ADMM tensors (cpu, cuda, ...)")
-    # ---- the supervisor (flightstack.planners.supervisor): obstacles, reference, exact check, fallback chain
-    supervision: str = param("full", choices=("full", "bare"),
-                             doc="full: exact acceptance check and fallback chain; bare: send the plan as is")
-    sensing_box_m: tuple[float, float, float] = param(PAPER_SENSING_BOX_M, lo=0.0, lo_open=True, unit="m",
-                                                      doc="sensing box (x, y, z sizes) centred on the vehicle")
-    max_obstacles: int = param(32, lo=0, doc="at most this many obstacles (the nearest) enter the ADMM")
-    obstacle_faces: int = param(6, lo=1, doc="obstacles are padded to at least this many faces (stable shapes)")
-    reference_lead_s: float | None = param(DEFAULT_LEAD_S, lo=0.0, unit="s",
-                                           doc="reference tracked at most this far ahead of the vehicle's "
-                                               "projection onto it; None = the paper's time-indexed reference")
-    safety_margin: float = param(0.0, lo=0.0, doc="a plan is accepted when alpha* >= 1 + safety_margin")
-    safety_exact_lp: bool = param(True, doc="re-solve the deciding triples of the check with the exact LP")
-    safety_lp_band: float = param(0.02, lo=0.0, doc="triples within this of the threshold get the exact LP")
-    safety_inflation_m: float = param(0.0, lo=0.0, unit="m", doc="the check tests the obstacles grown by this")
-    safety_substeps: int = param(2, lo=1, doc="poses checked per step (interpolated between samples; 1 = samples)")
-    fallback_tracks_states: bool = param(True, doc="the fallback flies the previous plan's states shifted to now "
-                                                   "(as the autopilot tracks them); False = its inputs re-rolled")
-    fallback_track_tol_m: float = param(0.3, lo=0.0, unit="m",
-                                        doc="the vehicle is on the previous plan within this position error")
-    fallback_track_tol_mps: float = param(0.3, lo=0.0, unit="m/s", doc="... and this velocity error")
-    fallback_converge: bool = param(True, doc="off the previous plan: a candidate converging onto it as the "
-                                              "autopilot's position loop would")
-    fallback_converge_omega_radps: float = param(2.5, lo=0.0, lo_open=True, unit="rad/s",
-                                                 doc="natural frequency of the converging error model")
-    fallback_converge_zeta: float = param(0.8, lo=0.0, lo_open=True, doc="damping ratio of the converging model")
-    fallback_converge_max_m: float = param(1.0, lo=0.0, unit="m", doc="converge only from within this offset")
-    fallback_converge_max_mps: float = param(1.5, lo=0.0, unit="m/s", doc="... and this velocity offset")
     # ---- the local-minimum escape (flightstack.planners.admm_escape)
     escape: bool = param(True, doc="detour candidates when the plans stall in front of an obstacle")
     escape_after: int = param(10, lo=1, doc="stalled plans in a row before the vehicle counts as blocked")
@@ -120,7 +94,7 @@ class ScaleADMMConfig:
                                                              doc="mass-normalised thrust range (min < g < max)")
 
     def __post_init__(self) -> None:
-        validate_fields(self)
+        super().__post_init__()
 
         def bad(name: str, expect: str) -> None:
             raise ParamError(f"ScaleADMMConfig.{name}: {getattr(self, name)!r}, expected {expect}")

@@ -39,12 +39,10 @@ from flightstack.models import QuadrotorModel
 from flightstack.params import ParamError, param
 from flightstack.planners.base import PlanStatus
 from flightstack.planners.baseline_setup import planner_setup
-from flightstack.planners.config_fields import config_from_dict, validate_fields
+from flightstack.planners.config_fields import config_from_dict
 from flightstack.planners.moving import note_snapshots
-from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M
-from flightstack.planners.reference_governor import DEFAULT_LEAD_S
 from flightstack.planners.safety import shifted_inputs
-from flightstack.planners.supervisor import Candidate, Problem, SupervisedPlanner
+from flightstack.planners.supervisor import Candidate, Problem, SupervisedPlanner, SupervisorConfig
 
 logger = logging.getLogger(__name__)
 
@@ -57,10 +55,10 @@ _ITER_STATUSES = {"Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded", "M
 
 
 @dataclass(frozen=True)
-class OBCAConfig:
-    """Settings of :class:`OBCAPlanner` (same horizon, step and cost as the proposed planner by default); the
-    supervisor's fields (:class:`~flightstack.planners.supervisor.SupervisorConfig`) not listed here take its
-    defaults."""
+class OBCAConfig(SupervisorConfig):
+    """Settings of :class:`OBCAPlanner`: the supervisor's (:class:`~flightstack.planners.supervisor.SupervisorConfig`,
+    the same defaults as the proposed planner's, so every method flies the same safety net and reference) and the
+    optimizer's below (same horizon, step and cost as the proposed planner by default)."""
 
     horizon: int = param(16, lo=1, doc="prediction horizon T (steps)")
     dt_s: float = param(0.1, lo=0.0, lo_open=True, unit="s", doc="prediction step")
@@ -68,9 +66,6 @@ class OBCAConfig:
     Q_u: tuple[float, ...] = param(_DEFAULT_QU, lo=0.0, doc="input weights from hover (4)")
     Q_terminal: tuple[float, ...] | None = param(None, lo=0.0, doc="terminal state weights (9); None = Q_s")
     d_min_m: float = param(0.05, lo=0.0, unit="m", doc="required signed distance per part and obstacle")
-    sensing_box_m: tuple[float, float, float] = param(PAPER_SENSING_BOX_M, lo=0.0, lo_open=True, unit="m",
-                                                      doc="sensing box (x, y, z sizes) centred on the vehicle")
-    max_obstacles: int = param(32, lo=0, doc="at most this many obstacles (the nearest) enter the NLP")
     obstacle_buckets: tuple[int, ...] = param((1, 2, 4, 6, 8, 12, 16, 24, 32), lo=1,
                                               doc="obstacle counts an NLP is built for (increasing)")
     obstacle_faces: int = param(8, lo=4, doc="obstacles padded to this many faces (more: next multiple of 4)")
@@ -83,13 +78,9 @@ class OBCAConfig:
                                             doc="a capped (not converged) iterate is used if it is this feasible")
     warm_start: bool = param(True, doc="warm-start from the previous solution (shifted, duals remapped)")
     linear_solver: str = param("mumps", doc="IPOPT linear solver")
-    reference_lead_s: float | None = param(DEFAULT_LEAD_S, lo=0.0, unit="s",
-                                           doc="reference governor as the proposed planner's; None = time-indexed")
-    supervision: str = param("full", choices=("full", "bare"),
-                             doc="full: exact acceptance check and fallback chain; bare: send the plan as is")
 
     def __post_init__(self) -> None:
-        validate_fields(self)
+        super().__post_init__()
 
         def bad(name: str, expect: str) -> None:
             raise ParamError(f"OBCAConfig.{name}: {getattr(self, name)!r}, expected {expect}")

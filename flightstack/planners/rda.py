@@ -57,12 +57,10 @@ from flightstack.models import QuadrotorModel
 from flightstack.params import ParamError, param
 from flightstack.planners.base import PlanStatus
 from flightstack.planners.baseline_setup import planner_setup
-from flightstack.planners.config_fields import config_from_dict, validate_fields
+from flightstack.planners.config_fields import config_from_dict
 from flightstack.planners.moving import note_snapshots
-from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M
-from flightstack.planners.reference_governor import DEFAULT_LEAD_S
 from flightstack.planners.safety import shifted_inputs
-from flightstack.planners.supervisor import Candidate, Problem, SupervisedPlanner
+from flightstack.planners.supervisor import Candidate, Problem, SupervisedPlanner, SupervisorConfig
 from flightstack.solvers.state_qp import tracking_cost
 
 logger = logging.getLogger(__name__)
@@ -74,9 +72,10 @@ _DEFAULT_QU = (0.5, 0.5, 0.2, 0.05)
 
 
 @dataclass(frozen=True)
-class RDAConfig:
-    """Settings of :class:`RDAPlanner`; the supervisor's fields (:class:`~flightstack.planners.supervisor.
-    SupervisorConfig`) not listed here take its defaults."""
+class RDAConfig(SupervisorConfig):
+    """Settings of :class:`RDAPlanner`: the supervisor's (:class:`~flightstack.planners.supervisor.SupervisorConfig`,
+    the same defaults as the proposed planner's, so every method flies the same safety net and reference) and the
+    optimizer's below."""
 
     horizon: int = param(16, lo=1, doc="prediction horizon T (steps)")
     dt_s: float = param(0.1, lo=0.0, lo_open=True, unit="s", doc="prediction step")
@@ -92,20 +91,13 @@ class RDAConfig:
                                doc="horizon: one SOCP per (part, obstacle); step: per (part, obstacle, step)")
     obstacle_faces: int = param(8, lo=1, doc="obstacles padded to at least this many faces")
     part_faces: int = param(10, lo=1, doc="robot parts padded to at least this many faces")
-    sensing_box_m: tuple[float, float, float] = param(PAPER_SENSING_BOX_M, lo=0.0, lo_open=True, unit="m",
-                                                      doc="sensing box (x, y, z sizes) centred on the vehicle")
-    max_obstacles: int = param(32, lo=0, doc="at most this many obstacles (the nearest) enter the ADMM")
     state_bounds: bool = param(True, doc="hard speed/tilt bounds of the model")
     warm_start: bool = param(True, doc="warm-start from the previous iterate (shifted, remapped by obstacle)")
     qp_eps_abs: float = param(1e-7, lo=0.0, lo_open=True, doc="piqp absolute tolerance")
     qp_eps_rel: float = param(1e-8, lo=0.0, lo_open=True, doc="piqp relative tolerance")
-    reference_lead_s: float | None = param(DEFAULT_LEAD_S, lo=0.0, unit="s",
-                                           doc="reference governor as the proposed planner's; None = time-indexed")
-    supervision: str = param("full", choices=("full", "bare"),
-                             doc="full: exact acceptance check and fallback chain; bare: send the plan as is")
 
     def __post_init__(self) -> None:
-        validate_fields(self)
+        super().__post_init__()
         for name, n in (("Q_s", 9), ("Q_u", 4), ("Q_terminal", 9)):
             v = getattr(self, name)
             if v is not None and len(v) != n:

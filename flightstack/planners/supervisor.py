@@ -54,7 +54,9 @@ __all__ = ["Candidate", "Optimizer", "Problem", "Scene", "SupervisedPlanner", "S
 
 @dataclass(frozen=True)
 class SupervisorConfig:
-    """What the supervisor does; an optimizer's config may carry any of these fields (same names) to set them."""
+    """What the supervisor does: the base of every planner's config (ScaleADMMConfig, OBCAConfig, RDAConfig), so
+    ``make_planner(name, safety_substeps=1, ...)`` sets them for any planner; :meth:`from_config` reads them from
+    any config object with fields of these names."""
 
     supervision: str = param("full", choices=("full", "bare"),
                              doc="full: exact acceptance check and fallback chain; bare: send the candidate as is")
