@@ -209,7 +209,6 @@ class ADMMIteration:
                     break
         return status, k_done, r_pri, r_dual, failure
 
-
     def active_triples(self, it: ADMMState, geom: ADMMGeometry) -> torch.Tensor:
         """Flat indices (B',) into the (N, M, T) grid of the triples that enter the ADMM.
 
