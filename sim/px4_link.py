@@ -38,6 +38,7 @@ MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_NAV_LAND = 21
 MAV_FRAME_LOCAL_NED = 1
 TYPE_MASK_POSITION_YAW = 8 | 16 | 32 | 64 | 128 | 256 | 2048  # use x, y, z and yaw only
+TYPE_MASK_VELOCITY_YAW = 1 | 2 | 4 | 64 | 128 | 256 | 2048  # use vx, vy, vz and yaw only
 SETPOINT_RATE_HZ = 20.0  # MAVSDK's offboard resend rate
 
 PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
@@ -119,6 +120,7 @@ class _Record:
     statustext: list[tuple[float, int, str]] = field(default_factory=list)
     events: list[EventMessage] = field(default_factory=list)
     sent_setpoints: list[float] = field(default_factory=list)
+    params: dict[str, float] = field(default_factory=dict)  # PARAM_VALUE (as float; PX4 floats only)
 
 
 class _Writer:
@@ -145,7 +147,8 @@ class Px4ApiLink:
         self.rec = _Record()
         self._cond = threading.Condition()
         self._stop = threading.Event()
-        self._setpoint: tuple[float, float, float, float] | None = None  # n, e, d (m), yaw (rad)
+        # (type mask, (n, e, d) in m or m/s, yaw in rad) repeated at 20 Hz
+        self._setpoint: tuple[int, tuple[float, float, float], float] | None = None
         self._sp_thread: threading.Thread | None = None
         self._sp_stop = threading.Event()
         self.t0 = time.monotonic()
@@ -215,6 +218,9 @@ class Px4ApiLink:
                                m.vz))
         elif mtype == "ATTITUDE_QUATERNION":
             r.attitude_q.append((t, m.time_boot_ms, m.q1, m.q2, m.q3, m.q4))
+        elif mtype == "PARAM_VALUE":
+            pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
+            r.params[pid.rstrip("\0")] = float(m.param_value)
         elif mtype == "STATUSTEXT":
             text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
             r.statustext.append((t, m.severity, text.rstrip("\0")))
@@ -279,6 +285,13 @@ class Px4ApiLink:
             got = acks()
         return CommandAck(command, t_send, [int(a[2]) for a in got], [float(a[0]) for a in got])
 
+    def param_float(self, name: str, *, timeout_s: float = 2.0) -> float | None:
+        """Read a float parameter (PARAM_REQUEST_READ -> PARAM_VALUE); None without an answer."""
+        self.rec.params.pop(name, None)
+        self._send(self.mav.param_request_read_encode(1, 1, name.encode(), -1))
+        self.wait_for(lambda: name in self.rec.params, timeout_s)
+        return self.rec.params.get(name)
+
     def set_mode(self, mode: str, *, timeout_s: float = 1.5) -> CommandAck:
         main, sub = MODE_MAIN_SUB[mode]
         return self.command_long(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub,
@@ -293,15 +306,31 @@ class Px4ApiLink:
 
     def send_setpoint_ned(self, n_m: float, e_m: float, d_m: float, yaw_rad: float) -> None:
         """One SET_POSITION_TARGET_LOCAL_NED (position + yaw, PX4's local NED frame)."""
+        self._send_target(TYPE_MASK_POSITION_YAW, (n_m, e_m, d_m), yaw_rad)
+
+    def send_velocity_ned(self, vn_mps: float, ve_mps: float, vd_mps: float, yaw_rad: float) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED (velocity + yaw, NED)."""
+        self._send_target(TYPE_MASK_VELOCITY_YAW, (vn_mps, ve_mps, vd_mps), yaw_rad)
+
+    def _send_target(self, mask: int, v: tuple[float, float, float], yaw_rad: float) -> None:
         tb = int((time.monotonic() - self.t0) * 1000) & 0xFFFFFFFF
+        pos = v if mask == TYPE_MASK_POSITION_YAW else (0.0, 0.0, 0.0)
+        vel = v if mask == TYPE_MASK_VELOCITY_YAW else (0.0, 0.0, 0.0)
         self._send(self.mav.set_position_target_local_ned_encode(
-            tb, 1, 1, MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW, n_m, e_m, d_m, 0, 0, 0, 0, 0, 0, yaw_rad, 0))
+            tb, 1, 1, MAV_FRAME_LOCAL_NED, mask, *pos, *vel, 0, 0, 0, yaw_rad, 0))
         self.rec.sent_setpoints.append(time.monotonic())
 
     def set_position_ned(self, n_m: float, e_m: float, d_m: float, yaw_deg: float = 0.0) -> None:
         """MAVSDK's ``offboard.set_position_ned``: send now, then repeat the latest setpoint at 20 Hz."""
-        self._setpoint = (float(n_m), float(e_m), float(d_m), math.radians(yaw_deg))
-        self.send_setpoint_ned(*self._setpoint)
+        self._stream(TYPE_MASK_POSITION_YAW, (float(n_m), float(e_m), float(d_m)), math.radians(yaw_deg))
+
+    def set_velocity_ned(self, vn_mps: float, ve_mps: float, vd_mps: float, yaw_deg: float = 0.0) -> None:
+        """MAVSDK's ``offboard.set_velocity_ned``: send now, then repeat at 20 Hz."""
+        self._stream(TYPE_MASK_VELOCITY_YAW, (float(vn_mps), float(ve_mps), float(vd_mps)), math.radians(yaw_deg))
+
+    def _stream(self, mask: int, v: tuple[float, float, float], yaw_rad: float) -> None:
+        self._setpoint = (mask, v, yaw_rad)
+        self._send_target(mask, v, yaw_rad)
         if self._sp_thread is None:
             self._sp_stop.clear()
             self._sp_thread = threading.Thread(target=self._setpoint_loop, name="px4-api-sp", daemon=True)
@@ -312,7 +341,7 @@ class Px4ApiLink:
         while not self._sp_stop.wait(period):
             sp = self._setpoint
             if sp is not None:
-                self.send_setpoint_ned(*sp)
+                self._send_target(*sp)
 
     def stop_setpoints(self) -> None:
         self._sp_stop.set()

@@ -43,7 +43,7 @@ def _sitl_or_skip() -> Path:
 @pytest.fixture(scope="module")
 def px4(tmp_path_factory):
     sitl = _sitl_or_skip()
-    sim = Px4Sih(sitl, log_dir=tmp_path_factory.mktemp("px4"), ready_timeout_s=60.0)
+    sim = Px4Sih(sitl, params={"MIS_TAKEOFF_ALT": 2.0}, log_dir=tmp_path_factory.mktemp("px4"), ready_timeout_s=60.0)
     sim.start()
     try:
         yield sim
@@ -61,16 +61,28 @@ def test_px4_starts_and_reports_ready(px4):
         assert link.armed() is False
         assert link.mode() == "AUTO.LOITER"
         assert link.landed_state() == "ON_GROUND"
+        assert link.param_float("MIS_TAKEOFF_ALT") == pytest.approx(2.0)  # the start-up override (default 2.5)
+
+
+def _cpu_times() -> np.ndarray:
+    return np.array(Path("/proc/stat").read_text().splitlines()[0].split()[1:9], float)
 
 
 @pytest.mark.px4
 def test_truth_arrives_at_25_hz(px4):
-    n0 = len(px4.truth)
-    time.sleep(2.0)
+    n0, c0 = len(px4.truth), _cpu_times()
+    time.sleep(3.0)
+    d = _cpu_times() - c0  # user nice system idle iowait irq softirq steal
+    idle, steal = (d[3] + d[4]) / d.sum(), d[7] / d.sum()
     a = px4.truth_arrays()
     t = a["t_mono"][n0:]
     rate_hz = (len(t) - 1) / (t[-1] - t[0])
-    assert 20.0 < rate_hz < 30.0, f"truth rate {rate_hz:.1f} Hz, expected about 25"
+    # PX4 SITL runs its links late when it gets no CPU (a saturated machine, or the host stealing it):
+    # 25 Hz is then out of reach and only a live stream is required
+    starved = idle < 0.2 or steal > 0.05
+    low = 5.0 if starved else 20.0
+    assert low < rate_hz < 30.0, (f"truth rate {rate_hz:.1f} Hz, expected about 25 (CPU idle {idle:.0%}, steal "
+                                  f"{steal:.0%} in the window)")
     assert np.all(np.isfinite(a["pos_enu_m"])) and np.all(np.isfinite(a["quat_wxyz"]))
     assert np.allclose(np.linalg.norm(a["quat_wxyz"], axis=1), 1.0, atol=1e-3)
     assert np.abs(a["pos_enu_m"][n0:]).max() < 0.05  # on the ground, where it started

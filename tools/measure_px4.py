@@ -141,13 +141,13 @@ def _lag_to_heartbeat(link: Px4ApiLink, ack: CommandAck, pred: Any) -> float | N
 def _offboard_trial(link: Px4ApiLink, rng: np.random.Generator, n_setpoints: int, wait_before_s: float, *,
                     armed: bool, settle_s: float = 1.0) -> dict[str, Any]:
     """Armed (``settle_s`` after the arm ACK) or disarmed: n setpoints at 20 Hz, a ``wait_before_s`` pause,
-    DO_SET_MODE OFFBOARD; armed, the 20 Hz stream then goes on for 1.2 s (as MAVSDK's does). The setpoint
-    is 0.5 m below the current estimate, so the vehicle stays on the ground. Records every ACK, the mode in
+    DO_SET_MODE OFFBOARD; armed, the 20 Hz stream then goes on for 1.2 s (as MAVSDK's does). The setpoints
+    are velocity setpoints 0.5 m/s down (offboardCheck.cpp treats every setpoint kind alike), so the vehicle
+    stays on the ground whatever the height estimate does; should it lift off anyway, it is landed and
+    waited for (``lifted_off``). Records every ACK, the mode in
     the next two heartbeats, the ACK -> heartbeat lags; then back to AUTO.LOITER, disarmed. Random pauses
     (0-1 s) keep the commands out of step with PX4's 1 Hz heartbeat."""
     time.sleep(1.2 + rng.uniform(0.0, 1.0))  # > COM_OF_LOSS_T (1 s): the previous trial's setpoints are stale
-    n, e, d = link.local_position_ned() or (0.0, 0.0, 0.0)
-    d += 0.5
     out: dict[str, Any] = {"armed": armed, "settle_after_arm_s": settle_s if armed else None,
                            "setpoints_before": n_setpoints, "wait_after_last_setpoint_s": wait_before_s}
     if armed:
@@ -159,12 +159,12 @@ def _offboard_trial(link: Px4ApiLink, rng: np.random.Generator, n_setpoints: int
     for i in range(n_setpoints):
         if i:
             time.sleep(0.05)
-        link.send_setpoint_ned(n, e, d, 0.0)
+        link.send_velocity_ned(0.0, 0.0, 0.5, 0.0)
         t_last = time.monotonic()
     time.sleep(max(0.0, t_last + wait_before_s - time.monotonic()))
     mode = link.set_mode("OFFBOARD")
     if armed and n_setpoints:
-        link.set_position_ned(n, e, d, 0.0)
+        link.set_velocity_ned(0.0, 0.0, 0.5, 0.0)
     out["acks"] = _acks(mode)
     out["ack"] = out["acks"][-1]
     out["ack_latency_s"] = [round(t - mode.t_send, 4) for t in mode.times]
@@ -182,6 +182,11 @@ def _offboard_trial(link: Px4ApiLink, rng: np.random.Generator, n_setpoints: int
         disarm = link.arm(False)
         out["disarm_acks"] = _acks(disarm)
         out["disarm_ack_to_disarmed_heartbeat_s"] = _lag_to_heartbeat(link, disarm, lambda h: not h[1] & 128)
+        out["lifted_off"] = disarm.result != 0 or link.landed_state() != "ON_GROUND"
+        if out["lifted_off"]:
+            out["land_acks"] = _acks(link.land())
+            out["landed_and_disarmed"] = link.wait_for(lambda: link.armed() is False, 25.0)
+            link.set_mode("AUTO.LOITER")
     link.wait_for(lambda: link.mode() == "AUTO.LOITER" and not link.armed(), 2.5)
     out["final"] = {"mode": link.mode(), "armed": link.armed(), "landed_state": link.landed_state()}
     return out
@@ -282,6 +287,22 @@ def run_pymavlink(log_dir: Path, sitl: Path) -> dict[str, Any]:
         link.set_position_ned(pos[0] + 1.0, pos[1], pos[2] - CLIMB_M, 90.0)
         time.sleep(6.0)
         flight["mode_in_flight"] = link.mode()
+        # offboard loss in the air: the stream stops for 3 s (COM_OF_LOSS_T 1 s), then OFFBOARD again
+        t_loss = time.monotonic()
+        link.stop_setpoints()
+        time.sleep(3.0)
+        names = event_names(sitl)
+        flight["offboard_loss"] = {
+            "heartbeats_after_stream_stop": [{"t_s": round(h[0] - t_loss, 2), "mode": px4_mode_name(h[2]),
+                                              "system_status": h[3]} for h in link.rec.heartbeats if h[0] > t_loss],
+            "statustext": [{"t_s": round(t - t_loss, 2), "text": x} for t, _, x in link.rec.statustext if t > t_loss],
+            "events": [{"t_s": round(e.t_mono - t_loss, 2), "id": f"0x{e.id:08x}", "name": names.get(e.id)}
+                       for e in link.rec.events if e.t_mono > t_loss],
+            "truth_height_drop_m": None}
+        link.set_position_ned(pos[0] + 1.0, pos[1], pos[2] - CLIMB_M, 90.0)
+        flight["offboard_loss"]["reentry_acks"] = _acks(link.set_mode("OFFBOARD"))
+        time.sleep(2.0)
+        flight["offboard_loss"]["mode_after_reentry"] = link.mode()
         t_land = time.monotonic()
         flight["land_acks"] = _acks(link.land())
         link.stop_setpoints()
@@ -303,6 +324,12 @@ def run_pymavlink(log_dir: Path, sitl: Path) -> dict[str, Any]:
         out["heartbeat_interval_flight_s"] = _hb_intervals(link.rec.heartbeats, t_arm, t_disarm)
         out["heartbeat_interval_all_s"] = _hb_intervals(link.rec.heartbeats, 0.0, t_end)
         out["odometry"] = _analyse_odometry(link, t_fly0, t_land)
+        seen: dict[tuple[str, int, int], int] = {}
+        for h in link.rec.heartbeats:
+            key = (px4_mode_name(h[2]), h[1], h[3])
+            seen[key] = seen.get(key, 0) + 1
+        out["heartbeat_kinds"] = [{"mode": k[0], "base_mode": k[1], "armed": bool(k[1] & 128), "system_status": k[2],
+                                   "count": c} for k, c in seen.items()]
         names = event_names(sitl)
         out["events"] = [e.as_dict() | {"t_after_arm_s": round(e.t_mono - t_arm, 2), "name": names.get(e.id)}
                          for e in link.rec.events]
@@ -339,6 +366,11 @@ def run_pymavlink(log_dir: Path, sitl: Path) -> dict[str, Any]:
     up = truth["pos_enu_m"][:, 2]
     out["truth_flight"] = {"max_height_m": round(float(up.max()), 3), "final_height_m": round(float(up[-1]), 3),
                            "est_max_height_m": round(float(-(lp_all[:, 4] - offset[2]).min()), 3)}
+    tl = truth["t_mono"]
+    loss = (tl >= t_loss) & (tl < t_loss + 3.0)
+    if loss.any():
+        z = truth["pos_enu_m"][loss, 2]
+        out["flight"]["offboard_loss"]["truth_height_drop_m"] = round(float(z[0] - z.min()), 3)
     out["ulogs"] = [p.name for p in px4.ulogs]
     return out
 
@@ -371,6 +403,9 @@ async def _mavsdk_example(result: dict[str, Any]) -> None:
         await off.set_position_ned(PositionNedYaw(0.0, 0.0, -CLIMB_M, 0.0))
         await asyncio.sleep(8.0)
         result["flight_mode_in_air"] = _name(await tel.flight_mode())
+        pv = await tel.position_velocity_ned()
+        result["estimate_height_end_of_hover_m"] = round(-float(pv.position.down_m), 3)
+        result["t_end_of_hover_mono"] = time.monotonic()
         await act.land()
         end = asyncio.get_running_loop().time() + 25.0
         while await tel.armed() and asyncio.get_running_loop().time() < end:
@@ -391,6 +426,9 @@ def run_mavsdk(log_dir: Path, sitl: Path) -> dict[str, Any]:
     truth = px4.truth_arrays()
     up = truth["pos_enu_m"][:, 2]
     out["truth_max_height_m"] = round(float(up.max()), 3)
+    t_hover = out.pop("t_end_of_hover_mono", None)
+    if t_hover is not None:
+        out["truth_height_end_of_hover_m"] = round(float(np.interp(t_hover, truth["t_mono"], up)), 3)
     out["truth_final_height_m"] = round(float(up[-1]), 3)
     out["ulogs"] = [p.name for p in px4.ulogs]
     return out
@@ -415,7 +453,8 @@ def _fmt(v: Any) -> str:
 
 
 def _trial_cell(t: dict[str, Any]) -> str:
-    return f"{' then '.join(t['acks'])} ({', '.join(t['mode_next_heartbeats'])})"
+    lifted = " [lifted off]" if t.get("lifted_off") else ""
+    return f"{' then '.join(t['acks'])} ({', '.join(t['mode_next_heartbeats'])}){lifted}"
 
 
 def markdown(doc: dict[str, Any]) -> str:
@@ -451,6 +490,8 @@ def markdown(doc: dict[str, Any]) -> str:
               row("MAVSDK example (MAVSDK 4.x) offboard.start", lambda r: r["mavsdk"].get("offboard_start")),
               row("MAVSDK example: truth max / final height (m)",
                   lambda r: f"{r['mavsdk']['truth_max_height_m']} / {r['mavsdk']['truth_final_height_m']}"),
+              row("MAVSDK example: estimate / truth height at the end of the 8 s hover (m)", lambda r: "{} / {}".format(
+                  r["mavsdk"]["estimate_height_end_of_hover_m"], r["mavsdk"]["truth_height_end_of_hover_m"])),
               row("same sequence by pymavlink: OFFBOARD ACKs", lambda r: " then ".join(
                   a(r)["flight"]["offboard_acks_example_pattern"])),
               row("arm ACK -> armed heartbeat lag (s)", lambda r: a(r)["arm"]["armed_heartbeat_lag_after_ack_s"]),
@@ -458,6 +499,16 @@ def markdown(doc: dict[str, Any]) -> str:
                   f"{x['state']}@{x['t_after_arm_s']}" for x in a(r)["flight"]["landed_state_sequence"])),
               row("heartbeat mode after disarm", lambda r: ", ".join(sorted({
                   f"{h['mode']} (base {h['base_mode']})" for h in a(r)["flight"]["heartbeat_after_disarm"]}))),
+              row("heartbeat (mode, base_mode, system_status) seen", lambda r: "; ".join(
+                  f"{h['mode']} {h['base_mode']} {h['system_status']}" for h in a(r)["heartbeat_kinds"])),
+              row("offboard loss in the air: heartbeat modes over 3 s", lambda r: ", ".join(
+                  f"{h['mode']}@{h['t_s']}" for h in a(r)["flight"]["offboard_loss"]["heartbeats_after_stream_stop"])),
+              row("offboard loss: events", lambda r: "; ".join(
+                  f"{e['t_s']} s {e['name'].split(':')[0] if e['name'] else e['id']}"
+                  for e in a(r)["flight"]["offboard_loss"]["events"])),
+              row("offboard loss: OFFBOARD again (ACKs), mode 2 s later", lambda r: "{} -> {}".format(
+                  " then ".join(a(r)["flight"]["offboard_loss"]["reentry_acks"]),
+                  a(r)["flight"]["offboard_loss"]["mode_after_reentry"])),
               row("ODOMETRY frame_id / child_frame_id", lambda r: f"{a(r)['odometry']['frame_id']} / "
                                                                   f"{a(r)['odometry']['child_frame_id']}"),
               row("ODOMETRY velocity frame (rms vs NED / vs body)", lambda r: "{} ({} / {})".format(
@@ -504,8 +555,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "tools/results/px4_sitl")
     ap.add_argument("--logs", type=Path, default=Path("/tmp/measure_px4"), help="PX4 logs, truth, .ulg")
     ap.add_argument("--no-mavsdk", action="store_true", help="skip run B (MAVSDK 4.x)")
+    ap.add_argument("--md-only", action="store_true", help="rewrite behaviour.md from --out's behaviour.json")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.md_only:
+        (args.out / "behaviour.md").write_text(markdown(json.loads((args.out / "behaviour.json").read_text())))
+        return 0
     sitl = px4_sitl_dir()
     doc: dict[str, Any] = {"schema": "flightstack.px4_behaviour/1", "metadata": metadata(sitl), "runs": []}
     for i in range(args.runs):
