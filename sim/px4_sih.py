@@ -16,7 +16,7 @@ Truth frames (as the kit's ``truth.py``, then converted to the project's frames 
 :mod:`flightstack.link.frames`): position from lat/lon/alt by PX4's azimuthal-equidistant projection about
 the first sample, so ``pos_enu_m`` is metres from the true start (x east, y north, z up); ``vel_enu_mps``;
 ``quat_wxyz`` body FLU -> world ENU. ``t`` is ``time.time()`` at reception, ``t_mono`` ``time.monotonic()``,
-``t_usec`` PX4's own clock (the same clock as ``time_boot_ms`` on the MAVLink links).
+``t_usec`` the message's ``time_usec`` (0 in this PX4 build: align with other streams by reception time).
 
 Needs the kit's build: ``PX4_SITL_DIR`` (or ``sitl_dir=``) pointing at the WORKDIR of
 ``shared/px4-sitl/build.sh`` (it holds ``PX4/build/px4_sitl_default/bin/px4``).

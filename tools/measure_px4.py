@@ -245,7 +245,26 @@ def event_names(sitl: Path) -> dict[int, str]:
             for eid, e in g.get("events", {}).items()}
 
 
-def run_pymavlink(log_dir: Path, sitl: Path) -> dict[str, Any]:
+def _error_dynamics(t: np.ndarray, e: np.ndarray) -> dict[str, Any]:
+    """For an estimate-error series (per axis): the std of its 1 s increments (a random walk's rate) and the
+    lag where its autocorrelation (mean removed) first drops below 1/e."""
+    if len(t) < 20 or t[-1] - t[0] < 4.0:
+        return {}
+    tg = np.arange(t[0], t[-1], 0.1)
+    out: dict[str, Any] = {}
+    for i, ax in enumerate(("north", "east", "down")):
+        x = np.interp(tg, t, e[:, i])
+        inc = x[10:] - x[:-10]
+        xc = x - x.mean()
+        ac = np.correlate(xc, xc, "full")[len(xc) - 1:]
+        ac = ac / ac[0] if ac[0] > 0 else ac
+        below = np.nonzero(ac < math.exp(-1.0))[0]
+        out[ax] = {"increment_std_1s_m": round(float(inc.std()), 4),
+                   "autocorr_1e_s": round(float(below[0] * 0.1), 1) if below.size else None}
+    return out
+
+
+def run_pymavlink(log_dir: Path, sitl: Path, series_path: Path | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {}
     with Px4Sih(sitl, log_dir=log_dir) as px4, Px4ApiLink() as link:
         out["ready_after_s"] = round(px4.ready_after_s or math.nan, 2)
@@ -362,7 +381,18 @@ def run_pymavlink(log_dir: Path, sitl: Path) -> dict[str, Any]:
         "minus_preflight_offset": {a: _err_stats(err0[:, i]) for i, a in enumerate(axes)} | {
             "horizontal": _err_stats(np.hypot(err0[:, 0], err0[:, 1]))},
         "height_error_up_m": _err_stats(-err[:, 2]),
+        "dynamics_in_flight": _error_dynamics(lp_all[sel, 0], err),
     }
+    # at rest before the trials (disarmed, on the ground): the estimate's wander and its error's dynamics
+    err_idle = lp_idle[:, 2:5] - ned_idle
+    out["estimate_at_rest_m"] = {"std": [round(float(v), 4) for v in lp_idle[:, 2:5].std(axis=0)],
+                                 "peak_to_peak": [round(float(v), 4) for v in np.ptp(lp_idle[:, 2:5], axis=0)],
+                                 "dynamics": _error_dynamics(lp_idle[:, 0], err_idle)}
+    if series_path is not None:
+        series_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(series_path, "wb") as f:
+            np.savez_compressed(f, t_s=lp_all[:, 0] - t_arm, est_ned_m=lp_all[:, 2:5], truth_ned_m=ned,
+                                in_air=sel, preflight_offset_ned_m=offset)
     up = truth["pos_enu_m"][:, 2]
     out["truth_flight"] = {"max_height_m": round(float(up.max()), 3), "final_height_m": round(float(up[-1]), 3),
                            "est_max_height_m": round(float(-(lp_all[:, 4] - offset[2]).min()), 3)}
@@ -519,11 +549,23 @@ def markdown(doc: dict[str, Any]) -> str:
                                                                           f"{a(r)['truth_flight']['est_max_height_m']}"),
               row("EVENT messages (count, distinct ids)", lambda r: f"{len(a(r)['events'])}, "
                                                                     f"{len({e['id'] for e in a(r)['events']})}"),
-              "", "## Estimate error in flight (LOCAL_POSITION_NED - SIH truth, m)", "", hdr, sep]
+              "", "## Estimate error in flight (LOCAL_POSITION_NED - SIH truth, m)", "",
+              "Aligned by reception time (SIH's HIL_STATE_QUATERNION carries time_usec 0 in this build). "
+              "`minus_preflight_offset`: the error less the local-origin offset measured at rest before arming. "
+              "Series: `estimate_vs_truth_run<N>.npz`.", "", hdr, sep]
     for kind in ("raw", "minus_preflight_offset"):
         for ax in ("north", "east", "down", "horizontal"):
             lines.append(row(f"{kind} {ax}: mean / p95 abs / max abs", lambda r, k=kind, x=ax: "{mean} / {p95_abs} / "
                              "{max_abs}".format(**a(r)["estimate_error_in_flight_m"][k][x])))
+    for ax in ("north", "east", "down"):
+        lines.append(row(f"{ax}: 1 s increment std (m) / autocorrelation 1/e time (s), in flight",
+                         lambda r, x=ax: "{increment_std_1s_m} / {autocorr_1e_s}".format(
+                             **a(r)["estimate_error_in_flight_m"]["dynamics_in_flight"][x])))
+        lines.append(row(f"{ax}: 1 s increment std (m) / autocorrelation 1/e time (s), at rest",
+                         lambda r, x=ax: "{increment_std_1s_m} / {autocorr_1e_s}".format(
+                             **a(r)["estimate_at_rest_m"]["dynamics"][x])))
+    lines.append(row("estimate at rest: peak-to-peak N/E/D over 10 s (m)", lambda r: a(r)["estimate_at_rest_m"][
+        "peak_to_peak"]))
     lines += ["", "## OFFBOARD entry on the ground: setpoints (20 Hz) right before DO_SET_MODE", "",
               "The COMMAND_ACKs in arrival order, then the mode in the next two heartbeats (armed: the 20 Hz stream "
               "goes on after the command when there was one before it).", "", hdr, sep]
@@ -565,7 +607,9 @@ def main(argv: list[str] | None = None) -> int:
     doc: dict[str, Any] = {"schema": "flightstack.px4_behaviour/1", "metadata": metadata(sitl), "runs": []}
     for i in range(args.runs):
         c0, t0 = _cpu_times(), time.monotonic()
-        run: dict[str, Any] = {"pymavlink": run_pymavlink(args.logs / f"run{i + 1}_pymavlink", sitl)}
+        series = args.out / f"estimate_vs_truth_run{i + 1}.npz"
+        run: dict[str, Any] = {"pymavlink": run_pymavlink(args.logs / f"run{i + 1}_pymavlink", sitl, series)}
+        run["estimate_series"] = series.name
         if not args.no_mavsdk:
             run["mavsdk"] = run_mavsdk(args.logs / f"run{i + 1}_mavsdk", sitl)
         run["cpu"] = _cpu_share(c0, _cpu_times())
