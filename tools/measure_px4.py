@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import platform
+import signal
 import subprocess
 import sys
 import time
@@ -603,6 +604,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.md_only:
         (args.out / "behaviour.md").write_text(markdown(json.loads((args.out / "behaviour.json").read_text())))
         return 0
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind: Px4Sih stops PX4 on the way out
     sitl = px4_sitl_dir()
     doc: dict[str, Any] = {"schema": "flightstack.px4_behaviour/1", "metadata": metadata(sitl), "runs": []}
     for i in range(args.runs):
