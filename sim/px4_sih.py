@@ -394,16 +394,24 @@ class Px4Sih:
             self._log_file.close()
             self._log_file = None
         self.truth.stop()
-        if len(self.truth):
-            self.save_truth(self.log_dir / "truth.npz")
-        if self._root is not None:
+        try:
+            if len(self.truth):
+                self.save_truth(self.log_dir / "truth.npz")
+        finally:
+            self._collect_and_clean()
+
+    def _collect_and_clean(self) -> None:
+        if self._root is None:
+            return
+        try:
             for f in sorted(self._root.glob("log/*/*.ulg")):
                 dst = self.log_dir / f.name
                 shutil.copy2(f, dst)
                 self.ulogs.append(dst)
+        finally:
             shutil.rmtree(self._root, ignore_errors=True)
             self._root = None
-            logger.info("px4 .ulg files: %s", [str(p) for p in self.ulogs] or "none (PX4 logs only while armed)")
+        logger.info("px4 .ulg files: %s", [str(p) for p in self.ulogs] or "none (PX4 logs only while armed)")
 
     def _signal_group(self, sig: int) -> None:
         if self.pgid is None:

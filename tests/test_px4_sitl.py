@@ -96,8 +96,10 @@ def test_offboard_takeoff_with_the_mavsdk_example_pattern_climbs_and_lands(px4):
     MAVSDK's examples/offboard_position_ned.py does); climb 1.5 m; land; judged on SIH's truth."""
     with Px4ApiLink() as link:
         assert link.wait_for(lambda: link.local_position_ned() is not None and bool(link.rec.heartbeats), 5.0)
-        ack = link.arm()
-        assert ack.result == 0, f"arm: COMMAND_ACK results {ack.results}"
+        end = time.monotonic() + 10.0  # a starved SITL can fail a preflight check for a while (sensor timeouts)
+        while (ack := link.arm()).result != 0 and time.monotonic() < end:
+            time.sleep(1.0)
+        assert ack.result == 0, f"arm: COMMAND_ACK results {ack.results}; PX4 said {link.rec.statustext[-3:]}"
         n, e, d = link.local_position_ned()
         link.set_position_ned(n, e, d, 0.0)
         ack = link.set_mode("OFFBOARD")  # PX4 ACKs twice: the MAVLink receiver's, then commander's verdict

@@ -42,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from sim import px4_stats  # noqa: E402
 from sim.px4_link import LANDED_STATE, CommandAck, Px4ApiLink, px4_mode_name  # noqa: E402
 from sim.px4_sih import Px4Sih, px4_sitl_dir  # noqa: E402
 
@@ -89,36 +90,6 @@ def metadata(sitl: Path) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- statistics
-def _stats(x: np.ndarray) -> dict[str, float | int | None]:
-    x = np.asarray(x, float)
-    if x.size == 0:
-        return {"n": 0, "median": None, "p95": None, "max": None}
-    return {"n": int(x.size), "median": round(float(np.median(x)), 4), "p95": round(float(np.percentile(x, 95)), 4),
-            "max": round(float(x.max()), 4), "min": round(float(x.min()), 4)}
-
-
-def _err_stats(e: np.ndarray) -> dict[str, float | None]:
-    e = np.asarray(e, float)
-    if e.size == 0:
-        return {"n": 0}
-    a = np.abs(e)
-    return {"n": int(e.size), "mean": round(float(e.mean()), 3), "mean_abs": round(float(a.mean()), 3),
-            "p95_abs": round(float(np.percentile(a, 95)), 3), "max_abs": round(float(a.max()), 3)}
-
-
-def _rates(times: dict[str, list[float]], t0: float, t1: float) -> dict[str, float]:
-    dur = max(t1 - t0, 1e-6)
-    out = {k: round(sum(1 for t in v if t0 <= t < t1) / dur, 2) for k, v in times.items()}
-    out = {k: v for k, v in sorted(out.items(), key=lambda kv: -kv[1]) if v > 0}
-    out["_total"] = round(sum(out.values()), 1)
-    return out
-
-
-def _hb_intervals(hb: list[tuple[float, int, int, int]], t0: float, t1: float) -> dict[str, Any]:
-    t = np.array([h[0] for h in hb if t0 <= h[0] < t1])
-    return _stats(np.diff(t)) if t.size > 1 else _stats(np.zeros(0))
-
-
 # ---------------------------------------------------------------------- run A: pymavlink
 def _next_heartbeats(link: Px4ApiLink, after: float, n: int = 2, timeout_s: float = 2.5) -> list[tuple]:
     link.wait_for(lambda: sum(1 for h in link.rec.heartbeats if h[0] > after) >= n, timeout_s)
@@ -193,78 +164,6 @@ def _offboard_trial(link: Px4ApiLink, rng: np.random.Generator, n_setpoints: int
     return out
 
 
-def _align_truth(truth: dict[str, np.ndarray], lp: np.ndarray) -> tuple[np.ndarray, str, float]:
-    """Truth NED interpolated at the LOCAL_POSITION_NED samples: by PX4 time when both streams share it."""
-    tt_px4, tt_rx = truth["t_usec"] * 1e-6, truth["t_mono"]
-    lp_px4, lp_rx = lp[:, 1] * 1e-3, lp[:, 0]
-    off_truth = float(np.median(tt_rx - tt_px4))
-    off_lp = float(np.median(lp_rx - lp_px4))
-    same_clock = abs(off_truth - off_lp) < 0.05
-    t_est = lp_px4 if same_clock else lp_rx
-    t_tru = tt_px4 if same_clock else tt_rx
-    ned = np.column_stack([np.interp(t_est, t_tru, truth["pos_ned_m"][:, i]) for i in range(3)])
-    return ned, ("px4_time" if same_clock else "receive_time"), round(off_lp - off_truth, 4)
-
-
-def _analyse_odometry(link: Px4ApiLink, t0: float, t1: float) -> dict[str, Any]:
-    """ODOMETRY's frames, and whether its velocity matches LOCAL_POSITION_NED's (NED) or that rotated into
-    the body (FRD) by ODOMETRY's own attitude, over samples moving > 0.2 m/s horizontally."""
-    od = np.array([o for o in link.rec.odometry if t0 <= o[0] < t1], float)
-    lp = np.array([p for p in link.rec.local_position if t0 <= p[0] < t1], float)
-    if len(od) < 10 or len(lp) < 10:
-        return {"n": len(od)}
-    v_od = od[:, 11:14]
-    v_lp = np.column_stack([np.interp(od[:, 0], lp[:, 0], lp[:, 5 + i]) for i in range(3)])
-    w, x, y, z = od[:, 7:11].T  # body FRD -> NED
-    rot = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                    np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                    np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
-    v_lp_body = np.einsum("nji,nj->ni", rot, v_lp)  # R^T v
-    moving = np.linalg.norm(v_lp[:, :2], axis=1) > 0.2
-    yaw = np.degrees(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-    sel = moving if moving.sum() >= 5 else np.ones(len(od), bool)
-    rms_ned = float(np.sqrt(np.mean(np.sum((v_od - v_lp) ** 2, axis=1)[sel])))
-    rms_body = float(np.sqrt(np.mean(np.sum((v_od - v_lp_body) ** 2, axis=1)[sel])))
-    return {"n": len(od), "frame_id": sorted({int(v) for v in od[:, 2]}),
-            "child_frame_id": sorted({int(v) for v in od[:, 3]}),
-            "samples_compared": int(sel.sum()), "yaw_ned_deg_range": [round(float(yaw[sel].min()), 1),
-                                                                      round(float(yaw[sel].max()), 1)],
-            "vel_rms_diff_vs_local_position_ned_mps": round(rms_ned, 4),
-            "vel_rms_diff_vs_body_frd_mps": round(rms_body, 4),
-            "velocity_frame": "NED" if rms_ned < rms_body else "body FRD"}
-
-
-def event_names(sitl: Path) -> dict[int, str]:
-    """Event id -> "namespace/name: message" from the PX4 build's events/all_events.json (if there)."""
-    path = sitl / "PX4/build/px4_sitl_default/events/all_events.json"
-    try:
-        comps = json.loads(path.read_text())["components"]
-    except (OSError, ValueError, KeyError):
-        return {}
-    return {(int(cid) << 24) | int(eid): f"{ns}/{e.get('name')}: {e.get('message', '')}"
-            for cid, c in comps.items() for ns, g in c.get("event_groups", {}).items()
-            for eid, e in g.get("events", {}).items()}
-
-
-def _error_dynamics(t: np.ndarray, e: np.ndarray) -> dict[str, Any]:
-    """For an estimate-error series (per axis): the std of its 1 s increments (a random walk's rate) and the
-    lag where its autocorrelation (mean removed) first drops below 1/e."""
-    if len(t) < 20 or t[-1] - t[0] < 4.0:
-        return {}
-    tg = np.arange(t[0], t[-1], 0.1)
-    out: dict[str, Any] = {}
-    for i, ax in enumerate(("north", "east", "down")):
-        x = np.interp(tg, t, e[:, i])
-        inc = x[10:] - x[:-10]
-        xc = x - x.mean()
-        ac = np.correlate(xc, xc, "full")[len(xc) - 1:]
-        ac = ac / ac[0] if ac[0] > 0 else ac
-        below = np.nonzero(ac < math.exp(-1.0))[0]
-        out[ax] = {"increment_std_1s_m": round(float(inc.std()), 4),
-                   "autocorr_1e_s": round(float(below[0] * 0.1), 1) if below.size else None}
-    return out
-
-
 def run_pymavlink(log_dir: Path, sitl: Path, series_path: Path | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {}
     with Px4Sih(sitl, log_dir=log_dir) as px4, Px4ApiLink() as link:
@@ -311,7 +210,7 @@ def run_pymavlink(log_dir: Path, sitl: Path, series_path: Path | None = None) ->
         t_loss = time.monotonic()
         link.stop_setpoints()
         time.sleep(3.0)
-        names = event_names(sitl)
+        names = px4_stats.event_names(sitl)
         flight["offboard_loss"] = {
             "heartbeats_after_stream_stop": [{"t_s": round(h[0] - t_loss, 2), "mode": px4_mode_name(h[2]),
                                               "system_status": h[3]} for h in link.rec.heartbeats if h[0] > t_loss],
@@ -338,19 +237,19 @@ def run_pymavlink(log_dir: Path, sitl: Path, series_path: Path | None = None) ->
         flight["landed_state_sequence"] = [{"t_after_arm_s": round(t - t_arm, 2), "state": LANDED_STATE.get(s, s)}
                                            for t, s in link.rec.landed if t >= t_arm - 0.5]
         out["flight"] = flight
-        out["rates_idle_hz"] = _rates(link.rec.times, t_idle0, t_idle1)
-        out["rates_flight_hz"] = _rates(link.rec.times, t_fly0, t_land)
-        out["heartbeat_interval_idle_s"] = _hb_intervals(link.rec.heartbeats, t_idle0, t_arm)
-        out["heartbeat_interval_flight_s"] = _hb_intervals(link.rec.heartbeats, t_arm, t_disarm)
-        out["heartbeat_interval_all_s"] = _hb_intervals(link.rec.heartbeats, 0.0, t_end)
-        out["odometry"] = _analyse_odometry(link, t_fly0, t_land)
+        out["rates_idle_hz"] = px4_stats.rates(link.rec.times, t_idle0, t_idle1)
+        out["rates_flight_hz"] = px4_stats.rates(link.rec.times, t_fly0, t_land)
+        out["heartbeat_interval_idle_s"] = px4_stats.hb_intervals(link.rec.heartbeats, t_idle0, t_arm)
+        out["heartbeat_interval_flight_s"] = px4_stats.hb_intervals(link.rec.heartbeats, t_arm, t_disarm)
+        out["heartbeat_interval_all_s"] = px4_stats.hb_intervals(link.rec.heartbeats, 0.0, t_end)
+        out["odometry"] = px4_stats.analyse_odometry(link.rec.odometry, link.rec.local_position, t_fly0, t_land)
         seen: dict[tuple[str, int, int], int] = {}
         for h in link.rec.heartbeats:
             key = (px4_mode_name(h[2]), h[1], h[3])
             seen[key] = seen.get(key, 0) + 1
         out["heartbeat_kinds"] = [{"mode": k[0], "base_mode": k[1], "armed": bool(k[1] & 128), "system_status": k[2],
                                    "count": c} for k, c in seen.items()]
-        names = event_names(sitl)
+        names = px4_stats.event_names(sitl)
         out["events"] = [e.as_dict() | {"t_after_arm_s": round(e.t_mono - t_arm, 2), "name": names.get(e.id)}
                          for e in link.rec.events]
         ids = [e.id for e in link.rec.events]
@@ -361,12 +260,12 @@ def run_pymavlink(log_dir: Path, sitl: Path, series_path: Path | None = None) ->
     truth = px4.truth_arrays()
     out["truth_rate_hz"] = round((len(truth["t"]) - 1) / max(truth["t"][-1] - truth["t"][0], 1e-6), 2)
     # local origin vs the true start (vehicle at rest, disarmed): LOCAL_POSITION_NED minus truth (0 at start)
-    ned_idle, how, clock_off = _align_truth(truth, lp_idle)
+    ned_idle, how, clock_off = px4_stats.align_truth(truth, lp_idle)
     offset = lp_idle[:, 2:5].mean(axis=0) - ned_idle.mean(axis=0)
     out["local_origin_offset_vs_true_start_ned_m"] = [round(float(v), 3) for v in offset]
     out["local_origin_offset_horizontal_m"] = round(float(np.hypot(offset[0], offset[1])), 3)
     # estimate error in flight (landed state IN_AIR), raw and with the pre-flight offset removed
-    ned, how, clock_off = _align_truth(truth, lp_all)
+    ned, how, clock_off = px4_stats.align_truth(truth, lp_all)
     ls = link.rec.landed
     t_air0 = next((t for t, s in ls if s == 2), t_fly0)
     t_air1 = next((t for t, s in ls if t > t_air0 and s in (1, 4)), t_land)
@@ -377,18 +276,18 @@ def run_pymavlink(log_dir: Path, sitl: Path, series_path: Path | None = None) ->
     out["estimate_error_in_flight_m"] = {
         "alignment": how, "clock_offset_lpn_minus_truth_s": clock_off,
         "window_s": round(float(t_air1 - t_air0), 2),
-        "raw": {a: _err_stats(err[:, i]) for i, a in enumerate(axes)} | {
-            "horizontal": _err_stats(np.hypot(err[:, 0], err[:, 1]))},
-        "minus_preflight_offset": {a: _err_stats(err0[:, i]) for i, a in enumerate(axes)} | {
-            "horizontal": _err_stats(np.hypot(err0[:, 0], err0[:, 1]))},
-        "height_error_up_m": _err_stats(-err[:, 2]),
-        "dynamics_in_flight": _error_dynamics(lp_all[sel, 0], err),
+        "raw": {a: px4_stats.err_stats(err[:, i]) for i, a in enumerate(axes)} | {
+            "horizontal": px4_stats.err_stats(np.hypot(err[:, 0], err[:, 1]))},
+        "minus_preflight_offset": {a: px4_stats.err_stats(err0[:, i]) for i, a in enumerate(axes)} | {
+            "horizontal": px4_stats.err_stats(np.hypot(err0[:, 0], err0[:, 1]))},
+        "height_error_up_m": px4_stats.err_stats(-err[:, 2]),
+        "dynamics_in_flight": px4_stats.error_dynamics(lp_all[sel, 0], err),
     }
     # at rest before the trials (disarmed, on the ground): the estimate's wander and its error's dynamics
     err_idle = lp_idle[:, 2:5] - ned_idle
     out["estimate_at_rest_m"] = {"std": [round(float(v), 4) for v in lp_idle[:, 2:5].std(axis=0)],
                                  "peak_to_peak": [round(float(v), 4) for v in np.ptp(lp_idle[:, 2:5], axis=0)],
-                                 "dynamics": _error_dynamics(lp_idle[:, 0], err_idle)}
+                                 "dynamics": px4_stats.error_dynamics(lp_idle[:, 0], err_idle)}
     if series_path is not None:
         series_path.parent.mkdir(parents=True, exist_ok=True)
         with open(series_path, "wb") as f:
