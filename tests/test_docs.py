@@ -6,12 +6,15 @@
   folder inside the repository, and its ``#anchor`` (when the target is Markdown) to a heading there.
 - Every repository path written in backticks in README.md, DEVELOPERS.md and docs/*.md exists, and every dotted
   ``flightstack.`` / ``sim.`` name there imports (module, then attributes).
+- Every ``flightstack ...`` command line they show (in shell blocks, or inline with an option) parses with the
+  real command-line parser.
 """
 
 from __future__ import annotations
 
 import importlib
 import re
+import shlex
 from pathlib import Path
 
 import pytest
@@ -185,6 +188,34 @@ def test_mentioned_names_import(path: Path):
     assert not bad, f"{path.relative_to(ROOT)}: {bad}"
 
 
+def shown_commands(text: str) -> list[str]:
+    """``flightstack ...`` command lines in shell blocks, and inline ones that carry an option."""
+    out = []
+    for block in re.findall(r"^```(?:bash|sh)?\n(.*?)^```", text, flags=re.S | re.M):
+        for line in block.splitlines():
+            line = line.split(" #")[0].strip()
+            if line.startswith("flightstack "):
+                out.append(line)
+    for cmd in re.findall(r"`(flightstack [^`]+)`", _without_code_blocks(text)):
+        if " -" in cmd:
+            out.append(" ".join(cmd.split()))
+    return out
+
+
+@pytest.mark.parametrize("path", _mention_docs(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_shown_commands_parse(path: Path):
+    from flightstack.cli import build_parser
+
+    bad = []
+    for cmd in shown_commands(path.read_text(encoding="utf-8")):
+        try:
+            build_parser().parse_args(shlex.split(cmd)[1:])
+        except SystemExit as exc:
+            if exc.code not in (0, None):  # --help exits 0
+                bad.append(cmd)
+    assert not bad, f"{path.relative_to(ROOT)}: command lines the CLI rejects: {bad}"
+
+
 def test_allowlist_is_still_needed():
     """The allowlist is temporary: an entry whose file exists must go (the lead empties it at merge)."""
     present = sorted(rel for rel in MISSING_UNTIL_MERGE if (ROOT / rel).exists())
@@ -203,6 +234,16 @@ def test_link_checker_catches_dead_links(tmp_path: Path):
     )
     bad = dead_links(doc, root=tmp_path)
     assert [b.split(" ")[0] for b in bad] == ["missing.md", "../../outside.md", "b.md#no-such", "b.md#not-a-heading"]
+
+
+def test_command_checker_finds_commands():
+    text = "```bash\nflightstack sitl --seed 1   # comment\n```\nuse `flightstack fly --json` or `flightstack run`"
+    assert shown_commands(text) == ["flightstack sitl --seed 1", "flightstack fly --json"]
+    from flightstack.cli import build_parser
+
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["bench", "paper", "--compute-scale", "K"])  # what the check reports
+    assert exc.value.code == 2
 
 
 def test_path_and_name_checkers_catch_missing_ones():
