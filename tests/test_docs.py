@@ -27,26 +27,43 @@ README_MAX_CHARS = 8000
 # of them passes while it is missing here. THE LEAD REMOVES THIS LIST AT MERGE: once every entry exists,
 # test_allowlist_is_still_needed fails until the list is empty.
 MISSING_UNTIL_MERGE: dict[str, str] = {
-    # planners part: one supervisor for every optimizer; the removed options' records
+    # planners part: one supervisor for every optimizer, its fallback chain, the ADMM split; the removed options'
+    # records
     "flightstack/planners/supervisor.py": "planners",
-    "docs/decisions/removed-soft-state-bounds.md": "planners",
-    "docs/decisions/removed-relax-bounds-to-brake.md": "planners",
-    "docs/decisions/removed-truncate-unsafe-plans.md": "planners",
-    "docs/decisions/removed-stop-check.md": "planners",
-    "docs/decisions/removed-lemke-polish.md": "planners",
-    "docs/decisions/removed-state-prox.md": "planners",
+    "flightstack/planners/fallback.py": "planners",
+    "flightstack/planners/admm_config.py": "planners",
+    "flightstack/planners/admm_iteration.py": "planners",
+    "flightstack/planners/admm_warm_start.py": "planners",
+    "flightstack/planners/admm_escape.py": "planners",
+    "docs/decisions/proposed-defaults.md": "planners",
+    "docs/decisions/removed-soft_state_bounds.md": "planners",
+    "docs/decisions/removed-relax_bounds_to_brake.md": "planners",
+    "docs/decisions/removed-truncate_unsafe_plans.md": "planners",
+    "docs/decisions/removed-stop_check.md": "planners",
+    "docs/decisions/removed-lemke_polish.md": "planners",
+    "docs/decisions/removed-state_prox.md": "planners",
     # sitl part: the harness package and the one judge
     "flightstack/sitl": "sitl",
     "sim/judge.py": "sitl",
+    "sim/flight_result.py": "sitl",
     # onboard part: failsafes moved out of planners/, the one plan validator
     "flightstack/onboard/landing.py": "onboard",
     "flightstack/onboard/link_loss_guard.py": "onboard",
     "flightstack/plan_check.py": "onboard",
+    "flightstack/onboard/config_file.py": "onboard",
+    "flightstack/onboard/decision.py": "onboard",
+    "flightstack/onboard/braking.py": "onboard",
+    "flightstack/onboard/command_worker.py": "onboard",
+    "flightstack/onboard/obstacle_sources.py": "onboard",
+    "flightstack/onboard/publishers.py": "onboard",
+    "flightstack/onboard/summary.py": "onboard",
+    "sim/autopilot_config.py": "onboard",
 }
 # Dotted names the docs mention that live in those files (checked by import once they exist).
 MISSING_NAMES_UNTIL_MERGE = {"flightstack.plan_check", "flightstack.onboard.landing",
-                             "flightstack.onboard.link_loss_guard", "flightstack.planners.supervisor",
-                             "flightstack.sitl"}
+                             "flightstack.onboard.link_loss_guard", "flightstack.onboard.config_file",
+                             "flightstack.planners.supervisor", "flightstack.planners.fallback", "flightstack.sitl",
+                             "sim.judge"}
 
 
 def _docs() -> list[Path]:
