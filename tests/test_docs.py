@@ -1,6 +1,7 @@
 """The user documentation stays small, self-contained and free of dead links.
 
-- README.md is at most 8000 characters and names the two set-up commands.
+- README.md is at most 8000 characters, names the two set-up commands, has one results table linking
+  docs/results.md and at most 8 known limitations, each linking a doc.
 - No document points into ``../shared`` (design notes outside the repository that a user does not have).
 - Every relative Markdown link in README.md, DEVELOPERS.md, CHANGELOG.md and docs/**/*.md resolves to a file or
   folder inside the repository, and its ``#anchor`` (when the target is Markdown) to a heading there.
@@ -116,6 +117,22 @@ def test_readme_names_the_two_setup_commands():
     for cmd in ("make demo", "make test"):
         assert cmd in text, f"README.md does not name `{cmd}`"
     assert "Python >= 3.10" in text, "README.md must state the Python version pyproject.toml requires (>= 3.10)"
+
+
+def test_readme_limitations_are_few_and_linked():
+    text = README.read_text(encoding="utf-8")
+    section = text.split("## Known limitations", 1)[1].split("\n## ", 1)[0]
+    items = [line for line in section.splitlines() if line.startswith("- ")]
+    assert 1 <= len(items) <= 8, f"README.md: {len(items)} known limitations, at most 8 (details go to docs/)"
+    unlinked = [i for i in items if not re.search(r"\]\((?!https?:)[^)]+\)", i)]
+    assert not unlinked, f"README.md: limitations without a link to a doc: {unlinked}"
+
+
+def test_readme_has_one_results_table_linking_results_md():
+    text = README.read_text(encoding="utf-8")
+    section = text.split("## Results", 1)[1].split("\n## ", 1)[0]
+    assert "(docs/results.md)" in section
+    assert section.count("\n|---") == 1, "README.md: the Results section holds exactly one table"
 
 
 @pytest.mark.parametrize("path", _docs(), ids=lambda p: str(p.relative_to(ROOT)))
