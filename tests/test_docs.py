@@ -36,6 +36,8 @@ MISSING_UNTIL_MERGE: dict[str, str] = {
     "flightstack/planners/admm_iteration.py": "planners",
     "flightstack/planners/admm_warm_start.py": "planners",
     "flightstack/planners/admm_escape.py": "planners",
+    "tools/results/bench_mpc_trees.md": "planners",
+    "tools/results/bench_mpc_trees.json": "planners",
     "docs/decisions/proposed-defaults.md": "planners",
     "docs/decisions/removed-soft_state_bounds.md": "planners",
     "docs/decisions/removed-relax_bounds_to_brake.md": "planners",
