@@ -24,49 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 README_MAX_CHARS = 8000
 
-# Files that other parts of the issue-16 restructuring create in their own branches. A link or a mention of one
-# of them passes while it is missing here. THE LEAD REMOVES THIS LIST AT MERGE: once every entry exists,
-# test_allowlist_is_still_needed fails until the list is empty.
-MISSING_UNTIL_MERGE: dict[str, str] = {
-    # planners part: one supervisor for every optimizer, its fallback chain, the ADMM split; the removed options'
-    # records
-    "flightstack/planners/supervisor.py": "planners",
-    "flightstack/planners/fallback.py": "planners",
-    "flightstack/planners/admm_config.py": "planners",
-    "flightstack/planners/admm_iteration.py": "planners",
-    "flightstack/planners/admm_warm_start.py": "planners",
-    "flightstack/planners/admm_escape.py": "planners",
-    "tools/results/bench_mpc_trees.md": "planners",
-    "tools/results/bench_mpc_trees.json": "planners",
-    "docs/decisions/proposed-defaults.md": "planners",
-    "docs/decisions/removed-soft_state_bounds.md": "planners",
-    "docs/decisions/removed-relax_bounds_to_brake.md": "planners",
-    "docs/decisions/removed-truncate_unsafe_plans.md": "planners",
-    "docs/decisions/removed-stop_check.md": "planners",
-    "docs/decisions/removed-lemke_polish.md": "planners",
-    "docs/decisions/removed-state_prox.md": "planners",
-    # sitl part: the harness package and the one judge
-    "flightstack/sitl": "sitl",
-    "sim/judge.py": "sitl",
-    "sim/flight_result.py": "sitl",
-    # onboard part: failsafes moved out of planners/, the one plan validator
-    "flightstack/onboard/landing.py": "onboard",
-    "flightstack/onboard/link_loss_guard.py": "onboard",
-    "flightstack/plan_check.py": "onboard",
-    "flightstack/onboard/config_file.py": "onboard",
-    "flightstack/onboard/decision.py": "onboard",
-    "flightstack/onboard/braking.py": "onboard",
-    "flightstack/onboard/command_worker.py": "onboard",
-    "flightstack/onboard/obstacle_sources.py": "onboard",
-    "flightstack/onboard/publishers.py": "onboard",
-    "flightstack/onboard/summary.py": "onboard",
-    "sim/autopilot_config.py": "onboard",
-}
-# Dotted names the docs mention that live in those files (checked by import once they exist).
-MISSING_NAMES_UNTIL_MERGE = {"flightstack.plan_check", "flightstack.onboard.landing",
-                             "flightstack.onboard.link_loss_guard", "flightstack.onboard.config_file",
-                             "flightstack.planners.supervisor", "flightstack.planners.fallback", "flightstack.sitl",
-                             "sim.judge"}
+# Files and dotted names the docs may mention before they exist (none now: every one must exist).
+MISSING_UNTIL_MERGE: dict[str, str] = {}
+MISSING_NAMES_UNTIL_MERGE: set[str] = set()
 
 
 def _docs() -> list[Path]:
@@ -250,12 +210,6 @@ def test_shown_commands_parse(path: Path):
             if exc.code not in (0, None):  # --help exits 0
                 bad.append(cmd)
     assert not bad, f"{path.relative_to(ROOT)}: command lines the CLI rejects: {bad}"
-
-
-def test_allowlist_is_still_needed():
-    """The allowlist is temporary: an entry whose file exists must go (the lead empties it at merge)."""
-    present = sorted(rel for rel in MISSING_UNTIL_MERGE if (ROOT / rel).exists())
-    assert not present, f"these now exist, remove them from MISSING_UNTIL_MERGE in tests/test_docs.py: {present}"
 
 
 def test_link_checker_catches_dead_links(tmp_path: Path):
