@@ -141,3 +141,12 @@ def test_every_field_has_a_default_and_a_doc_or_obvious_name():
     for name, cls in SECTIONS.items():
         for f in dataclasses.fields(cls):
             assert f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING, (name, f)
+
+
+def test_link_timeout_default_outlasts_px4_heartbeat_gaps():
+    """PX4 beats at 1 Hz; under CPU steal the gaps reached 2.3 s (tools/results/px4_sitl/behaviour.md), and 1.5 s
+    gave "link lost before takeoff" in 2 of 7 real PX4 flights: the default must outlast them (3 s, as
+    QGroundControl and MAVSDK), while the telemetry timeout stays short."""
+    cfg = OnboardConfig()
+    assert cfg.link.link_timeout_s >= 3.0 > 2.3
+    assert cfg.link.telemetry_timeout_s == 0.5

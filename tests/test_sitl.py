@@ -184,7 +184,7 @@ def _check_bus_and_recording(r: dict, rrd_path: Path) -> None:
 
 
 def test_sitl_telemetry_freeze_stale_obstacles_link_loss_and_return(tmp_path):
-    r = fly(tmp_path, "telemetry-freeze@2:1", "obstacle-loss@5:1.5", "link-loss@9:2.5", "telemetry-stale@16:1",
+    r = fly(tmp_path, "telemetry-freeze@2:1", "obstacle-loss@5:1.5", "link-loss@9:4.5", "telemetry-stale@18:1",
             timeout_s=150.0)
     tr = transitions(r)
     i = 0

@@ -56,8 +56,9 @@ class LinkConfig:
                              doc="rate of our own HEARTBEAT (the autopilot watches it)")
     connect_timeout_s: float = _f(10.0, lo=0.0, lo_open=True, unit="s",
                                   doc="WAIT_LINK reports 'no heartbeat' after this long (it keeps waiting)")
-    link_timeout_s: float = _f(1.5, lo=0.0, lo_open=True, unit="s",
-                               doc="no autopilot HEARTBEAT for this long = link lost (FAILSAFE link_lost)")
+    link_timeout_s: float = _f(3.0, lo=0.0, lo_open=True, unit="s",
+                               doc="no autopilot HEARTBEAT for this long = link lost (FAILSAFE link_lost); PX4 beats "
+                               "at 1 Hz with gaps up to 2.3 s under load, QGroundControl and MAVSDK also use 3 s")
     telemetry_timeout_s: float = _f(0.5, lo=0.0, lo_open=True, unit="s",
                                     doc="no position telemetry for this long = telemetry lost (FAILSAFE "
                                     "telemetry_timeout); must exceed one loop period")
