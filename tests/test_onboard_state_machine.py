@@ -502,7 +502,10 @@ def test_brake_config_needs_settle_below_min_speed():
         cfg(failsafe={"brake_settle_speed_mps": 0.5})
     with pytest.raises(ConfigError, match="brake_settle_speed_mps"):  # either braking needs it
         cfg(failsafe={"brake_on_stop": False, "brake_on_stale_obstacles": True, "brake_settle_speed_mps": 0.5})
-    off = cfg(failsafe={"brake_on_stop": False, "brake_on_stale_obstacles": False, "brake_settle_speed_mps": 0.5})
+    with pytest.raises(ConfigError, match="brake_settle_speed_mps"):
+        cfg(failsafe={"brake_on_stop": False, "brake_on_planner": True, "brake_settle_speed_mps": 0.5})
+    off = cfg(failsafe={"brake_on_stop": False, "brake_on_stale_obstacles": False, "brake_on_planner": False,
+                        "brake_settle_speed_mps": 0.5})
     assert off.failsafe.brake_on_stop is False and off.failsafe.brake_on_stale_obstacles is False
 
 
@@ -605,7 +608,7 @@ def test_invariants_under_random_observations(seq, start, restart, stale_brake):
                 assert d.setpoint is not None
             if d.hold_reference is not None:  # braking: planning, streaming the plans, towards a finite hold
                 assert d.stream == "plan" and d.run_planner and d.phase == Phase.FAILSAFE
-                assert d.fault in (Fault.STOP_REQUESTED, Fault.STALE_OBSTACLES), d.fault
+                assert d.fault in (Fault.STOP_REQUESTED, Fault.STALE_OBSTACLES, Fault.PLANNER), d.fault
                 assert all(math.isfinite(v) for v in d.hold_reference.pos_enu_m)
             assert not d.freeze_obstacles or d.hold_reference is not None
             if d.exit_code is not None:
@@ -634,3 +637,81 @@ def test_never_arms_when_telemetry_is_stale_or_the_vehicle_reports_airborne():
     assert ("arm",) not in s.commands[n_before:]
     d = s.step(3, offboard=True, in_air=False, telemetry_ok=True)
     assert ("arm",) in s.commands[n_before:], d
+
+
+@pytest.mark.parametrize("case", ["settle", "slow", "off", "bad_brake_plans"])
+def test_planner_failsafe_at_speed_brakes_on_the_planner_then_holds(case):
+    """Too many fallback/unsafe plans at 2.7 m/s: a bare hold there overshot ~1 m into the wall on real PX4; the
+    planner failsafe brakes on the planner first (as a stop request does), then holds where the vehicle stopped."""
+    fs = {"recover_after_s": 1.0, "brake_on_planner": case != "off"}
+    s = Sim(cfg(planner={"max_fallback_plans": 3}, failsafe=fs))
+    s.fly_to_track()
+    speed = 0.3 if case == "slow" else 2.7  # below brake_min_speed_mps (0.5): the bare hold at once
+    s.set(pos_enu_m=(0.0, 3.5, 1.6), speed_mps=speed)
+    s.step(2, plan_ok=False)
+    d = s.step(plan_ok=False)
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.PLANNER and d.run_planner
+    if case in ("slow", "off"):
+        assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 3.5, 1.6) and d.hold_reference is None
+        return
+    assert d.stream == "plan" and d.hold_reference.pos_enu_m == (0.0, 3.5, 1.6) and not d.freeze_obstacles
+    assert "brake on the planner from 2.7 m/s at (0.00, 3.50, 1.60)" in s.sm.transitions[-1][3]
+    d = s.step(2, pos_enu_m=(0.0, 4.0, 1.6), speed_mps=1.2, plan_ok=True)  # the braking plans are good
+    assert d.stream == "plan" and d.hold_reference.pos_enu_m == (0.0, 4.0, 1.6)  # re-anchored where it is
+    assert d.phase == Phase.FAILSAFE  # braking is no recovery: no TRACK while braking
+    if case == "bad_brake_plans":  # the braking plans fail too: hold where it is at once
+        d = s.step(3, pos_enu_m=(0.0, 4.2, 1.6), plan_ok=False)
+        assert any("planner: braking ended" in e and "3 consecutive fallback or unsafe plans" in e
+                   for e in d.events), d.events
+        assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 4.2, 1.6) and d.hold_reference is None
+        return
+    d = s.step(pos_enu_m=(0.0, 4.3, 1.6), speed_mps=0.1, plan_ok=True)
+    assert any("planner: braking ended" in e and "(0.10 m/s); holding at (0.00, 4.30, 1.60)" in e
+               for e in d.events), d.events
+    assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 4.3, 1.6) and d.hold_reference is None
+    d = s.step(12, plan_ok=True)  # good plans for recover_after_s after the hold began: tracking again
+    assert d.phase == Phase.TRACK and d.stream == "plan" and d.hold_reference is None
+
+
+def test_takeoff_completes_only_when_the_autopilot_reports_in_air():
+    """PX4 SITL: "takeoff complete at 1.13 m" by the estimate while the vehicle was truly at 0.42 m; with the
+    autopilot's landed state (EXTENDED_SYS_STATE) the takeoff waits for IN_AIR as well as the estimate."""
+    s = Sim(cfg())
+    s.run_until(Phase.TAKEOFF)
+    d = s.step(5, in_air=True, autopilot_in_air=False, pos_enu_m=(0.0, 0.0, 1.0))  # estimate there, PX4: not
+    assert d.phase == Phase.TAKEOFF and d.stream == "hold" and d.mission_start is None
+    d = s.step(autopilot_in_air=True, pos_enu_m=(0.0, 0.0, 0.5))  # in the air, far below the target
+    assert d.phase == Phase.TAKEOFF
+    d = s.step(pos_enu_m=(0.0, 0.0, 0.9))
+    assert d.phase == Phase.TRACK and d.mission_start == "zero"
+    assert "autopilot reports IN_AIR" in s.sm.transitions[-1][3]
+    # without a landed state from the autopilot: the estimate-based in_air rule and the altitude
+    s = Sim(cfg())
+    s.run_until(Phase.TAKEOFF)
+    d = s.step(3, in_air=False, autopilot_in_air=None, pos_enu_m=(0.0, 0.0, 1.0))
+    assert d.phase == Phase.TAKEOFF
+    d = s.step(in_air=True)
+    assert d.phase == Phase.TRACK and "no landed state: by estimate" in s.sm.transitions[-1][3]
+
+
+@pytest.mark.parametrize("fault", ["link", "telemetry"])
+def test_failsafe_during_takeoff_resumes_the_takeoff_and_starts_the_clock_there(fault):
+    """A fault during the takeoff used to resume straight into TRACK: the takeoff never completed and the mission
+    clock was never set (real PX4: a vehicle sank back to the ground). It resumes into TAKEOFF now; the climb
+    ramp goes on from the current height; the takeoff completes, and the mission clock starts, then."""
+    s = Sim(cfg(failsafe={"recover_after_s": 1.0}))
+    s.run_until(Phase.TAKEOFF)
+    d = s.step(10, in_air=True, autopilot_in_air=True, pos_enu_m=(0.0, 0.0, 0.5))
+    assert d.phase == Phase.TAKEOFF
+    d = s.step(**({"link_ok": False} if fault == "link" else {"telemetry_ok": False}))
+    assert d.phase == Phase.FAILSAFE and d.fault == (Fault.LINK_LOST if fault == "link" else Fault.TELEMETRY_TIMEOUT)
+    d = s.step(3)
+    d = s.step(link_ok=True, telemetry_ok=True)
+    ds = [s.step() for _ in range(12)]
+    assert s.sm.phase == Phase.TAKEOFF, s.sm.transitions
+    assert any("resuming the takeoff" in r for *_x, r in s.sm.transitions), s.sm.transitions
+    assert all(not x.clock_running and x.mission_start is None for x in ds)
+    climb = [x.setpoint.pos_enu_m[2] for x in ds if x.phase == Phase.TAKEOFF]
+    assert climb and climb[0] >= 0.5 - 1e-9 and climb == sorted(climb)  # on from 0.5 m, not back down to 0.3 m
+    d = s.step(pos_enu_m=(0.0, 0.0, 0.95))
+    assert d.phase == Phase.TRACK and d.mission_start == "zero" and d.clock_running

@@ -57,6 +57,9 @@ class Observation:
     landing: bool = False  # LAND/RTL mode
     mode: str = ""  # mode name, for reports
     landed_known: bool = True  # the autopilot reported its landed state (or long enough without one)
+    # the autopilot's own verdict: EXTENDED_SYS_STATE landed_state == IN_AIR (True/False); None = it sends none
+    # (then ``in_air``, the estimate-based rule, decides); a takeoff completes only with it (and near the target)
+    autopilot_in_air: bool | None = None
     pos_enu_m: tuple[float, float, float] | None = None
     speed_mps: float | None = None  # horizontal+vertical speed from telemetry (None: unknown)
     yaw_rad: float = 0.0

@@ -287,6 +287,8 @@ class OnboardProcess:
             offboard=tel.mode == FlightMode.OFFBOARD, autopilot_hold=tel.mode in (FlightMode.HOLD, FlightMode.BRAKE),
             landing=tel.mode in (FlightMode.LAND, FlightMode.RTL) or tel.landed_state == LandedState.LANDING,
             mode=tel.mode.name, landed_known=landed_known, pos_enu_m=pos, speed_mps=speed,
+            autopilot_in_air=(None if tel.landed_state == LandedState.UNDEFINED
+                              else tel.landed_state == LandedState.IN_AIR),
             yaw_rad=float(yaw) if math.isfinite(yaw) else 0.0,
             obstacles_ok=self.obstacle_source.fresh(), plan_ok=self.plan_ok, goal_reached=goal_reached,
             mission_over=mission_over, stop_requests=self.stop_requests, takeoff_result=self._takeoff_result(),

@@ -75,6 +75,7 @@ class MissionStateMachine(PlannerBraking):
         self._bad_plans = 0
         self._clear_since: float | None = None
         self._takeoff_from: tuple[float, float, float] | None = None
+        self._takeoff_ramp_z: float | None = None  # a resumed takeoff's climb ramp starts here (None: the start)
         self._resume = False
         self._reported: set[str] = set()
         self._stop_stage = ""  # "", "hold", "land", "handback"
@@ -363,15 +364,18 @@ class MissionStateMachine(PlannerBraking):
         x0, y0, z0 = self._takeoff_from or (0.0, 0.0, 0.0)
         z_target = z0 + self.cfg.mission.takeoff_alt_m
         t = self._elapsed(obs)
-        z_sp = min(z0 + 0.3 + self.cfg.mission.takeoff_climb_mps * t, z_target)
+        z_ramp = z0 if self._takeoff_ramp_z is None else self._takeoff_ramp_z
+        z_sp = min(z_ramp + 0.3 + self.cfg.mission.takeoff_climb_mps * t, z_target)
         vz = self.cfg.mission.takeoff_climb_mps if z_sp < z_target else 0.0
         d.stream = "hold"
         d.setpoint = TrajectorySetpoint(pos_enu_m=(x0, y0, z_sp), vel_enu_mps=(0.0, 0.0, vz),
                                         acc_enu_mps2=(math.nan,) * 3, yaw_rad=float(obs.yaw_rad))
         self._hold_sp = TrajectorySetpoint.hold((x0, y0, z_sp), obs.yaw_rad)
-        if obs.pos_enu_m is not None and obs.pos_enu_m[2] >= z_target - 0.15:
+        airborne = obs.autopilot_in_air if obs.autopilot_in_air is not None else obs.in_air
+        if airborne and obs.pos_enu_m is not None and obs.pos_enu_m[2] >= z_target - 0.15:
             self._tracked = True
-            self._go(d, obs, Phase.TRACK, f"takeoff complete at {obs.pos_enu_m[2]:.2f} m")
+            by = "autopilot reports IN_AIR" if obs.autopilot_in_air is not None else "no landed state: by estimate"
+            self._go(d, obs, Phase.TRACK, f"takeoff complete at {obs.pos_enu_m[2]:.2f} m ({by})")
             d.mission_start = "zero"
             self._phase_track(d, obs)
         elif obs.takeoff_result in TAKEOFF_REFUSALS and not obs.in_air:
@@ -406,9 +410,14 @@ class MissionStateMachine(PlannerBraking):
             self._bad_plans += 1
             if self._bad_plans >= self.cfg.planner.max_fallback_plans:
                 self._bad_plans = 0
+                braking = self._can_brake(obs, self.cfg.failsafe.brake_on_planner)
                 self._enter_failsafe(d, obs, Fault.PLANNER, f"{self.cfg.planner.max_fallback_plans} consecutive "
-                                     "fallback or unsafe plans")
+                                     "fallback or unsafe plans" + (f": {brake_text(obs)}" if braking else ""))
                 d.run_planner = True  # keep planning to recover
+                if braking and self.phase == Phase.FAILSAFE:  # (failsafe.action = 'land' went to LAND instead)
+                    self._start_braking(obs)
+                    if self._braking(d, obs):
+                        return
                 self._stream_hold(d)
                 return
         if obs.goal_reached and self.cfg.mission.at_goal == "land":
@@ -509,7 +518,8 @@ class MissionStateMachine(PlannerBraking):
                                  f"{self.fault.value})")
         if self.phase != Phase.FAILSAFE:
             return
-        if self._brake_yaw_rad is not None and self.fault == Fault.STALE_OBSTACLES and self._braking(d, obs):
+        if (self._brake_yaw_rad is not None and self.fault in (Fault.STALE_OBSTACLES, Fault.PLANNER)
+                and self._braking(d, obs)):
             return
         self._stream_hold(d)
         if self.fault != Fault.LINK_LOST and self._pilot_check(d, obs):
@@ -557,6 +567,13 @@ class MissionStateMachine(PlannerBraking):
             self._clear_since = obs.now_s
         if obs.now_s - self._clear_since >= fs.recover_after_s:
             if not self._tracked and self._takeoff_from is not None:
-                self._tracked = True
+                # a fault during the takeoff: finish the takeoff (it starts the mission clock), never jump to
+                # tracking with the clock unset; the climb ramp goes on from where the vehicle is
+                z_now = obs.pos_enu_m[2] if obs.pos_enu_m is not None else self._takeoff_from[2]
+                self._takeoff_ramp_z = max(self._takeoff_from[2], float(z_now) - 0.3)
+                self._go(d, obs, Phase.TAKEOFF, f"{self.fault.value} cleared for {fs.recover_after_s:g} s: "
+                         "resuming the takeoff")
+                self._phase_takeoff(d, obs)
+                return
             self._go(d, obs, Phase.TRACK, f"{self.fault.value} cleared for {fs.recover_after_s:g} s: resuming")
             self._phase_track(d, obs)
