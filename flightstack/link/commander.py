@@ -40,6 +40,8 @@ from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
 from flightstack.link.clock import TimesyncEstimator, monotonic_ns
 from flightstack.link.connection import MavlinkConnection, mavlink_dialect
+from flightstack.link.events import MSGID_EVENT, EventDecoder
+from flightstack.link.events import source_ids as ev_source
 from flightstack.types import TrajectorySetpoint
 
 logger = logging.getLogger(__name__)
@@ -48,6 +50,9 @@ FORCE_DISARM_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm in fli
 TAKEOFF_HOLD_MAX_S = 60.0  # setpoints held back at most this long after an accepted ArduCopter takeoff
 STREAM_REQUEST_RETRY_S = 2.0  # check each requested stream's rate this often; ask again if it is < 60 % of the request
 STREAM_REQUEST_MAX_TRIES = 5  # then accept a slower stream (the autopilot may cap the rate)
+# PX4 answers DO_SET_MODE twice: ACCEPTED from its MAVLink receiver (1-14 ms), then commander's verdict (3-18 ms,
+# ACCEPTED or TEMPORARILY_REJECTED; measured on PX4 SITL): after the first ack wait this long for a later one
+MODE_ACK_SETTLE_S = 0.15
 
 
 class LinkTimeoutError(TimeoutError):
@@ -164,6 +169,7 @@ class Commander:
         self.heartbeat_hz = heartbeat_hz
         self.timesync_hz = timesync_hz
         self.decoder = msgs.MessageDecoder()
+        self.events = EventDecoder()  # PX4's EVENT messages: logged by name, counted (``events.summary()``)
         self.timesync = TimesyncEstimator()
         self._dialect = mavlink_dialect()
         self._lock = threading.Condition()
@@ -261,10 +267,12 @@ class Commander:
 
     # ------------------------------------------------------------------ commands
     def command_long(self, command: int, params: tuple[float, ...] = (), *, timeout_s: float = 1.0,
-                     retries: int = 3) -> CommandResult:
+                     retries: int = 3, settle_s: float = 0.0) -> CommandResult:
         """COMMAND_LONG with retransmission (confirmation counter) until a COMMAND_ACK for ``command``.
 
-        IN_PROGRESS acks extend the wait. Raises LinkTimeoutError if no final ack arrives."""
+        IN_PROGRESS acks extend the wait. ``settle_s`` > 0: after the first final ack, wait that long for later acks
+        of the same command and take the last one (PX4's two acks per mode change). Raises LinkTimeoutError if no
+        final ack arrives."""
         self._require_target()
         p = list(params) + [0.0] * (7 - len(params))
         if len(p) != 7:
@@ -283,13 +291,26 @@ class Commander:
                                 seq0 = seq
                                 deadline = time.monotonic() + timeout_s
                             else:
-                                return CommandResult(command, ack.result, attempt + 1)
+                                return self._settled(CommandResult(command, ack.result, attempt + 1), seq, settle_s)
                         left = deadline - time.monotonic()
                         if left <= 0:
                             break
                         self._lock.wait(min(left, 0.05))
                 logger.info("command %d: no ack (attempt %d/%d)", command, attempt + 1, retries + 1)
         raise LinkTimeoutError(f"command {command}: no COMMAND_ACK after {retries + 1} attempts of {timeout_s} s")
+
+    def _settled(self, first: CommandResult, seq: int, settle_s: float) -> CommandResult:
+        """The last final ack of ``first.command`` within ``settle_s`` after ``first`` (with the lock held)."""
+        deadline, last = time.monotonic() + settle_s, first
+        while (left := deadline - time.monotonic()) > 0:
+            self._lock.wait(min(left, 0.02))
+            seq2, ack = self._acks.get(first.command, (0, None))
+            if seq2 > seq and ack is not None and ack.result != MavResult.IN_PROGRESS:
+                seq, last = seq2, CommandResult(first.command, ack.result, first.attempts)
+        if last.result != first.result:
+            logger.warning("command %d: first ack %s, then %s: taking the last", first.command, first.result_name,
+                           last.result_name)
+        return last
 
     def arm(self, *, timeout_s: float = 1.0) -> CommandResult:
         return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s=timeout_s)
@@ -299,10 +320,11 @@ class Commander:
                                  timeout_s=timeout_s)
 
     def set_mode(self, mode: pf.FlightMode, *, timeout_s: float = 1.0) -> CommandResult:
-        """MAV_CMD_DO_SET_MODE with the profile's encoding (PX4 main/sub mode, ArduPilot mode number)."""
+        """MAV_CMD_DO_SET_MODE with the profile's encoding (PX4 main/sub mode, ArduPilot mode number); the result is
+        the last ack within ``MODE_ACK_SETTLE_S`` (PX4 sends ACCEPTED first and its verdict after it)."""
         profile = self._require_profile()
         cmd = profile.set_mode_command(mode)
-        return self.command_long(cmd.command, cmd.params, timeout_s=timeout_s)
+        return self.command_long(cmd.command, cmd.params, timeout_s=timeout_s, settle_s=MODE_ACK_SETTLE_S)
 
     def takeoff(self, altitude_rel_m: float = 2.5, *, timeout_s: float = 1.0) -> CommandResult:
         """MAV_CMD_NAV_TAKEOFF to ``altitude_rel_m`` above home (PX4: AMSL from HOME_POSITION if known)."""
@@ -434,7 +456,7 @@ class Commander:
         return self.profile
 
     def _is_autopilot(self, m: Any) -> bool:
-        src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
+        src_sys, src_comp = ev_source(m)  # (pymavlink's UNKNOWN_<id> messages carry no parsed header)
         if self.target_system is not None:
             return src_sys == self.target_system and src_comp == self.target_component
         return src_comp == self.target_component
@@ -462,7 +484,8 @@ class Commander:
             return
         if mtype == "HEARTBEAT" and int(m.type) in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
             return
-        typed = self.decoder.decode(m)
+        # PX4's EVENT is not in pymavlink's dialect: unpacked, logged and counted by events.py
+        typed = self.events.handle_unknown(m) if mtype == f"UNKNOWN_{MSGID_EVENT}" else self.decoder.decode(m)
         if typed is None:
             return
         now = time.monotonic()

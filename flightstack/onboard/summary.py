@@ -49,6 +49,7 @@ def process_summary(p: Any) -> dict[str, Any]:
         "obstacles": p.obstacle_source.counts() if p.obstacle_source else None,
         "link": {"sent": getattr(p.conn, "n_sent", 0), "received": getattr(p.conn, "n_received", 0),
                  "rejected": getattr(getattr(p.commander, "decoder", None), "n_rejected", 0)},
+        "px4_events": p.commander.events.summary() if getattr(p.commander, "events", None) is not None else None,
         "sd_notify": {"sent": p.notifier.n_sent, "errors": p.notifier.n_errors},
         "bus": {"sent": p.bus.n_sent, "errors": p.bus.n_errors} if p.bus else None,
         "fleet": p.fleet.counts() if p.fleet else None,
