@@ -17,7 +17,11 @@ Rules it enforces:
   position (``Decision.hold_reference``, re-anchored every tick): the MPC brakes around the obstacles, and the
   hold starts where the vehicle is once it is slow. A bare position hold at speed overshoots by metres and can
   meet what the plan avoided. Stale obstacle data at speed (``brake_on_stale_obstacles``) brakes the same way,
-  among the last plan's obstacles (``Decision.freeze_obstacles``), before its hold.
+  among the last plan's obstacles (``Decision.freeze_obstacles``), before its hold; so does the planner failsafe
+  (``brake_on_planner``: a bare hold from 2.7 m/s overshot ~1 m into the wall on real PX4).
+- Takeoff is complete when the autopilot reports IN_AIR (``Observation.autopilot_in_air``; without a landed state,
+  the estimate-based ``in_air``) and the estimate is within 0.15 m of the target; a link or telemetry failsafe
+  during the takeoff resumes into TAKEOFF (the mission clock starts when the takeoff completes).
 - Landing descends straight down: when a ``landing_spot`` function is given (the loop passes
   :func:`flightstack.onboard.landing.find_landing_spot` over the current obstacles) and the column below is
   blocked, the vehicle first moves at its altitude to the clear spot it returns, then lands there.
