@@ -1,8 +1,9 @@
 """Braking on the planner (a part of :class:`~flightstack.onboard.state_machine.MissionStateMachine`).
 
 After a stop request (``failsafe.brake_on_stop``), stale obstacle data (``failsafe.brake_on_stale_obstacles``) or
-the planner failsafe (``failsafe.brake_on_planner``) at speed, the state machine keeps the planner running with a reference that holds the vehicle where it is
-(re-anchored every tick) until the vehicle is slow; then the fault's usual position hold starts there.
+the planner failsafe (``failsafe.brake_on_planner``) at speed, the state machine keeps the planner running with a
+reference that holds the vehicle where it is (re-anchored every tick) until the vehicle is slow; then the fault's
+usual position hold starts there.
 """
 
 from __future__ import annotations
@@ -47,9 +48,9 @@ class PlannerBraking:
         self._brake_yaw_rad, self._brake_since, self._brake_bad_plans = obs.yaw_rad, obs.now_s, 0
 
     def _braking(self, d: Decision, obs: Observation) -> bool:
-        """After a stop request, stale obstacle data or the planner failsafe at speed: plan towards holding where the vehicle is (the MPC
-        brakes around the obstacles; while the data is stale among the last plan's obstacles) until the vehicle is
-        slow, the braking times out, or the link, telemetry or plans fail; then the fault's usual hold starts where
+        """After a stop request, stale obstacle data or the planner failsafe at speed: plan towards holding where the
+        vehicle is (the MPC brakes around the obstacles; while the data is stale among the last plan's obstacles)
+        until the vehicle is slow, the braking times out, or the link, telemetry or plans fail; then the fault's usual hold starts where
         the vehicle is (its timers, and a recovery's ``recover_after_s``, count from there). True while braking
         (``d`` is set up for it) or when the pilot took over meanwhile (a stop request then ends the process, as
         asked)."""
