@@ -50,10 +50,10 @@ class PlannerBraking:
     def _braking(self, d: Decision, obs: Observation) -> bool:
         """After a stop request, stale obstacle data or the planner failsafe at speed: plan towards holding where the
         vehicle is (the MPC brakes around the obstacles; while the data is stale among the last plan's obstacles)
-        until the vehicle is slow, the braking times out, or the link, telemetry or plans fail; then the fault's usual hold starts where
-        the vehicle is (its timers, and a recovery's ``recover_after_s``, count from there). True while braking
-        (``d`` is set up for it) or when the pilot took over meanwhile (a stop request then ends the process, as
-        asked)."""
+        until the vehicle is slow, the braking times out, or the link, telemetry or plans fail; then the fault's usual
+        hold starts where the vehicle is (its timers, and a recovery's ``recover_after_s``, count from there). True
+        while braking (``d`` is set up for it) or when the pilot took over meanwhile (a stop request then ends the
+        process, as asked)."""
         fs = self.cfg.failsafe
         stop = self.fault == Fault.STOP_REQUESTED
         if obs.link_ok and self._own_offboard and not obs.offboard:  # the pilot took over
