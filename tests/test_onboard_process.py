@@ -124,6 +124,7 @@ def test_run_notifies_systemd_from_the_loop_and_stops_on_sigterm(tmp_path):
     assert "stop requested (SIGTERM, #1)" in err  # logged by the loop, not inside the signal handler
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["exit_code"] == 0 and s["phase"] == "DONE" and s["sd_notify"]["errors"] == 0
+    assert s["px4_events"] == {"n": 0, "unknown": 0, "errors": 0, "by_name": {}}  # PX4 EVENT counts (none here)
 
 
 # ------------------------------------------------------------------------------------------ doctor
