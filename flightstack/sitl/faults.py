@@ -6,7 +6,8 @@
 ``obstacle-loss@T:D`` (the perception process is stopped with SIGSTOP for D s), ``pilot-mode@T:MODE`` (a ground
 station switches the autopilot to MODE, e.g. POSCTL), ``sigterm@T`` (SIGTERM to the onboard process),
 ``restart@T`` (SIGKILL the onboard process and start it again while the vehicle flies; the times of faults listed
-after it count from the restarted process's return to tracking).
+after it count from the restarted process's return to tracking), ``cpu-hog@T:N[:D]`` (N real busy processes spin
+on N cores from T, for D s or to the end of the flight: :class:`sim.cpu_hog.CpuHog`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import math
 from dataclasses import dataclass
 
 FAULT_KINDS = ("link-loss", "setpoint-loss", "telemetry-freeze", "telemetry-stale", "obstacle-loss", "pilot-mode",
-               "sigterm", "restart")
+               "sigterm", "restart", "cpu-hog")
 #: Faults the MAVLink relay injects (the harness starts a relay only when one is asked for).
 LINK_FAULTS = ("link-loss", "setpoint-loss", "telemetry-freeze", "telemetry-stale")
 #: Faults with a duration ARG.
@@ -39,7 +40,20 @@ class Fault:
 
     @property
     def duration_s(self) -> float:
+        if self.kind == "cpu-hog":
+            return self.hog_duration_s or 0.0
         return float(self.arg) if self.arg else 0.0
+
+    @property
+    def hog_cores(self) -> int:
+        """``cpu-hog``: the number of spinning processes N."""
+        return int(self.arg.partition(":")[0])
+
+    @property
+    def hog_duration_s(self) -> float | None:
+        """``cpu-hog``: D seconds, None = to the end of the flight."""
+        d = self.arg.partition(":")[2]
+        return float(d) if d else None
 
 
 def parse_fault(text: str) -> Fault:
@@ -61,6 +75,8 @@ def parse_fault(text: str) -> Fault:
             raise ValueError(f"--fault {text!r}: {kind} needs a duration, e.g. {kind}@5:2") from None
         if not (math.isfinite(d) and d > 0):
             raise ValueError(f"--fault {text!r}: duration must be > 0")
+    if kind == "cpu-hog":
+        _check_hog_arg(text, arg)
     if kind == "pilot-mode":
         from flightstack.link.profiles import FlightMode
 
@@ -69,6 +85,26 @@ def parse_fault(text: str) -> Fault:
         except KeyError:
             raise ValueError(f"--fault {text!r}: mode {arg!r} unknown (e.g. POSCTL, HOLD, LAND)") from None
     return Fault(kind, t, arg)
+
+
+def _check_hog_arg(text: str, arg: str) -> None:
+    """``N[:D]`` of ``cpu-hog``: N an integer in 1..cpu_count, D > 0 (ValueError naming the problem)."""
+    from sim.cpu_hog import validate_hog
+
+    n_text, _, d_text = arg.partition(":")
+    try:
+        n = int(n_text)
+    except ValueError:
+        raise ValueError(f"--fault {text!r}: cpu-hog needs a core count N, e.g. cpu-hog@0:1 or cpu-hog@5:1:10 "
+                         f"(N=1 for 10 s); got N {n_text!r}") from None
+    try:
+        d = float(d_text) if d_text else None
+    except ValueError:
+        raise ValueError(f"--fault {text!r}: cpu-hog duration D {d_text!r} is not a number") from None
+    try:
+        validate_hog(n, d)
+    except ValueError as exc:
+        raise ValueError(f"--fault {text!r}: {exc}") from None
 
 
 class FaultSchedule:

@@ -93,6 +93,7 @@ class _Flight:
         self.n_restarts = 0
         self.restore: list[tuple[float, str, str]] = []  # (time, relay direction, mode)
         self.resume_obstacles_at: float | None = None
+        self.hogs: list[Any] = []  # sim.cpu_hog.CpuHog of the cpu-hog faults (stopped by end_hogs)
         self.perception: Child | None = None
         self.autopilot: Child | None = None
         self.onboard: Child | None = None
@@ -124,6 +125,12 @@ class _Flight:
             return True
         elif f.kind == "pilot-mode":
             send_pilot_mode(self.ap_port, f.arg, self.personality)
+        elif f.kind == "cpu-hog":
+            from sim.cpu_hog import CpuHog
+
+            hog = CpuHog(f.hog_cores, duration_s=f.hog_duration_s).start()
+            self.hogs.append(hog)
+            self.fault_log[-1].update(pids=hog.pids, pgid=hog.pgid)
         elif f.kind == "obstacle-loss":
             self.perception.proc.send_signal(signal.SIGSTOP)
             self.resume_obstacles_at = now + f.duration_s
@@ -146,6 +153,21 @@ class _Flight:
                 setattr(self.relay, item[1], item[2])
                 self.restore.remove(item)
                 self.fault_log.append({"kind": "restore", "arg": item[1], "t_after_track_s": now - (track_t0 or now)})
+        for hog in self.hogs:
+            if hog.stopped_at_s is not None:
+                continue
+            hog.cpu_time_s()  # sampled while it spins: a spinner that stopped itself reads 0
+            if not hog.running:  # its duration is over (the spinners stopped)
+                hog.stop()
+                self.fault_log.append({"kind": "restore", "arg": "cpu-hog", "t_after_track_s": now - (track_t0 or now),
+                                       **hog.record()})
+
+    def end_hogs(self) -> None:
+        """Stop every cpu-hog still spinning (the flight is over), logging what each did."""
+        for hog in self.hogs:
+            if hog.stopped_at_s is None:
+                hog.stop()
+                self.fault_log.append({"kind": "restore", "arg": "cpu-hog", "t_after_track_s": None, **hog.record()})
 
 
 def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: dict[str, Any],
@@ -219,6 +241,7 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
                      wall0 + (timeout_s if timeout_s is not None else scenario.time_limit_s + 60.0))
         reporter.poll()
     finally:
+        fl.end_hogs()
         if fl.perception is not None and fl.perception.proc.poll() is None:
             fl.perception.proc.send_signal(signal.SIGCONT)
         bus_seen = stop_children(fl.children, hub)

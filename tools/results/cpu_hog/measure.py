@@ -1,0 +1,101 @@
+"""Issue 18 measurements: SITL flights with a CPU hog on 1 of the machine's cores, one flight at a time.
+
+    .venv/bin/python tools/results/cpu_hog/measure.py wall 10     # `make demo`'s flight + --fault cpu-hog@0:1
+    .venv/bin/python tools/results/cpu_hog/measure.py fleet 10    # sitl --fleet crossing inside CpuHog(1)
+
+Per run, one JSON line in tools/results/cpu_hog/<kind>_runs.jsonl: success, the verdict, deadline misses, solve
+times, the fleet's exact separation (parts grown by 0.2 m), the hog's pids/CPU seconds, the machine load (load
+average before/after and the busy fraction of all cores over the run, from /proc/stat).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(REPO))
+from sim.cpu_hog import CpuHog  # noqa: E402
+
+OUT = Path(__file__).resolve().parent
+
+
+def _cpu_times() -> tuple[int, int]:
+    vals = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = vals[3] + vals[4]
+    return sum(vals), idle
+
+
+def _vehicle(r: dict) -> dict:
+    st = r.get("solve_time_s") or {}
+    return {k: r.get(k) for k in ("success", "reached_goal", "landed", "collision", "onboard_outcome",
+                                  "deadline_misses", "loop_iterations", "deadline_miss_fraction",
+                                  "max_setpoint_gap_s")} | {
+        "solve_median_ms": None if st.get("median") is None else 1e3 * st["median"],
+        "solve_p95_ms": None if st.get("p95") is None else 1e3 * st["p95"],
+        "solve_max_ms": None if st.get("max") is None else 1e3 * st["max"]}
+
+
+def one(kind: str, i: int, tmp: Path) -> dict:
+    res = tmp / f"{kind}{i}.json"
+    cmd = [str(REPO / ".venv/bin/flightstack"), "sitl", "--headless", "--zenoh-port", "0", "--result-json", str(res)]
+    if kind == "wall":
+        cmd += ["--scenario", "wall", "--save", str(tmp / f"wall{i}"), "--fault", "cpu-hog@0:1"]
+    else:
+        cmd += ["--fleet", "crossing", "--save", str(tmp / f"fleet{i}")]
+    load0, (tot0, idle0), t0 = os.getloadavg(), _cpu_times(), time.monotonic()
+    hog = CpuHog(1) if kind == "fleet" else None
+    if hog:
+        hog.start()
+    try:
+        with open(tmp / f"{kind}{i}.log", "w") as log:
+            p = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, timeout=400, check=False)
+    finally:
+        if hog:
+            hog.stop()
+    (tot1, idle1), wall = _cpu_times(), time.monotonic() - t0
+    rec: dict = {"run": i, "kind": kind, "cmd": " ".join(cmd[1:]), "rc": p.returncode, "wall_s": round(wall, 1),
+                 "loadavg_before": load0, "loadavg_after": os.getloadavg(),
+                 "machine_busy_fraction": round(1 - (idle1 - idle0) / max(tot1 - tot0, 1), 3),
+                 "ncpu": os.cpu_count()}
+    try:
+        r = json.loads(res.read_text())
+    except (OSError, ValueError) as exc:
+        rec["error"] = f"no result JSON: {exc}; log tail: {(tmp / f'{kind}{i}.log').read_text()[-1500:]}"
+        return rec
+    rec["success"] = r.get("success")
+    rec["problems"] = r.get("problems")
+    if kind == "wall":
+        rec |= _vehicle(r)
+        rec["hog"] = [f for f in r.get("faults", []) if f.get("arg") == "cpu-hog" or f.get("kind") == "cpu-hog"]
+        rec["collision_event"] = r.get("collision_event")
+        rec["phases_tail"] = (r.get("phases") or [])[-4:]
+    else:
+        rec["hog"] = hog.record() if hog else None
+        rec["vehicles"] = {v: _vehicle(x) for v, x in r.get("vehicles", {}).items()}
+        rec["separation"] = {k: v for k, v in (r.get("separation") or {}).items() if k != "time_axis"}
+        rec["phases_tail"] = (r.get("phases") or [])[-6:]
+    if not rec["success"]:
+        rec["log_tail"] = (tmp / f"{kind}{i}.log").read_text()[-3000:]
+    return rec
+
+
+def main() -> None:
+    kind, n = sys.argv[1], int(sys.argv[2])
+    first = int(sys.argv[3]) if len(sys.argv) > 3 else 0
+    tmp = Path(tempfile.mkdtemp(prefix=f"cpuhog-{kind}-"))
+    for i in range(first, first + n):
+        rec = one(kind, i, tmp)
+        with open(OUT / f"{kind}_runs.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        print(json.dumps({k: rec.get(k) for k in ("run", "success", "rc", "wall_s", "machine_busy_fraction")}),
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
