@@ -206,11 +206,16 @@ def run_benchmark(
     planner_options: dict[str, dict[str, Any]] | None = None,
     progress: bool = True,
     on_record: Callable[[dict[str, Any]], None] | None = None,
+    cpu_hog: int = 0,
 ) -> list[dict[str, Any]]:
     """Run the trials not yet in ``out_dir/results.jsonl`` and return all records (old + new).
 
+    ``cpu_hog`` N > 0: N real busy processes (:class:`sim.cpu_hog.CpuHog`) spin for the whole run; their pids, held
+    time and CPU seconds go into ``run.json`` under ``cpu_hog``.
+
     Raises:
-        BenchError: unknown method, bad compute_scale / workers, or an existing results file without ``resume``.
+        BenchError: unknown method, bad compute_scale / workers / cpu_hog, or an existing results file without
+            ``resume``.
     """
     methods = list(methods)
     for m in methods:
@@ -225,6 +230,13 @@ def run_benchmark(
         raise BenchError(f"compute_scale: expected a finite number >= 0, got {compute_scale!r}")
     if not (isinstance(workers, int) and workers >= 1):
         raise BenchError(f"workers: expected an int >= 1, got {workers!r}")
+    from sim.cpu_hog import CpuHog, validate_hog
+
+    if cpu_hog != 0:
+        try:
+            validate_hog(cpu_hog)
+        except ValueError as exc:
+            raise BenchError(f"cpu_hog: {exc} (0 = none)") from None
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / RESULTS_FILE
@@ -249,7 +261,10 @@ def run_benchmark(
     cfg = {"schema": "flightstack.bench_run/1", "scenario": scenario, "methods": methods, "seeds": seeds,
            "compute_scale": compute_scale, "max_time_s": max_time_s, "workers": workers,
            "threads_per_trial": threads, "planner_options": opts, "save_trajectories": save_trajectories,
-           "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+           "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "cpu_hog": None}
+    hog = CpuHog(cpu_hog) if cpu_hog else None
+    if hog is not None:
+        cfg["cpu_hog"] = hog.start().record()
     (out / "run.json").write_text(json.dumps(cfg, indent=2))
 
     def kwargs(seed: int, method: str) -> dict[str, Any]:
@@ -299,6 +314,10 @@ def run_benchmark(
     finally:
         if bar is not None:
             bar.close()
+        if hog is not None:
+            hog.stop()
+            cfg["cpu_hog"] = hog.record()
+            (out / "run.json").write_text(json.dumps(cfg, indent=2))
     return kept + new
 
 

@@ -118,3 +118,16 @@ def test_summary_matches_the_records(tmp_path):
     (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
     out = write_outputs(tmp_path)
     assert out["methods"]["rda"]["trials"] == 3 and (tmp_path / "table.md").exists()
+
+
+def test_bench_cpu_hog_recorded_in_run_json(tmp_path):
+    """``cpu_hog=1``: a real spinner for the whole run, stopped at the end; its pids and CPU seconds in run.json."""
+    recs = run_benchmark(tmp_path / "hog", methods=["proposed"], seeds=[0], scenario="wall", max_time_s=1.0,
+                         progress=False, cpu_hog=1)
+    assert len(recs) == 1 and recs[0]["outcome"] in ("success", "collision", "timeout")
+    hog = json.loads((tmp_path / "hog" / "run.json").read_text())["cpu_hog"]
+    assert hog["n_cores"] == 1 and len(hog["pids"]) == 1 and hog["cpu_s"] > 0.0 and hog["held_s"] > 0.0, hog
+    assert not os.path.exists(f"/proc/{hog['pids'][0]}")
+    with pytest.raises(BenchError, match="cpu_hog"):
+        run_benchmark(tmp_path / "bad", methods=["proposed"], seeds=[0], scenario="wall", progress=False,
+                      cpu_hog=999)

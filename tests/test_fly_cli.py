@@ -128,3 +128,24 @@ def test_success_exit_0(capsys):
 
 def test_planner_names_is_a_list():
     assert isinstance(fly_cmd.planner_names(), list)
+
+
+def test_cpu_hog_held_for_the_flight_and_recorded(tmp_path, capsys):
+    """`fly --cpu-hog 1`: a real spinner ran during the flight (its CPU seconds grew), it is gone afterwards, and
+    its pids and CPU time are in the JSON output and DIR/cpu_hog.json."""
+    _need_registry()
+    out_dir = tmp_path / "flight"
+    code, out, _ = _run(["--scenario", "gap", "--max-time", "1.0", "--json", "--save", str(out_dir),
+                         "--cpu-hog", "1"], capsys)
+    assert code == 1  # the 1 s limit: a timeout, whatever the hog
+    hog = json.loads(out)["cpu_hog"]
+    assert hog["n_cores"] == 1 and len(hog["pids"]) == 1 and hog["cpu_s"] > 0.0, hog
+    assert json.loads((out_dir / "cpu_hog.json").read_text()) == hog
+    assert not os.path.exists(f"/proc/{hog['pids'][0]}")
+    assert not recheck(out_dir).collision
+
+
+@pytest.mark.parametrize("n", ["0", "-1", "999"])
+def test_cpu_hog_bad_count_exit_2(n, capsys):
+    code, _, err = _run(["--scenario", "wall", "--cpu-hog", n], capsys)
+    assert code == 2 and "--cpu-hog" in err and "n_cores" in err, err

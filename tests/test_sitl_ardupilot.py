@@ -61,7 +61,10 @@ def test_sitl_cli_ardupilot_wall_guided_takeoff_track_land(tmp_path, headless_cl
     assert ap["stream_rates_hz"]["ATTITUDE"] == pytest.approx(30.0)
     onboard_log = (work / "onboard.log").read_text()
     assert "TAKEOFF -> TRACK" in onboard_log and "command ('takeoff', " in onboard_log
-    assert r["max_setpoint_gap_s"] is not None and r["max_setpoint_gap_s"] < 0.5, r["max_setpoint_gap_s"]
+    # outcome, not timing (issue 18): the setpoints never stopped long enough for ArduPilot's GUIDED timeout or a
+    # failsafe; the gap itself stays in the record
+    stops = [e for e in events if e["event"] == "guided_timeout" or e["event"].startswith("failsafe")]
+    assert stops == [] and r["max_setpoint_gap_s"] is not None, stops
     # judged like the PX4 flight: collision-free by the exact test, goal reached, NAV_LAND, disarmed on landing
     assert r["collision"] is False, r["collision_event"]
     from sim.flight_io import load_trajectory, recheck

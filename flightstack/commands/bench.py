@@ -3,7 +3,7 @@
 Example::
 
     flightstack bench paper --trials 100 --methods proposed,obca,rda --compute-scale 1 --out runs/paper \\
-        [--workers W] [--resume] [--save-trajectories]
+        [--workers W] [--resume] [--save-trajectories] [--cpu-hog N]
 
 Seeds ``--first-seed .. --first-seed + trials - 1``, the same for every method. Per-trial JSON lines are appended
 to ``OUT/results.jsonl`` as trials finish (``--resume`` skips the (seed, method) pairs already there), then
@@ -44,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--plots-only", action="store_true", help="only (re)write summary, table and figures of DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--cpu-hog", type=int, default=0, metavar="N",
+                   help="N real busy processes spin on N cores for the whole run (CPU contention; default 0)")
     p.add_argument("--note", default="", help="free text stored in summary.json and table.md")
 
 
@@ -101,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         recs = run_benchmark(out, methods=methods, seeds=seeds, scenario=args.scenario,
                              compute_scale=args.compute_scale, max_time_s=args.max_time, workers=workers,
                              resume=args.resume, save_trajectories=args.save_trajectories,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, cpu_hog=args.cpu_hog)
     except BenchError as exc:
         return _error(str(exc))
     summary = write_outputs(out, methods, args.note)

@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 from typing import Any
 
 EXIT_SUCCESS, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
@@ -38,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="record the flight to a Rerun .rrd file (vehicle, plans, obstacles, metrics, events)")
     parser.add_argument("--no-stop-on-collision", action="store_true",
                         help="keep flying after a collision (it is still recorded and the flight fails)")
+    parser.add_argument("--cpu-hog", default=0, type=_int_arg, metavar="N",
+                        help="N real busy processes spin on N cores for the whole flight (CPU contention; default "
+                        "0); their pids and CPU seconds go to the JSON output and DIR/cpu_hog.json")
     parser.add_argument("--json", action="store_true", help="print the outcome and metrics as JSON")
 
 
@@ -88,6 +92,14 @@ def _validate(args: argparse.Namespace) -> str | None:
         return f"--max-time: expected a positive number of seconds, got {args.max_time}"
     if not (math.isfinite(args.planner_period) and args.planner_period > 0):
         return f"--planner-period: expected a positive number of seconds, got {args.planner_period}"
+    hog_n = getattr(args, "cpu_hog", 0)
+    if hog_n:
+        from sim.cpu_hog import validate_hog
+
+        try:
+            validate_hog(hog_n)
+        except ValueError as exc:
+            return f"--cpu-hog: {exc} (0 = none)"
     return None
 
 
@@ -129,30 +141,44 @@ def run(args: argparse.Namespace) -> int:
         from flightstack.record import FlightRecorder
 
         recorder = FlightRecorder(args.rrd)
+    from sim.cpu_hog import CpuHog
+
+    hog = CpuHog(args.cpu_hog) if getattr(args, "cpu_hog", 0) else None
     try:
+        if hog is not None:
+            hog.start()
         result = fly(scenario, planner, compute_scale=args.compute_scale, planner_period_s=args.planner_period,
                      max_time_s=args.max_time, stop_on_collision=not args.no_stop_on_collision, record=recorder)
     except LockstepError as exc:
         return _error(str(exc))
     finally:
+        if hog is not None:
+            hog.stop()
         if recorder is not None:
             recorder.close()
+    hog_record = hog.record() if hog is not None else None
     saved = None
     save_error = None
     if args.save:
         try:
             saved = str(result.save(args.save))
+            if hog_record is not None:
+                (Path(saved) / "cpu_hog.json").write_text(json.dumps(hog_record, indent=1))
         except OSError as exc:
             save_error = f"--save: cannot write the flight to {args.save!r} ({exc})"
     if args.json:
         d = result.to_dict()
         out = {k: d[k] for k in ("scenario", "seed", "planner", "outcome", "metrics", "collision_event", "config")}
         out["saved_to"] = saved
+        out["cpu_hog"] = hog_record
         sys.stdout.write(json.dumps(out, indent=1) + "\n")
     else:
         sys.stdout.write(result.summary_text() + "\n")
         if saved:
             sys.stdout.write(f"  saved to {saved}\n")
+        if hog_record is not None:
+            sys.stdout.write(f"  cpu hog: {hog_record['n_cores']} spinner(s), pids {hog_record['pids']}, "
+                             f"{hog_record['cpu_s']:.1f} CPU s over {hog_record['held_s']:.1f} s\n")
     if save_error:
         sys.stderr.write(f"flightstack fly: error: {save_error}\n")
         return EXIT_FAILURE
