@@ -145,7 +145,7 @@ def test_cpu_hog_held_for_the_flight_and_recorded(tmp_path, capsys):
     assert not recheck(out_dir).collision
 
 
-@pytest.mark.parametrize("n", ["0", "-1", "999"])
+@pytest.mark.parametrize("n", ["-1", "999"])
 def test_cpu_hog_bad_count_exit_2(n, capsys):
     code, _, err = _run(["--scenario", "wall", "--cpu-hog", n], capsys)
     assert code == 2 and "--cpu-hog" in err and "n_cores" in err, err

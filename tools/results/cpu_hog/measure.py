@@ -41,6 +41,24 @@ def _vehicle(r: dict) -> dict:
         "solve_max_ms": None if st.get("max") is None else 1e3 * st["max"]}
 
 
+def diagnose(run_dir: Path) -> dict:
+    """Why a flight went as it did, from its logs: planner stalls, onboard transitions, autopilot failsafes."""
+    out: dict = {}
+    for log in sorted(run_dir.rglob("onboard*.log")):
+        text = log.read_text(errors="replace")
+        key = str(log.relative_to(run_dir))
+        out[key] = {
+            "no_escape_candidate_lines": text.count("no escape candidate accepted"),
+            "transitions": [ln.split("flightstack.onboard.loop: ", 1)[1][:160] for ln in text.splitlines()
+                            if "flightstack.onboard.loop: " in ln and " -> " in ln]}
+    for ap in sorted(run_dir.rglob("autopilot.json")):
+        ev = json.loads(ap.read_text()).get("events", [])
+        out[str(ap.relative_to(run_dir))] = [
+            {k: e.get(k) for k in ("t_s", "event", "new", "source", "reason")} for e in ev
+            if e["event"] in ("failsafe", "failsafe_action") or (e["event"] == "mode" and e.get("source") != "command")]
+    return out
+
+
 def one(kind: str, i: int, tmp: Path) -> dict:
     res = tmp / f"{kind}{i}.json"
     cmd = [str(REPO / ".venv/bin/flightstack"), "sitl", "--headless", "--zenoh-port", "0", "--result-json", str(res)]
@@ -80,12 +98,31 @@ def one(kind: str, i: int, tmp: Path) -> dict:
         rec["vehicles"] = {v: _vehicle(x) for v, x in r.get("vehicles", {}).items()}
         rec["separation"] = {k: v for k, v in (r.get("separation") or {}).items() if k != "time_axis"}
         rec["phases_tail"] = (r.get("phases") or [])[-6:]
+    rec["diagnosis"] = diagnose(tmp / f"{kind}{i}")
+    if kind == "wall" and r.get("collision_event"):
+        rec["collision_event"] = r["collision_event"]
     if not rec["success"]:
         rec["log_tail"] = (tmp / f"{kind}{i}.log").read_text()[-3000:]
     return rec
 
 
+def backfill(tmp: Path) -> None:
+    """Add ``diagnosis`` to the records of runs flown before it existed (their folders still in ``tmp``)."""
+    for kind in ("wall", "fleet"):
+        p = OUT / f"{kind}_runs.jsonl"
+        if not p.exists():
+            continue
+        recs = [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
+        for r in recs:
+            if "diagnosis" not in r and (tmp / f"{kind}{r['run']}").is_dir():
+                r["diagnosis"] = diagnose(tmp / f"{kind}{r['run']}")
+        p.write_text("".join(json.dumps(r) + "\n" for r in recs))
+
+
 def main() -> None:
+    if sys.argv[1] == "backfill":
+        backfill(Path(sys.argv[2]))
+        return
     kind, n = sys.argv[1], int(sys.argv[2])
     first = int(sys.argv[3]) if len(sys.argv) > 3 else 0
     tmp = Path(tempfile.mkdtemp(prefix=f"cpuhog-{kind}-"))
