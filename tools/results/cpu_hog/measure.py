@@ -51,6 +51,10 @@ def diagnose(run_dir: Path) -> dict:
             "no_escape_candidate_lines": text.count("no escape candidate accepted"),
             "transitions": [ln.split("flightstack.onboard.loop: ", 1)[1][:160] for ln in text.splitlines()
                             if "flightstack.onboard.loop: " in ln and " -> " in ln]}
+    for log in sorted(run_dir.rglob("autopilot.log")):
+        # the mock autopilot fell > 2 s behind real time (starved) and skipped its plant ahead: its sim clock jumps
+        out[str(log.relative_to(run_dir))] = {"plant_skips_behind_real_time": log.read_text(
+            errors="replace").count("behind real time; skipping the plant ahead")}
     for ap in sorted(run_dir.rglob("autopilot.json")):
         ev = json.loads(ap.read_text()).get("events", [])
         out[str(ap.relative_to(run_dir))] = [
@@ -114,7 +118,7 @@ def backfill(tmp: Path) -> None:
             continue
         recs = [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
         for r in recs:
-            if "diagnosis" not in r and (tmp / f"{kind}{r['run']}").is_dir():
+            if (tmp / f"{kind}{r['run']}").is_dir():
                 r["diagnosis"] = diagnose(tmp / f"{kind}{r['run']}")
         p.write_text("".join(json.dumps(r) + "\n" for r in recs))
 

@@ -26,13 +26,16 @@ def _why(r: dict) -> str:
     bits: list[str] = []
     for key, d in (r.get("diagnosis") or {}).items():
         who = key.split("/")[0] if "/" in key else ""
-        if isinstance(d, dict):
+        if isinstance(d, dict) and "plant_skips_behind_real_time" in d:
+            if d["plant_skips_behind_real_time"]:
+                bits.append(f"{who} mock autopilot starved: {d['plant_skips_behind_real_time']} plant skips of > 2 s")
+        elif isinstance(d, dict):
             if d["no_escape_candidate_lines"]:
                 bits.append(f"{who} stall: {d['no_escape_candidate_lines']} ticks 'no escape candidate accepted'")
             fs = [t.split(":")[0] for t in d["transitions"] if "FAILSAFE" in t.split(":")[0]]
             if fs:
                 bits.append(f"{who} " + ", ".join(dict.fromkeys(fs)))
-        elif d:
+        elif d and any(e["event"] == "failsafe" for e in d):
             bits.append(f"{who} autopilot " + ", ".join(f"{e['event']} {e.get('reason') or e.get('new')} at "
                                                        f"{e['t_s']} s" for e in d if e["event"] == "failsafe"))
     ce = r.get("collision_event")
@@ -48,6 +51,12 @@ def _why(r: dict) -> str:
     return "; ".join(b.strip() for b in bits if b.strip())[:400] or " / ".join(r.get("phases_tail") or [])[:200]
 
 
+def _skips(r: dict) -> int:
+    """Mock-autopilot plant skips (> 2 s behind real time) over the run's autopilots."""
+    return sum(d.get("plant_skips_behind_real_time", 0) for d in (r.get("diagnosis") or {}).values()
+               if isinstance(d, dict))
+
+
 def main() -> None:
     lines = ["# Flights with a CPU hog on 1 of the 2 cores (issue 18)", "",
              "Made by `measure.py` (one flight at a time; other sessions shared the machine: see the busy fraction).",
@@ -57,8 +66,8 @@ def main() -> None:
         ok = sum(bool(r.get("success")) for r in wall)
         lines += [f"## Wall SITL flight (`make demo`'s command + `--fault cpu-hog@0:1`): {ok}/{len(wall)} succeeded",
                   "", "| run | success | reached | landed | collision | misses/ticks | solve median/p95/max ms | "
-                  "max setpoint gap s | hog CPU s | machine busy | load 1 min | why not |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "max setpoint gap s | hog CPU s | machine busy | load 1 min | mock autopilot skips | why not |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in wall:
             hog = [h for h in r.get("hog") or [] if h.get("kind") == "restore"]
             lines.append(
@@ -66,7 +75,7 @@ def main() -> None:
                 f"{r.get('collision')} | {r.get('deadline_misses')}/{r.get('loop_iterations')} | "
                 f"{_f(r.get('solve_median_ms'))}/{_f(r.get('solve_p95_ms'))}/{_f(r.get('solve_max_ms'))} | "
                 f"{_f(r.get('max_setpoint_gap_s'), '.2f')} | {_f(hog[0].get('cpu_s') if hog else None)} | "
-                f"{r.get('machine_busy_fraction')} | {r['loadavg_before'][0]:.2f} | {_why(r)} |")
+                f"{r.get('machine_busy_fraction')} | {r['loadavg_before'][0]:.2f} | {_skips(r)} | {_why(r)} |")
         lines.append("")
     fleet = _load("fleet")
     if fleet:
@@ -76,7 +85,8 @@ def main() -> None:
                   f"{kept}/{len(fleet)} kept the bodies >= 0.2 m apart by the exact test", "",
                   "| run | success | min centre distance m | min alpha* (parts grown 0.2 m) | bodies touched | "
                   "uav1 misses/ticks, solve median ms | uav2 misses/ticks, solve median ms | hog CPU s | "
-                  "machine busy | load 1 min | why not |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "machine busy | load 1 min | mock autopilot skips | why not |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in fleet:
             sep = r.get("separation") or {}
             vs = r.get("vehicles") or {}
@@ -86,7 +96,7 @@ def main() -> None:
                 f"| {r['run']} | {r.get('success')} | {_f(sep.get('min_center_distance_m'), '.2f')} | "
                 f"{_f(sep.get('min_alpha_grown'), '.3f')} | {sep.get('bodies_touched')} | {cells[0]} | {cells[1]} | "
                 f"{_f((r.get('hog') or {}).get('cpu_s'))} | {r.get('machine_busy_fraction')} | "
-                f"{r['loadavg_before'][0]:.2f} | {_why(r)} |")
+                f"{r['loadavg_before'][0]:.2f} | {_skips(r)} | {_why(r)} |")
         lines.append("")
     (HERE / "summary.md").write_text("\n".join(lines))
     print("\n".join(lines))
