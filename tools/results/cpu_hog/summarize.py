@@ -25,7 +25,7 @@ def _why(r: dict) -> str:
         return r["error"][:200]
     bits: list[str] = []
     for key, d in (r.get("diagnosis") or {}).items():
-        who = key.split("/")[0] if "/" in key else ""
+        who = next((c for c in key.split("/") if c.startswith("uav")), "")
         if isinstance(d, dict) and "plant_skips_behind_real_time" in d:
             if d["plant_skips_behind_real_time"]:
                 bits.append(f"{who} mock autopilot starved: {d['plant_skips_behind_real_time']} plant skips of > 2 s")
@@ -80,9 +80,12 @@ def main() -> None:
     fleet = _load("fleet")
     if fleet:
         ok = sum(bool(r.get("success")) for r in fleet)
-        kept = sum(bool((r.get("separation") or {}).get("ok")) for r in fleet)
+        flew = [r for r in fleet if all(v.get("reached_goal") for v in (r.get("vehicles") or {}).values())
+                and r.get("vehicles")]
+        kept = sum(bool((r.get("separation") or {}).get("ok")) for r in flew)
         lines += [f"## Fleet crossing (`sitl --fleet crossing` inside `CpuHog(1)`): {ok}/{len(fleet)} succeeded, "
-                  f"{kept}/{len(fleet)} kept the bodies >= 0.2 m apart by the exact test", "",
+                  f"{len(flew)}/{len(fleet)} with both vehicles at their goals, of which {kept} kept the bodies "
+                  ">= 0.2 m apart by the exact test (runs where a vehicle never crossed say nothing about it)", "",
                   "| run | success | min centre distance m | min alpha* (parts grown 0.2 m) | bodies touched | "
                   "uav1 misses/ticks, solve median ms | uav2 misses/ticks, solve median ms | hog CPU s | "
                   "machine busy | load 1 min | mock autopilot skips | why not |",
