@@ -32,7 +32,7 @@ def _cpu_times() -> tuple[int, int]:
 
 
 def _vehicle(r: dict) -> dict:
-    st = r.get("solve_time_s") or {}
+    st = {k: v for k, v in (r.get("solve_time_s") or {}).items() if isinstance(v, (int, float)) and v == v}  # no NaN
     return {k: r.get(k) for k in ("success", "reached_goal", "landed", "collision", "onboard_outcome",
                                   "deadline_misses", "loop_iterations", "deadline_miss_fraction",
                                   "max_setpoint_gap_s")} | {
