@@ -34,6 +34,7 @@ import torch
 
 from flightstack.collision.dual_qp import DualQPBatch, build_dual_qp
 from flightstack.planners.base import STATE_DIM, MovingObstacle, PlanStatus
+from flightstack.planners.floor import state_lower_bounds
 from flightstack.planners.safety import ObstaclePack, sat_min_scale_triples, scale_lower_bound
 from flightstack.planners.supervisor import Scene
 from flightstack.solvers.dual_lcp import solve_dual_qps
@@ -399,6 +400,11 @@ class ADMMIteration:
         g.index_add_(0, t, sig * torch.einsum("bai,ba->bi", J, r0 - Js))
         return H, g
 
+    def _floor_lower(self) -> np.ndarray | None:
+        """The floor's per-step state lower bounds of the call in progress (``Problem.z_min_m``), or None."""
+        problem = getattr(self, "_problem", None)
+        return state_lower_bounds(getattr(problem, "z_min_m", None))
+
     def state_update(
         self,
         it: ADMMState,
@@ -421,7 +427,7 @@ class ADMMIteration:
         u_prev = None
         if self.config.R_du is not None and self._prev_plan is not None:  # the plan the vehicle flies
             u_prev = self._prev_plan.inputs[0]
-        res = self.qp.solve(s0.detach().cpu().numpy(), A, B, c, s_ref, H, g, u_prev)
+        res = self.qp.solve(s0.detach().cpu().numpy(), A, B, c, s_ref, H, g, u_prev, s_lower=self._floor_lower())
         ok = res.status == "solved" and bool(np.all(np.isfinite(res.states))) and bool(np.all(np.isfinite(res.inputs)))
         if ok:
             tk = {"dtype": self.dtype, "device": self.device}

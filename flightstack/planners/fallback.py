@@ -112,8 +112,7 @@ class FallbackChain:
         rep = self.check(st, scene)
 
         def score(r: SafetyReport) -> tuple[int, float]:
-            bad = np.flatnonzero(r.alpha_steps[1:] < thr)
-            return (int(bad[0]) if bad.size else r.alpha_steps.shape[0], float(r.min_alpha))
+            return (r.first_unsafe_step(thr), float(r.min_alpha))
 
         if not rep.safe and converging is not None and score(converging[2]) > max(
                 score(rep), score(shifted[2]) if shifted is not None else (-1, -math.inf)):

@@ -260,7 +260,11 @@ class OBCAOptimizer:
         x0 = self._initial_guess(s0, problem.t_s, sol_obj, A_all, b_all, keys)
         t_solve0 = time.perf_counter()
         try:
-            res = sol_obj.solver(x0=x0, p=p, lbx=sol_obj.lbx, ubx=sol_obj.ubx, lbg=sol_obj.lbg, ubg=sol_obj.ubg)
+            lbx = sol_obj.lbx
+            if problem.z_min_m is not None:  # the floor: a lower bound on the height per step (S is 9 x T)
+                lbx = lbx.copy()
+                lbx[2 : 9 * self.horizon : 9] = np.maximum(lbx[2 : 9 * self.horizon : 9], problem.z_min_m)
+            res = sol_obj.solver(x0=x0, p=p, lbx=lbx, ubx=sol_obj.ubx, lbg=sol_obj.lbg, ubg=sol_obj.ubg)
             stats = sol_obj.solver.stats()
             x = np.asarray(res["x"], dtype=float).reshape(-1)
             g = np.asarray(res["g"], dtype=float).reshape(-1)

@@ -254,6 +254,7 @@ class RDAOptimizer:
         (a snapshot; logged once at INFO)."""
         cfg = self.config
         self._warm = warm
+        self._z_min = problem.z_min_m  # the floor (state_update's bounds)
         s0 = problem.s0
         chosen, keys = problem.scene.obstacles, problem.scene.keys
         if any(mv is not None for mv in problem.scene.movers):
@@ -444,7 +445,11 @@ class RDAOptimizer:
             G = sp.csc_matrix((g_vals, (g_rows, g_cols)), shape=(B, n))
             h_l = -kb.ravel()
             h_u = np.full(B, np.inf)
-        x_l = np.concatenate([np.tile(self.s_min, T), np.tile(self.u_min, T), np.zeros(B)])
+        s_lo = np.tile(self.s_min, (T, 1))
+        z_min = getattr(self, "_z_min", None)
+        if z_min is not None:  # the floor: a lower bound on the height per step
+            s_lo[:, 2] = np.maximum(s_lo[:, 2], z_min)
+        x_l = np.concatenate([s_lo.ravel(), np.tile(self.u_min, T), np.zeros(B)])
         x_u = np.concatenate([np.tile(self.s_max, T), np.tile(self.u_max, T), np.full(B, np.inf)])
         solver = piqp.SparseSolver()
         solver.settings.verbose = False

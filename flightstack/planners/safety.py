@@ -384,6 +384,9 @@ class SafetyReport:
         n_exact: how many triples went to the exact LP.
         worst: (part, obstacle, step) of ``min_alpha`` or None.
         message: human-readable summary.
+        floor_margin_m: the smallest height of the lowest body point above the floor over steps ``1..T``
+            (:class:`~flightstack.planners.floor.Floor`; inf: no floor tested; negative: below it).
+        floor_steps: (T+1,) that margin per step, or None (no floor tested).
     """
 
     safe: bool
@@ -392,6 +395,17 @@ class SafetyReport:
     n_exact: int
     worst: tuple[int, int, int] | None
     message: str
+    floor_margin_m: float = math.inf
+    floor_steps: np.ndarray | None = None
+
+    def first_unsafe_step(self, threshold: float) -> int:
+        """The first predicted step (``1..T``) with alpha* below ``threshold`` or below the floor; ``T+1`` when
+        none."""
+        bad = self.alpha_steps[1:] < threshold
+        if self.floor_steps is not None:
+            bad = bad | (self.floor_steps[1:] < -1e-9)
+        idx = np.flatnonzero(bad)
+        return int(idx[0]) + 1 if idx.size else int(self.alpha_steps.shape[0])
 
 
 def check_trajectory(

@@ -43,6 +43,7 @@ from flightstack.planners.base import (
 from flightstack.planners.config_fields import validate_fields
 from flightstack.planners.contingency import CommittedTrajectory
 from flightstack.planners.fallback import FallbackChain
+from flightstack.planners.floor import Floor
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, ObstacleSelection, select_obstacles
 from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, reference_window
 from flightstack.planners.safety import ObstaclePack, PartsPack, SafetyReport, check_trajectory
@@ -72,6 +73,11 @@ class SupervisorConfig:
     safety_lp_band: float = param(0.02, lo=0.0, doc="triples within this of the threshold get the exact LP")
     safety_inflation_m: float = param(0.0, lo=0.0, unit="m", doc="the check tests the obstacles grown by this")
     safety_substeps: int = param(2, lo=1, doc="poses checked per step (interpolated between samples; 1 = samples)")
+    ground_z_m: float | None = param(0.0, unit="m",
+                                     doc="the ground's height in the planner's frame (onboard: the takeoff "
+                                         "position's); None = no floor")
+    ground_clearance_m: float = param(0.15, lo=0.0, unit="m",
+                                      doc="the lowest body point stays this far above the ground (the floor)")
     fallback_tracks_states: bool = param(True, doc="the fallback flies the previous plan's states shifted to now "
                                                    "(as the autopilot tracks them); False = its inputs re-rolled")
     fallback_track_tol_m: float = param(0.3, lo=0.0, unit="m",
@@ -153,8 +159,10 @@ def make_scene(chosen: list[Polytope], movers: list[MovingObstacle | None] | Non
 class Problem:
     """One MPC step for an optimizer: the measured state ``s0 (9,)`` at ``t_s``, the governed reference window
     ``s_ref (T+1, 9)``, the ``scene``, the previous plan sent (``prev_plan``, None after a reset), the call's start
-    and deadline (``time.perf_counter`` seconds), and the supervisor's exact check ``check(states, t_offset_steps=0)
-    -> SafetyReport`` with its expected duration ``check_time_s()``."""
+    and deadline (``time.perf_counter`` seconds), the supervisor's exact check ``check(states, t_offset_steps=0)
+    -> SafetyReport`` with its expected duration ``check_time_s()``, and ``z_min_m (T,)``: the floor's lower bounds
+    on the planned height at steps 1..T (:meth:`~flightstack.planners.floor.Floor.com_lower_bounds`; None = no
+    floor), for the optimizer's state bounds."""
 
     t_s: float
     s0: np.ndarray
@@ -165,6 +173,7 @@ class Problem:
     deadline_s: float
     check: Callable[..., SafetyReport]
     check_time_s: Callable[[], float]
+    z_min_m: np.ndarray | None = None
 
 
 @dataclass
@@ -224,6 +233,7 @@ class SupervisedPlanner:
         sc = self.supervisor_config
         self.governor = ReferenceGovernor(sc.reference_lead_s)
         self.parts_pack = getattr(optimizer, "parts_pack", None) or PartsPack.from_parts(list(optimizer.parts))
+        self.floor = self._make_floor(sc)
         self.fallback = FallbackChain(optimizer.model, optimizer.horizon, optimizer.dt_s, sc, self._timed_check)
         self.last_safety: SafetyReport | None = None
         self._warm: Any = None
@@ -281,16 +291,17 @@ class SupervisedPlanner:
         self._check_total_s = 0.0
         budget = getattr(opt.config, "budget_s", None)
         deadline = t_start + (float(budget) if budget is not None else math.inf)
+        z_min = None if self.floor is None else self.floor.com_lower_bounds(s0, opt.horizon, opt.dt_s)
         problem = Problem(state.t_s, s0, s_ref, scene, self._last_plan, t_start, deadline,
                           lambda states, t_offset_steps=0: self._timed_check(states, scene, t_offset_steps),
-                          self.check_time_s)
+                          self.check_time_s, z_min)
         t_setup = time.perf_counter() - t_start
         cand = opt.solve(problem, self._warm)
         states, inputs, status, report = cand.states, cand.inputs, cand.status, cand.report
         full: tuple[np.ndarray, np.ndarray] | None = None
         message = ""
         if self.bare:
-            if report is None and scene.M:
+            if report is None and (scene.M or self.floor is not None):
                 report = self._timed_check(states, scene)
             message = f"solver failure: {cand.failure}" if cand.failure else cand.message
             self._warm = cand.warm
@@ -332,6 +343,7 @@ class SupervisedPlanner:
             info["tracking_cost"] = cost(states, inputs, s_ref)
         info["reference_delay_s"] = self.governor.delay_s
         info["supervision"] = sc.supervision
+        info.update(self._clearance_info(report))
         plan = Plan(
             t0_s=state.t_s, dt_s=opt.dt_s, states=states, inputs=inputs, status=status,
             iterations=cand.iterations, residuals=dict(cand.residuals), timings_s=tm, n_lcps=cand.n_lcps,
@@ -340,6 +352,37 @@ class SupervisedPlanner:
         )
         self._last_plan = plan  # what the vehicle flies (the next plan's input-rate reference, the fallback's base)
         return plan
+
+    # ------------------------------------------------------------------ the floor and the clearances
+    def _make_floor(self, sc: SupervisorConfig) -> Floor | None:
+        """The floor of ``sc`` (None without ``ground_z_m``): the parts' vertices in the body frame, the drop at the
+        model's roll/pitch bounds."""
+        if sc.ground_z_m is None:
+            return None
+        verts = (self.parts_pack.centers[:, None, :] + self.parts_pack.verts).reshape(-1, 3)
+        s_min, s_max = self.optimizer.model.state_bounds()
+        roll, pitch = (float(min(abs(s_min[k]), abs(s_max[k]))) for k in (6, 7))
+        roll, pitch = (min(a, math.pi / 2) for a in (roll, pitch))
+        return Floor.of(sc.ground_z_m, sc.ground_clearance_m, verts, roll, pitch)
+
+    def _clearance_info(self, report: SafetyReport | None) -> dict[str, Any]:
+        """What the plan was accepted with: ``clearance_m`` (the exact check's obstacle growth,
+        ``safety_inflation_m``), ``optimizer_clearance_m`` (the optimizer's own obstacle inflation or minimum
+        distance), ``floor_m`` (the floor's height: ground + clearance; None = no floor), ``ground_z_m`` and
+        ``floor_margin_m`` (the lowest body point's smallest height above the floor along the plan; None = no
+        floor)."""
+        sc = self.supervisor_config
+        cfg = self.optimizer.config
+        own = getattr(cfg, "obstacle_inflation_m", None)
+        if own is None:
+            own = getattr(cfg, "d_min_m", 0.0)
+        fl = self.floor
+        margin = None
+        if fl is not None and report is not None and report.floor_steps is not None:
+            margin = float(report.floor_margin_m)
+        return {"clearance_m": float(sc.safety_inflation_m), "optimizer_clearance_m": float(own),
+                "floor_m": None if fl is None else fl.level_m, "ground_z_m": None if fl is None else fl.ground_z_m,
+                "floor_margin_m": margin}
 
     # ------------------------------------------------------------------ obstacles and the exact check
     def scene(self, obstacles: list[Polytope | MovingObstacle], s0: np.ndarray, t_s: float) -> Scene:
@@ -388,10 +431,16 @@ class SupervisedPlanner:
             # interpolates the poses)
             tr = scene.translations(scene.t0_s + self.dt_s * (t_offset_steps + np.arange((n_t - 1) * sub + 1) / sub))
             pack = (scene.check_pack or scene.pack).with_translations(None)
-            return check_trajectory(
+            rep = check_trajectory(
                 self.parts_pack, pack, self.model, states, sc.safety_margin,
                 lp_band=sc.safety_lp_band, exact_lp=sc.safety_exact_lp, substeps=sub, translations=tr,
             )
+            if self.floor is None or not np.all(np.isfinite(states)):
+                return rep
+            fl = self.floor.check(states, self.dt_s, sub)
+            msg = rep.message if fl.safe else f"{fl.message}; {rep.message}"
+            return replace(rep, safe=rep.safe and fl.safe, message=msg, floor_margin_m=fl.margin_m,
+                           floor_steps=fl.margin_steps)
         except (ValueError, RuntimeError, FloatingPointError) as exc:
             logger.exception("%s: safety check failed", self.name)
             n = states.shape[0]

@@ -9,6 +9,7 @@ model ``s_{t+1} = A_t s_t + B_t u_t + c_t`` (from :meth:`QuadrotorModel.lineariz
              + sum_{t=1}^{T}   1/2 s_t^T H_t s_t + g_t^T s_t     (H_extra, g_extra: the ADMM augmented-Lagrangian terms)
     s.t.       s_{t+1} = A_t s_t + B_t u_t + c_t,   t = 0 .. T-1
                s_min <= s_t <= s_max,  u_min <= u_t <= u_max     (hard box bounds; inf = unbounded)
+               s_t >= s_lower_t                                  (optional per-call, per-step lower bounds: the floor)
 
 The paper penalises ``||u_t||^2_{Q_u}``; for a quadrotor whose input holds the thrust acceleration that would pull
 the thrust toward zero, so the input cost is measured from ``u_hover`` (default ``(0, 0, 0, g)``). The state cost at
@@ -200,6 +201,10 @@ class StateInputQP:
         self.x_l = np.concatenate([np.tile(self.s_min, T), np.tile(self.u_min, T)])
         self.x_u = np.concatenate([np.tile(self.s_max, T), np.tile(self.u_max, T)])
         self._solver: piqp.SparseSolver | None = None
+        self._solver_lower: piqp.SparseSolver | None = None  # the QP with solve()'s s_lower (when they are active)
+        self._x_l_last = self.x_l
+        self.bound_tol = 1e-6  # s_lower violated by more than this: re-solved with it
+        self.n_lower_solves = 0
         self.n_setups = 0
         self.n_updates = 0
 
@@ -307,10 +312,15 @@ class StateInputQP:
         H_extra=None,
         g_extra=None,
         u_prev=None,
+        s_lower=None,
     ) -> StateQPResult:
         """Solve the QP for ``s0 (n_s,)``, ``A (T, n_s, n_s)``, ``B (T, n_s, n_u)``, ``c (T, n_s)``,
         ``s_ref (T+1, n_s)`` (row 0 unused), optional ``H_extra (T, n_s, n_s)`` (PSD, on ``s_1..s_T``, symmetrised),
-        ``g_extra (T, n_s)`` and ``u_prev (n_u,)`` (the input applied before ``u_0``, for ``R_du``).
+        ``g_extra (T, n_s)``, ``u_prev (n_u,)`` (the input applied before ``u_0``, for ``R_du``) and ``s_lower
+        (T, n_s)``: lower bounds on ``s_1..s_T`` for this call only (-inf = none; combined with ``s_min`` by the
+        maximum; e.g. the floor on the height), never above ``s_max``. The QP is solved without them first; only
+        when its solution violates them (by more than ``bound_tol``) is it solved again with them (exact: a
+        convex QP's optimum that satisfies the extra bounds is the optimum with them).
 
         numpy arrays or torch tensors (converted to float64 numpy). Raises :class:`StateQPError` on bad shapes or
         non-finite data; a failed solve is reported through ``status``, never raised.
@@ -325,23 +335,22 @@ class StateInputQP:
         H_extra = None if H_extra is None else _arr("H_extra", H_extra, (T, ns, ns))
         g_extra = None if g_extra is None else _arr("g_extra", g_extra, (T, ns))
         u_prev = None if u_prev is None else _arr("u_prev", u_prev, (nu,))
+        lo = None
+        if s_lower is not None:
+            lo = np.asarray(s_lower, dtype=np.float64)
+            if lo.shape != (T, ns) or np.isnan(lo).any() or np.isposinf(lo).any():
+                raise StateQPError(f"s_lower: expected shape ({T}, {ns}) of numbers or -inf, got {lo.shape}")
+            lo = np.maximum(lo.ravel(), self.x_l[: T * ns])
+            if np.any(lo > self.x_u[: T * ns]):
+                raise StateQPError("s_lower: a lower bound exceeds s_max")
         self._assemble(s0, A, B, c, s_ref, H_extra, g_extra, u_prev)
-
-        if self._solver is None:
-            solver = piqp.SparseSolver()
-            st = solver.settings
-            st.verbose = False
-            st.eps_abs = self.eps_abs
-            st.eps_rel = self.eps_rel
-            st.max_iter = self.max_iter
-            solver.setup(self._P, self._q, self._Aeq, self._beq, None, None, None, self.x_l, self.x_u)
-            self._solver = solver
-            self.n_setups += 1
-        else:
-            self._solver.update(P=self._P, c=self._q, A=self._Aeq, b=self._beq)
-            self.n_updates += 1
-        status = self._solver.solve()
-        res = self._solver.result
+        status, res = self._solve_with(None)
+        if lo is not None and status == piqp.PIQP_SOLVED and np.any(
+                np.asarray(res.x)[: T * ns] < lo - self.bound_tol):
+            # the per-call bounds are active: the same QP with them (a second piqp instance, so that the box-only
+            # solver's numbers stay those of the problem without them whenever they are inactive)
+            status, res = self._solve_with(np.concatenate([lo, self.x_l[T * ns :]]))
+            self.n_lower_solves += 1
         z = np.array(res.x, dtype=np.float64)
         S = np.empty((T + 1, ns))
         S[0] = s0
@@ -365,16 +374,44 @@ class StateInputQP:
             bound_duals_upper=np.array(res.z_bu, dtype=np.float64),
         )
 
+    def _solve_with(self, x_l: np.ndarray | None) -> tuple[Any, Any]:
+        """Solve the assembled QP with the box bounds (``x_l`` None: the set-up solver, updated in place) or with the
+        lower bounds ``x_l`` (a second solver). Returns (piqp status, result)."""
+        bounded = x_l is not None
+        x_lo = x_l if bounded else self.x_l
+        solver = self._solver_lower if bounded else self._solver
+        if solver is None:
+            solver = piqp.SparseSolver()
+            st = solver.settings
+            st.verbose = False
+            st.eps_abs = self.eps_abs
+            st.eps_rel = self.eps_rel
+            st.max_iter = self.max_iter
+            solver.setup(self._P, self._q, self._Aeq, self._beq, None, None, None, x_lo, self.x_u)
+            if bounded:
+                self._solver_lower = solver
+            else:
+                self._solver = solver
+                self.n_setups += 1
+        elif bounded:
+            solver.update(P=self._P, c=self._q, A=self._Aeq, b=self._beq, x_l=x_lo)
+        else:
+            solver.update(P=self._P, c=self._q, A=self._Aeq, b=self._beq)
+            self.n_updates += 1
+        self._x_l_last = x_lo
+        return solver.solve(), solver.result
+
     def qp_data(self) -> dict[str, Any]:
         """The last assembled QP in piqp form (``P`` upper triangle, ``c``, ``A``, ``b``, ``x_l``, ``x_u``,
-        ``const``): ``min 1/2 z^T P_sym z + c^T z + const``, ``A z = b``, ``x_l <= z <= x_u``;
+        ``const``; ``x_l`` with ``s_lower`` when the last solve needed it): ``min 1/2 z^T P_sym z + c^T z + const``,
+        ``A z = b``, ``x_l <= z <= x_u``;
         ``z = (s_1..s_T, u_0..u_{T-1})``."""
         return {
             "P": self._P.copy(),
             "c": self._q.copy(),
             "A": self._Aeq.copy(),
             "b": self._beq.copy(),
-            "x_l": self.x_l.copy(),
+            "x_l": self._x_l_last.copy(),
             "x_u": self.x_u.copy(),
             "const": self._const,
         }
