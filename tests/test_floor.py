@@ -208,3 +208,22 @@ def test_the_floor_uses_the_parts_given_to_the_planner() -> None:
     tilt = MODEL.limits.max_tilt_rad
     assert p.floor.drop_max_m == pytest.approx(max_drop_m(V, tilt, tilt))
     assert p.floor.drop_max_m > make_planner("proposed").floor.drop_max_m
+
+
+def test_the_onboard_sets_the_ground_from_the_estimate_before_takeoff() -> None:
+    """The frame's ground is where the vehicle stood: set_ground_z(ground_z_below(z_estimate)) moves the floor."""
+    p = make_planner("proposed")
+    z_est = 0.37  # PX4's local origin is not on the ground
+    g = p.ground_z_below(z_est)
+    assert g == pytest.approx(z_est - 0.04)
+    p.set_ground_z(g)
+    assert p.floor.level_m == pytest.approx(g + 0.15) and p.supervisor_config.ground_z_m == g
+    plan = p.plan(_state((0.0, 0.0, z_est)), _ref((0, 0, z_est), (0, 0, z_est + 1.0), 1.5), [])
+    assert not plan.status.is_fallback and plan.info["ground_z_m"] == g, plan.message
+    assert plan.states[1:, 2].min() >= z_est - 1e-6  # from the ground: never lower than where it stands
+    below = p.plan(_state((0.0, 0.0, z_est + 1.0), t_s=1.0), _ref((0, 0, z_est + 1.0), (0, 0, -1.0), 1.0), [])
+    assert _true_lowest(below.states)[1:].min() >= g + 0.15 - 1e-6, below.message
+    p.set_ground_z(None)
+    assert p.floor is None
+    with pytest.raises(ValueError, match="ground_z_m"):
+        p.set_ground_z(math.nan)

@@ -142,15 +142,14 @@ class Floor:
             substeps = 1
             poses = s
         low = lowest_points_m(poses, self.vertices_body_m)
-        step_of = np.concatenate([[0], np.repeat(np.arange(1, n_t), substeps)])  # the step ending each pose's interval
+        # per step: the lowest pose of the interval (t-1, t] (step 0: the start)
+        low_steps = np.concatenate([low[:1], low[1:].reshape(n_t - 1, substeps).min(axis=1)])
         relaxed = bool(low[0] < self.level_m)
         need = np.full(n_t, self.level_m)
         if relaxed:
             drop = self.braking_drop_m(float(s[0, 5]), dt_s * np.arange(n_t))
             need = np.minimum(need, float(s[0, 2]) + drop - self.drop_max_m - self.relax_tol_m)
-        margin_pose = low - need[step_of]
-        margin_steps = np.full(n_t, math.inf)
-        np.minimum.at(margin_steps, step_of, margin_pose)
+        margin_steps = low_steps - need
         k = int(np.argmin(margin_steps[1:])) + 1 if n_t > 1 else 0
         m = float(margin_steps[k])
         safe = bool(m >= -1e-9)

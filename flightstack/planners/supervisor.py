@@ -365,6 +365,24 @@ class SupervisedPlanner:
         roll, pitch = (min(a, math.pi / 2) for a in (roll, pitch))
         return Floor.of(sc.ground_z_m, sc.ground_clearance_m, verts, roll, pitch)
 
+    def ground_z_below(self, pos_z_m: float) -> float:
+        """The ground's height under the vehicle standing level on it with its centre of mass at ``pos_z_m`` (the
+        estimate before takeoff): ``pos_z_m`` plus the lowest body vertex's height in the body frame (-0.04 m for the
+        default body). Landing gear not among the parts sits lower than that, so this floor is on the safe side."""
+        verts = self.parts_pack.centers[:, None, :] + self.parts_pack.verts
+        return float(pos_z_m) + float(verts[..., 2].min())
+
+    def set_ground_z(self, ground_z_m: float | None) -> None:
+        """Move the floor to the ground height ``ground_z_m`` in the planner's frame (None: no floor) without
+        rebuilding the planner (the onboard process calls it with :meth:`ground_z_below` of the position estimate
+        before takeoff). Raises ``ValueError`` for a non-finite height."""
+        if ground_z_m is not None and not math.isfinite(float(ground_z_m)):
+            raise ValueError(f"ground_z_m: {ground_z_m!r}, expected a finite height (m) or None")
+        self.supervisor_config = replace(self.supervisor_config,
+                                         ground_z_m=None if ground_z_m is None else float(ground_z_m))
+        self.floor = self._make_floor(self.supervisor_config)
+        self.fallback.config = self.supervisor_config
+
     def _clearance_info(self, report: SafetyReport | None) -> dict[str, Any]:
         """What the plan was accepted with: ``clearance_m`` (the exact check's obstacle growth,
         ``safety_inflation_m``), ``optimizer_clearance_m`` (the optimizer's own obstacle inflation or minimum
