@@ -340,9 +340,21 @@ class OnboardProcess:
             if cmd[0] == "arm" and obs.in_air:
                 self._event("refusing to arm: the vehicle is in the air", "ERROR")
                 continue
+            if cmd[0] == "takeoff":
+                self._set_planner_floor()
             self.worker.submit(cmd)
         for e in d.events:
             self._event(e, "WARN" if self.sm.phase == Phase.FAILSAFE else "INFO")
+
+    def _set_planner_floor(self) -> None:
+        """Put the planner's floor on the ground the vehicle takes off from (the estimate while it stood
+        disarmed), so no plan goes below ``ground_clearance_m`` over it; planners without a floor are left."""
+        setter, below = getattr(self.planner, "set_ground_z", None), getattr(self.planner, "ground_z_below", None)
+        if self._ground_z is None or not (callable(setter) and callable(below)):
+            return
+        ground = below(self._ground_z)
+        setter(ground)
+        self._event(f"planner floor: ground at z = {ground:.2f} m (estimate before takeoff)")
 
     def _event(self, text: str, level: str = "INFO") -> None:
         t = time.monotonic() - self._t_start
