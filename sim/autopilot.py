@@ -5,22 +5,34 @@ Run as its own process: ``flightstack sim-autopilot`` (defaults like PX4 SITL's 
 
 What it implements (PX4 semantics, simplified where noted):
 
-- HEARTBEAT 1 Hz: MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base_mode = custom-mode flag (+ armed flag, + the
-  usual stabilize/guided/auto flags), custom_mode = PX4 main/sub mode packing.
-- COMMAND_LONG / COMMAND_INT, each answered with COMMAND_ACK: arm/disarm (400; disarm in the air needs
+- HEARTBEAT at PX4's timing: period ``heartbeat_period_s`` (1.008 s) + |N(0, ``heartbeat_jitter_s``)| (seeded), no
+  extra beat on a state change (an arming or mode change shows with the next regular beat, as measured on PX4);
+  MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base_mode as PX4 reports it (custom | stabilize, + guided | auto in the
+  AUTO modes, + manual input in the manual modes, + armed: OFFBOARD 17 / 145 armed, AUTO.LOITER 29 / 157),
+  custom_mode = PX4 main/sub mode packing; system_status UNINIT while disarmed in a mode that cannot arm.
+- COMMAND_LONG / COMMAND_INT, each answered with COMMAND_ACK (DO_SET_MODE with two, ACCEPTED then the verdict,
+  as PX4's MAVLink receiver and commander do; ``mode_ack_twice``): arm/disarm (400; disarm in the air needs
   the force magic 21196), set mode (176: OFFBOARD, POSCTL, AUTO.LOITER, AUTO.LAND, AUTO.TAKEOFF, ...),
   takeoff (22, param7 AMSL, NaN = MIS_TAKEOFF_ALT), land (21), message interval (511), request message (512:
   AUTOPILOT_VERSION, HOME_POSITION and the streamed messages), 520 (autopilot capabilities).
   PARAM_REQUEST_READ / PARAM_REQUEST_LIST / PARAM_SET over a small parameter table.
-- Telemetry at PX4 onboard-link-like rates: ATTITUDE_QUATERNION 50 Hz, LOCAL_POSITION_NED 30 Hz,
-  ODOMETRY 30 Hz (velocity in body FRD as PX4 sends it), GLOBAL_POSITION_INT 10 Hz, EXTENDED_SYS_STATE 5 Hz,
-  SYS_STATUS 2 Hz; HOME_POSITION on request and when home changes; TIMESYNC answers (and 1 Hz requests).
-- Offboard rules: OFFBOARD is refused unless setpoints (SET_POSITION_TARGET_LOCAL_NED / SET_ATTITUDE_TARGET
-  for this system) have streamed for ``offboard_min_stream_s`` (1 s) without a gap; in OFFBOARD a gap
-  longer than COM_OF_LOSS_T (1 s) is a failsafe: hold (AUTO.LOITER) for ``failsafe_hold_s``, then land.
+- Telemetry at PX4's API-link rates (:data:`sim.autopilot_config.DEFAULT_RATES_HZ`, measured on PX4 SIH):
+  ATTITUDE 100 Hz, ATTITUDE_QUATERNION / HIGHRES_IMU / GLOBAL_POSITION_INT 50 Hz, LOCAL_POSITION_NED / ODOMETRY
+  30 Hz (ODOMETRY as PX4 sends it: frame_id and child_frame_id MAV_FRAME_LOCAL_NED, velocity in NED), TIMESYNC
+  requests / ALTITUDE / VFR_HUD / ... 10 Hz, EXTENDED_SYS_STATE / SYS_STATUS 5 Hz, ... (the ones the onboard
+  process does not read only with ``px4_extra_streams``); TIMESYNC answers.
+- Position estimate: exact truth, or (``estimate_error="px4"``) truth + :mod:`sim.estimator_error`'s seeded
+  model fitted to PX4 SIH's EKF2 in LOCAL_POSITION_NED, ODOMETRY and GLOBAL_POSITION_INT; PX4 flies to its
+  estimate, so position setpoints move the plant by the (slow part of the) error too. The record and the truth
+  feed stay the plant's true state.
+- Offboard rules (PX4's, measured): while armed OFFBOARD is accepted when a setpoint (SET_POSITION_TARGET_LOCAL_NED
+  / SET_ATTITUDE_TARGET for this system) arrived within COM_OF_LOSS_T (1 s), otherwise TEMPORARILY_REJECTED;
+  while disarmed any mode change is accepted. Armed in OFFBOARD, a gap longer than COM_OF_LOSS_T is a failsafe:
+  hold (AUTO.LOITER) for ``failsafe_hold_s``, then land.
 - Arming is refused in AUTO.LAND / AUTO.RTL, in OFFBOARD without a live setpoint stream, in the air, and
   when the deny-arm fault is set. Landing detected -> disarm after COM_DISARM_LAND (2 s); armed on the
-  ground without taking off -> disarm after COM_DISARM_PRFLT (10 s).
+  ground without taking off -> disarm after COM_DISARM_PRFLT (10 s). After a disarm the mode returns to the last
+  user-chosen armable mode (OFFBOARD after landing from OFFBOARD, as PX4; ``disarm_keeps_mode``).
 - The local frame (LOCAL_POSITION_NED, ODOMETRY, setpoints) is the simulator's world frame (origin at the
   world origin, not at the start); HOME_POSITION's x/y/z is the start position in it, and its
   latitude/longitude/altitude belong to that start position.
@@ -39,7 +51,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,11 +62,12 @@ from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
 from flightstack.link.connection import MavlinkConnection
 from flightstack.types import TrajectorySetpoint
-from sim.autopilot_config import DEFAULT_RATES_HZ, PERSONALITIES, AutopilotConfig, AutopilotConfigError
+from sim.autopilot_config import DEFAULT_RATES_HZ, EXTRA_STREAMS, PERSONALITIES, AutopilotConfig, AutopilotConfigError
 from sim.autopilot_faults import DelayLine, FaultConfig
 from sim.autopilot_process import autopilot_process, spawn
 from sim.autopilot_px4_commands import Px4Commands
 from sim.autopilot_px4_telemetry import CAPABILITIES, EARTH_RADIUS_M, PX4_VERSION, Px4Telemetry
+from sim.estimator_error import EstimatorError
 
 # re-exported: the commands, the SITL harness and the tests import these from here
 __all__ = ["CAPABILITIES", "DEFAULT_RATES_HZ", "EARTH_RADIUS_M", "PERSONALITIES", "PX4_VERSION", "AutopilotConfig",
@@ -120,7 +133,6 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
         self.landed_state = LS.ON_GROUND
         self.t_s = 0.0  # simulated time since start == wall time since start when keeping up
         self._k = 0  # plant steps taken (t_s = k * dt_s, plus any skipped lag)
-        self._sp_first_s: float | None = None  # start of the current uninterrupted setpoint stream
         self._sp_last_s = -math.inf
         self._sp_kind: str | None = None
         self._sp_traj: TrajectorySetpoint | None = None
@@ -135,9 +147,14 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
         self._takeoff_request_z: float | None = None
         self._pilot_done = False
         self._frozen_state: Any = None
-        self.streams = {k: _Stream(v) for k, v in self.cfg.rates_hz.items()}
+        self._user_mode = self.mode  # the last mode chosen by a command / the pilot that allows arming
+        self.streams = {k: _Stream(v if self.cfg.px4_extra_streams or k not in EXTRA_STREAMS else 0.0)
+                        for k, v in self.cfg.rates_hz.items()}
         self._next_heartbeat = 0.0
-        self._next_timesync = 0.5
+        self._hb_rng = np.random.default_rng([self.cfg.seed, 0x4842])  # heartbeat jitter, seeded
+        self.estimator: EstimatorError | None = (
+            EstimatorError(seed=int(np.random.default_rng([self.cfg.seed, 0x4553]).integers(2**63)))
+            if self.cfg.estimate_error == "px4" else None)
         # records
         self._rec_t: list[float] = []
         self._rec_pos: list[np.ndarray] = []
@@ -249,6 +266,8 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
             "rejected": dict(self.decoder.rejected) | self.rejected,
             "overruns": self.n_overruns,
             "max_lag_s": self.max_lag_s,
+            "estimate_error": ({"model": "none"} if self.estimator is None else
+                               {"model": self.cfg.estimate_error, **self.estimator.to_dict()}),
             **(self.personality.summary() if self.personality is not None else {"personality": "px4"}),
         }
 
@@ -329,8 +348,6 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
 
     def _on_setpoint(self) -> None:
         t = self.t_s
-        if self._sp_first_s is None or t - self._sp_last_s > self.cfg.offboard_loss_timeout_s:
-            self._sp_first_s = t
         self._sp_last_s = t
         self.setpoint_times_s.append(time.monotonic() - self._wall0 if self._wall0 else t)
         self.setpoint_modes.append(self.mode.name)
@@ -338,8 +355,8 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
             self._apply_offboard_setpoint()
 
     def _stream_ok(self) -> bool:
-        return (self._sp_first_s is not None and self.t_s - self._sp_last_s <= self.cfg.offboard_loss_timeout_s
-                and self._sp_last_s - self._sp_first_s >= self.cfg.offboard_min_stream_s - 1e-9)
+        """PX4's offboard signal (offboardCheck): a setpoint arrived within COM_OF_LOSS_T; one is enough."""
+        return self.t_s - self._sp_last_s <= self.cfg.offboard_loss_timeout_s
 
     # ------------------------------------------------------------------ state machine
     def _event(self, kind: str, **kw: Any) -> None:
@@ -354,11 +371,15 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
         self._armed_since = self.t_s if armed else None
         self._took_off = False
         self._event("armed" if armed else "disarmed", mode=self.mode.name)
-        self._next_heartbeat = self.t_s  # announce the change at once (PX4 waits for the next 1 Hz beat)
+        if self.cfg.heartbeat_on_change:
+            self._next_heartbeat = self.t_s  # PX4 does not: the change shows with the next regular beat
         if armed:
             self._set_plant_for_mode()
+        elif self.cfg.disarm_keeps_mode:
+            # PX4 (measured): back to the user's intended mode, e.g. OFFBOARD after landing from OFFBOARD
+            if self.mode != self._user_mode:
+                self._set_mode(self._user_mode, "disarm")
         elif self.mode in (FM.LAND, FM.TAKEOFF, FM.OFFBOARD):
-            # PX4 falls back to the default mode once disarmed after landing
             self._set_mode(FM.HOLD, "disarm")
 
     def _set_mode(self, mode: pf.FlightMode, source: str) -> None:
@@ -375,8 +396,11 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
             self._takeoff_target_z = req if req is not None else self.home_enu_m[2] + self.params["MIS_TAKEOFF_ALT"]
             self._takeoff_request_z = None
             self._takeoff_ramp_z = st.pos_enu_m[2]
+        if source in ("command", "pilot") and mode not in (FM.LAND, FM.TAKEOFF, FM.RTL):
+            self._user_mode = mode
         self._event("mode", old=old.name, new=mode.name, source=source)
-        self._next_heartbeat = self.t_s
+        if self.cfg.heartbeat_on_change:
+            self._next_heartbeat = self.t_s
         self._set_plant_for_mode()
 
     def _set_plant_hold(self) -> None:
@@ -405,7 +429,13 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
 
     def _apply_offboard_setpoint(self) -> None:
         if self._sp_kind == "trajectory" and self._sp_traj is not None:
-            self.plant.set_setpoint(self._sp_traj)
+            sp = self._sp_traj
+            if self.estimator is not None and not all(math.isnan(c) for c in sp.pos_enu_m):
+                # PX4 flies to its estimate: the true target is the setpoint less the estimate's (slow) error
+                e = self.estimator.slow_error_ned_m()
+                e_enu = (e[1], e[0], -e[2])
+                sp = replace(sp, pos_enu_m=tuple(float(c - d) for c, d in zip(sp.pos_enu_m, e_enu, strict=True)))
+            self.plant.set_setpoint(sp)
         elif self._sp_kind == "attitude" and self._sp_att is not None:
             thrust_acc = 9.81 * self._sp_att.thrust / self.params["MPC_THR_HOVER"]
             self.plant.set_attitude_setpoint(self._sp_att.quat_wxyz, thrust_acc)
@@ -422,7 +452,7 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
             except KeyError:
                 logger.error("pilot_mode_change: unknown mode %r", pm[1])
         # offboard loss failsafe
-        if self.mode == FM.OFFBOARD and t - self._sp_last_s > self.cfg.offboard_loss_timeout_s:
+        if self.mode == FM.OFFBOARD and self.armed and t - self._sp_last_s > self.cfg.offboard_loss_timeout_s:
             self._statustext(mavlink.MAV_SEVERITY_WARNING, "Failsafe activated: offboard signal lost, holding")
             self._event("failsafe", reason="offboard loss", gap_s=round(t - self._sp_last_s, 3))
             self._set_mode(FM.HOLD, "failsafe")
@@ -493,6 +523,8 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
     def _tick(self) -> None:
         (self._update_state_machine if self.personality is None else self.personality.update)()
         self.plant.step(self.dt_s)
+        if self.estimator is not None:
+            self.estimator.step(self.dt_s)
         self._k += 1
         self.t_s = self._k * self.dt_s
         st = self.plant.state

@@ -40,6 +40,9 @@ class Px4Commands:
             mavlink.MAV_CMD_NAV_LOITER_UNLIM: lambda p: self._request_mode(FM.HOLD, "loiter command"),
             mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda p: self._request_mode(FM.RTL, "rtl command"),
         }.get(cmd)
+        if cmd == mavlink.MAV_CMD_DO_SET_MODE and self.cfg.mode_ack_twice:
+            # PX4's MAVLink receiver acks DO_SET_MODE itself (ACCEPTED) before the commander's verdict (measured)
+            self._send("command_ack", cmd, mavlink.MAV_RESULT_ACCEPTED, 0, 0, m.get_srcSystem(), m.get_srcComponent())
         if handler is None:
             result, post = mavlink.MAV_RESULT_UNSUPPORTED, None
         else:
@@ -92,9 +95,11 @@ class Px4Commands:
         return self._request_mode(mode, "command")
 
     def _request_mode(self, mode: pf.FlightMode, source: str) -> int:
+        """PX4's rule (measured): disarmed, every mode change is accepted; armed, OFFBOARD needs a setpoint within
+        COM_OF_LOSS_T (one is enough)."""
         if mode == self.mode:
             return mavlink.MAV_RESULT_ACCEPTED
-        if mode == FM.OFFBOARD and not self._stream_ok():
+        if mode == FM.OFFBOARD and self.armed and not self._stream_ok():
             self._statustext(mavlink.MAV_SEVERITY_WARNING, "Switching to Offboard is currently not available")
             self._event("mode_denied", mode=mode.name, reason="no offboard setpoint stream")
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -159,6 +164,8 @@ class Px4Commands:
             "GLOBAL_POSITION_INT": lambda: self._send_stream("GLOBAL_POSITION_INT"),
             "HEARTBEAT": self._send_heartbeat,
         }
+        if name in self.streams and name not in senders:
+            senders[name] = lambda: self._send_stream(name)
         fn = senders.get(name or "")
         if fn is None:
             return mavlink.MAV_RESULT_UNSUPPORTED

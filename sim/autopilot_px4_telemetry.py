@@ -4,6 +4,7 @@ AUTOPILOT_VERSION, TIMESYNC requests; a part of :class:`sim.autopilot.MockAutopi
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -11,6 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from flightstack.link import frames
 from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
+from sim.autopilot_px4_extra import EXTRA_SENDERS as _EXTRA_SENDERS
 
 FM = pf.FlightMode
 
@@ -28,31 +30,48 @@ class Px4Telemetry:
     of :class:`sim.autopilot.MockAutopilot`: the vehicle state and ``_send`` are the mock's."""
 
     def _base_mode(self) -> int:
-        flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        """As PX4 SIH reports it (measured): AUTO.LOITER 29 / 157 armed, AUTO.LAND 157, OFFBOARD 17 / 145 armed
+        (custom | stabilize: no guided / auto flag), POSCTL 209 armed (+ manual input)."""
+        flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
         if self.armed:
             flags |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         if self.mode in (FM.MANUAL, FM.STABILIZED, FM.ALTCTL, FM.POSCTL, FM.ACRO):
-            flags |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-        else:
-            flags |= (mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-                      | mavlink.MAV_MODE_FLAG_AUTO_ENABLED)
+            flags |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        elif self.mode != FM.OFFBOARD:
+            flags |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
         return flags
 
     def _send_heartbeat(self) -> None:
         status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        if not self.armed and self._arm_denied_reason() is not None and not self.faults.deny_arm:
+            status = mavlink.MAV_STATE_UNINIT  # PX4: disarmed in a mode that cannot arm (OFFBOARD, no stream)
         if self._failsafe_since is not None:
             status = mavlink.MAV_STATE_CRITICAL
         self._send("heartbeat", mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, self._base_mode(),
                    self.profile.custom_mode(self.mode), status, 3)
 
     def _telemetry_state(self) -> tuple[Any, float]:
-        """(plant state, t_s) to report: frozen during a 'stale' telemetry freeze."""
+        """(state, t_s) to report: the estimate (the plant state, plus the estimator-error model's position error
+        when one is on); frozen during a 'stale' telemetry freeze."""
         if self.faults.telemetry_frozen(self.t_s) and self.faults.freeze_mode == "stale":
             if self._frozen_state is None:
-                self._frozen_state = (self.plant.state, self.t_s)
+                self._frozen_state = (self._estimate(), self.t_s)
             return self._frozen_state
         self._frozen_state = None
-        return self.plant.state, self.t_s
+        return self._estimate(), self.t_s
+
+    def _estimate(self) -> Any:
+        st = self.plant.state
+        if self.estimator is None:
+            return st
+        e = self.estimator.error_ned_m()
+        return replace(st, pos_enu_m=st.pos_enu_m + frames.ned_to_enu(e))
+
+    def _home_estimate_enu_m(self) -> Any:
+        """Home in the estimate's local frame (PX4's origin is EKF2's start: off by the model's offset)."""
+        if self.estimator is None:
+            return self.home_enu_m
+        return self.home_enu_m + frames.ned_to_enu(self.estimator.offset_ned_m)
 
     def _send_stream(self, name: str) -> None:
         st, t = self._telemetry_state()
@@ -71,16 +90,17 @@ class Px4Telemetry:
             w = frames.flu_to_frd(st.omega_flu_radps)
             self._send("attitude", tb, *map(float, rpy), *map(float, w))
         elif name == "ODOMETRY":
+            # as PX4 sends it (measured): frame_id and child_frame_id MAV_FRAME_LOCAL_NED, velocity in NED
             q = frames.quat_enu_flu_to_ned_frd(st.quat_wxyz)
             p = frames.enu_to_ned(st.pos_enu_m)
-            v_body = frames.quat_to_rotation_matrix(q).T @ frames.enu_to_ned(st.vel_enu_mps)
+            v = frames.enu_to_ned(st.vel_enu_mps)
             w = frames.flu_to_frd(st.omega_flu_radps)
             nan21 = [math.nan] + [0.0] * 20
-            self._send("odometry", int(t * 1e6), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-                       *map(float, p), [float(c) for c in q], *map(float, v_body), *map(float, w), nan21, nan21,
+            self._send("odometry", int(t * 1e6), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
+                       *map(float, p), [float(c) for c in q], *map(float, v), *map(float, w), nan21, nan21,
                        0, 0, 100)
         elif name == "GLOBAL_POSITION_INT":
-            rel = st.pos_enu_m - self.home_enu_m
+            rel = st.pos_enu_m - self._home_estimate_enu_m()
             lat = self.cfg.home_lat_deg + math.degrees(rel[1] / EARTH_RADIUS_M)
             lon = self.cfg.home_lon_deg + math.degrees(rel[0] / (EARTH_RADIUS_M *
                                                                  math.cos(math.radians(self.cfg.home_lat_deg))))
@@ -89,6 +109,10 @@ class Px4Telemetry:
             self._send("global_position_int", tb, int(round(lat * 1e7)), int(round(lon * 1e7)),
                        int(round((self.cfg.home_alt_amsl_m + rel[2]) * 1000)), int(round(rel[2] * 1000)),
                        *(int(round(c * 100)) for c in v), int(round(hdg * 100)) % 36000)
+        elif name == "TIMESYNC":
+            self._send("timesync", 0, self._now_ns())  # a request (tc1 = 0), as PX4 sends at 10 Hz
+        elif name in _EXTRA_SENDERS:
+            _EXTRA_SENDERS[name](self, st, tb)
         elif name == "EXTENDED_SYS_STATE":
             self._send_extended_sys_state()
         elif name == "SYS_STATUS":
@@ -124,10 +148,8 @@ class Px4Telemetry:
         t = self.t_s
         if t >= self._next_heartbeat - 1e-9:
             self._send_heartbeat()
-            self._next_heartbeat = t + 1.0
-        if t >= self._next_timesync:
-            self._send("timesync", 0, self._now_ns())
-            self._next_timesync = t + 1.0
+            jitter = abs(float(self._hb_rng.standard_normal())) * self.cfg.heartbeat_jitter_s
+            self._next_heartbeat = t + self.cfg.heartbeat_period_s + jitter
         frozen = self.faults.telemetry_frozen(t) and self.faults.freeze_mode == "silent"
         for name, s in self.streams.items():
             if s.rate_hz <= 0.0 or t + 1e-9 < s.next_s:

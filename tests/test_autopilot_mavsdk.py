@@ -56,14 +56,17 @@ async def _fly(port: int) -> dict:
         await _until(has_position, 5.0, "LOCAL_POSITION_NED in MAVSDK")
         assert await tel.flight_mode() == FlightMode.HOLD
         assert not await tel.armed()
+        # the official example's pattern (MAVSDK-Python examples/offboard_position_ned.py): arm, set an initial
+        # setpoint, offboard.start() at once, no wait; real PX4 SIH accepts it (6 of 6 runs, docs/px4-vs-mock.md)
         await act.arm()
-        await _until(tel.armed, 3.0, "armed")
+        await off.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
+        try:
+            await off.start()
+        except OffboardError as exc:
+            raise AssertionError(f"offboard.start() refused right after the initial setpoint: {exc}") from None
+        await _until(tel.armed, 3.0, "armed (shows with the next heartbeat, as on PX4)")
         # offboard: 2 m north, 1 m east, 1.5 m up (NED down = -1.5), facing east (NED yaw 90 deg)
         await off.set_position_ned(PositionNedYaw(2.0, 1.0, -1.5, 90.0))
-        with pytest.raises(OffboardError):
-            await off.start()  # the mock wants ~1 s of setpoint stream first (MAVSDK streams at 20 Hz)
-        await asyncio.sleep(1.5)
-        await off.start()
 
         async def near_target():
             pv = await tel.position_velocity_ned()

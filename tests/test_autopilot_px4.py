@@ -115,25 +115,25 @@ def test_handshake_commands_and_refusals(link):
     assert 14 <= counts["LocalPosition"] <= 26, counts
     assert counts["Attitude"] >= 60  # still at the default 50 Hz
 
-    # refusals: OFFBOARD without a setpoint stream; arming in LAND; unknown commands
-    assert cmd.set_mode(FlightMode.OFFBOARD).result == MavResult.TEMPORARILY_REJECTED
+    # disarmed, every mode change is accepted (PX4, measured), OFFBOARD without setpoints too; arming is not
+    assert cmd.set_mode(FlightMode.OFFBOARD).accepted
+    cmd.wait_for(lambda t: t.mode == FlightMode.OFFBOARD, 2.5, "OFFBOARD while disarmed")
+    assert cmd.arm().result == MavResult.DENIED  # no offboard signal
     assert cmd.set_mode(FlightMode.LAND).accepted
-    cmd.wait_for(lambda t: t.mode == FlightMode.LAND, 2.0, "LAND mode")
+    cmd.wait_for(lambda t: t.mode == FlightMode.LAND, 2.5, "LAND mode")
     assert cmd.arm().result == MavResult.DENIED
     assert cmd.command_long(246, (1.0,)).result == MavResult.UNSUPPORTED  # reboot: not supported
-    # a short stream (0.4 s) is not enough for OFFBOARD; after > 1 s it is
     sp = TrajectorySetpoint.hold(np.zeros(3), 0.0)
-    _stream(cmd, sp, 0.4)
-    assert cmd.set_mode(FlightMode.OFFBOARD).result == MavResult.TEMPORARILY_REJECTED
     with _Streamer(cmd, sp):
-        time.sleep(1.5)
+        _stream(cmd, sp, 0.1)  # one setpoint is the offboard signal (COM_OF_LOSS_T)
         assert cmd.set_mode(FlightMode.OFFBOARD).accepted
-        tel = cmd.wait_for(lambda t: t.mode == FlightMode.OFFBOARD, 2.0, "OFFBOARD")
-        # arming in OFFBOARD with a live stream, then disarm on the ground
+        tel = cmd.wait_for(lambda t: t.mode == FlightMode.OFFBOARD, 2.5, "OFFBOARD")
+        # arming in OFFBOARD with a live stream, then disarm on the ground: the mode stays OFFBOARD (PX4)
         assert cmd.arm().accepted
-        cmd.wait_for(lambda t: t.armed, 2.0, "armed")
+        cmd.wait_for(lambda t: t.armed, 2.5, "armed")
         assert cmd.disarm().accepted
-        cmd.wait_for(lambda t: not t.armed, 2.0, "disarmed")
+        tel = cmd.wait_for(lambda t: not t.armed, 2.5, "disarmed")
+        assert tel.mode == FlightMode.OFFBOARD
     # TIMESYNC answered (5 Hz requests from the commander): offset estimate, small RTT
     assert cmd.timesync.synced and cmd.timesync.rtt_ns < 50e6
     assert cmd.decoder.n_rejected == 0
@@ -158,7 +158,8 @@ def test_offboard_flight_failsafe_land_and_record(link):
         t_stop = time.monotonic()
     # setpoint loss -> failsafe hold (COM_OF_LOSS_T = 1 s), then land after 1 s, then disarm
     tel = cmd.wait_for(lambda t: t.mode == FlightMode.HOLD, 3.0, "failsafe hold")
-    assert 0.8 <= time.monotonic() - t_stop <= 2.5
+    # COM_OF_LOSS_T (1 s) + up to one heartbeat period (the mode shows with the next regular beat, as on PX4)
+    assert 0.8 <= time.monotonic() - t_stop <= 3.5
     assert np.linalg.norm(tel.pos_enu_m - target) < 0.3
     cmd.wait_for(lambda t: t.mode == FlightMode.LAND, 3.0, "failsafe land")
     tel = cmd.wait_for(lambda t: not t.armed, 10.0, "land and disarm")

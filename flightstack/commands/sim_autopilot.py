@@ -41,6 +41,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--takeoff-alt", type=float, default=2.5, help="MIS_TAKEOFF_ALT, m")
     parser.add_argument("--disarm-after-land", type=float, default=2.0, help="COM_DISARM_LAND, s")
     parser.add_argument("--disarm-preflight", type=float, default=10.0, help="COM_DISARM_PRFLT, s (0 = off)")
+    parser.add_argument("--estimate-error", choices=("none", "px4"), default="none",
+                        help="position estimate reported: exact truth (none, default) or truth + the estimator-error "
+                             "model fitted to PX4 SIH (px4; sim.estimator_error, seeded by --seed)")
+    parser.add_argument("--heartbeat-jitter", type=float, default=None, metavar="S",
+                        help="heartbeat interval = 1.008 s + |N(0, S)| (default 0.004: PX4 idle, measured; 0.35: "
+                             "PX4 on a loaded machine)")
+    parser.add_argument("--streams", choices=("px4", "used"), default="used",
+                        help="used (default): the messages the onboard process reads, at PX4's rates (~185 msgs/s); "
+                             "px4: PX4's whole API-link volume (~400 msgs/s, measured)")
+    parser.add_argument("--single-mode-ack", action="store_true",
+                        help="one COMMAND_ACK per DO_SET_MODE (PX4 sends ACCEPTED, then the verdict)")
     parser.add_argument("--save", default=None, metavar="DIR", help="write trajectory.npz + autopilot.json here")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     faults = parser.add_argument_group("faults")
@@ -86,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
                              freeze_mode=args.freeze_mode, pilot_mode_change=pilot, deny_arm=args.deny_arm,
                              deny_takeoff=args.deny_takeoff,
                              seed=args.fault_seed)
+        hb = {} if args.heartbeat_jitter is None else {"heartbeat_jitter_s": args.heartbeat_jitter}
         cfg = AutopilotConfig(listen_port=args.listen_port, send_port=args.send_port, system_id=args.system_id,
                               plant_rate_hz=args.rate_hz, seed=args.seed, start_enu_m=_vec3("start", args.start),
                               start_yaw_rad=args.start_yaw, wind_enu_mps=_vec3("wind", args.wind),
@@ -93,7 +105,9 @@ def run(args: argparse.Namespace) -> int:
                               offboard_loss_timeout_s=args.offboard_loss_timeout,
                               failsafe_hold_s=args.failsafe_hold, takeoff_alt_m=args.takeoff_alt,
                               disarm_after_land_s=args.disarm_after_land, disarm_preflight_s=args.disarm_preflight,
-                              personality=args.personality)
+                              personality=args.personality, estimate_error=args.estimate_error,
+                              px4_extra_streams=args.streams == "px4", mode_ack_twice=not args.single_mode_ack,
+                              **hb)
     except (AutopilotConfigError, FaultConfigError, ValueError) as exc:
         sys.stderr.write(f"sim-autopilot: {exc}\n")
         return 2
