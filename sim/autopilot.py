@@ -152,6 +152,7 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
                         for k, v in self.cfg.rates_hz.items()}
         self._next_heartbeat = 0.0
         self._hb_rng = np.random.default_rng([self.cfg.seed, 0x4842])  # heartbeat jitter, seeded
+        self.heartbeat_times_s: list[float] = []  # simulated time of every heartbeat sent
         self.estimator: EstimatorError | None = (
             EstimatorError(seed=int(np.random.default_rng([self.cfg.seed, 0x4553]).integers(2**63)))
             if self.cfg.estimate_error == "px4" else None)
@@ -248,8 +249,11 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
         gaps = np.diff(sp) if sp.size > 1 else np.zeros(0)
         in_off = np.array([a == "OFFBOARD" and b == "OFFBOARD" for a, b in
                            zip(self.setpoint_modes[:-1], self.setpoint_modes[1:], strict=True)], bool)
+        hb = np.diff(np.asarray(self.heartbeat_times_s, float))
         return {
             "schema": "flightstack.sim_autopilot/1",
+            "heartbeat_interval_s": ({"median": float(np.median(hb)), "max": float(hb.max()), "n": int(hb.size)}
+                                     if hb.size else None),
             "config": {k: v for k, v in asdict(self.cfg).items()},
             "faults": asdict(self.faults),
             "duration_s": self.t_s,

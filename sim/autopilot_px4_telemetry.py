@@ -148,8 +148,10 @@ class Px4Telemetry:
         t = self.t_s
         if t >= self._next_heartbeat - 1e-9:
             self._send_heartbeat()
+            self.heartbeat_times_s.append(t)
             jitter = abs(float(self._hb_rng.standard_normal())) * self.cfg.heartbeat_jitter_s
-            self._next_heartbeat = t + self.cfg.heartbeat_period_s + jitter
+            # scheduled from the last slot, not from this step: no drift from the plant-step quantisation
+            self._next_heartbeat = max(self._next_heartbeat + self.cfg.heartbeat_period_s + jitter, t + 0.5)
         frozen = self.faults.telemetry_frozen(t) and self.faults.freeze_mode == "silent"
         for name, s in self.streams.items():
             if s.rate_hz <= 0.0 or t + 1e-9 < s.next_s:
