@@ -120,12 +120,18 @@ def gauss_markov_fit(t_s: np.ndarray, e_m: np.ndarray, max_lag_s: float = 8.0,
     first drop under 1/e^2 of C(bin); noise_std^2 = max(0, C(0) - bias_std^2)."""
     t = np.asarray(t_s, float)
     e = np.asarray(e_m, float)
-    lags = t[None, :] - t[:, None]
-    prods = e[:, None] * e[None, :]
-    sel = (lags >= 0) & (lags <= max_lag_s)
-    idx = np.floor(lags[sel] / bin_s + 0.5).astype(int)
-    n = np.bincount(idx)
-    c = np.bincount(idx, prods[sel]) / np.maximum(n, 1)
+    nbins = int(max_lag_s / bin_s + 0.5) + 1
+    n = np.zeros(nbins)
+    c = np.zeros(nbins)
+    for k in range(1, t.size):  # pairs k samples apart, until every pair is beyond max_lag_s
+        lag = t[k:] - t[:-k]
+        sel = lag <= max_lag_s
+        if not sel.any():
+            break
+        idx = np.floor(lag[sel] / bin_s + 0.5).astype(int)
+        n += np.bincount(idx, minlength=nbins)[:nbins]
+        c += np.bincount(idx, (e[k:] * e[:-k])[sel], minlength=nbins)[:nbins]
+    c = c / np.maximum(n, 1)
     c0 = float(np.mean(e ** 2))
     k_end = 1
     while k_end < c.size and c[k_end] > c[1] * math.exp(-2.0) and n[k_end] > 0:
