@@ -145,11 +145,10 @@ class AutopilotConfig:
         if self.estimate_error not in ESTIMATE_ERROR_MODELS:
             raise AutopilotConfigError(f"estimate_error: {self.estimate_error!r}, expected one of "
                                        f"{ESTIMATE_ERROR_MODELS}")
-        for name in ("heartbeat_period_s", "heartbeat_jitter_s"):
+        for name, lo, hi in (("heartbeat_period_s", 0.1, 10.0), ("heartbeat_jitter_s", 0.0, 2.0)):
             v = getattr(self, name)
-            if not (math.isfinite(v) and (0.1 if name == "heartbeat_period_s" else 0.0) <= v <= 10.0):
-                raise AutopilotConfigError(f"{name}: {v}, expected a finite number in range (period 0.1..10 s, "
-                                           "jitter 0..10 s)")
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise AutopilotConfigError(f"{name}: {v}, expected a finite number in {lo}..{hi} s")
         for k, v in self.rates_hz.items():
             if k not in DEFAULT_RATES_HZ or not (math.isfinite(v) and 0.0 <= v <= 500.0):
                 raise AutopilotConfigError(f"rates_hz[{k!r}] = {v}: unknown stream or rate outside 0..500 Hz")
