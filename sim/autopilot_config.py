@@ -9,6 +9,7 @@ from flightstack.link import profiles as pf
 from flightstack.params import param
 
 FM = pf.FlightMode
+EARTH_RADIUS_M = 6_378_137.0  # WGS-84 equatorial radius: the local-frame <-> lat/lon mapping
 
 # PX4's API ("onboard") link as measured on PX4 SIH (tools/results/px4_sitl/behaviour.md, idle machine: PX4 runs
 # each stream ~1 % slow, e.g. ATTITUDE 99 Hz): about 400 msgs/s. The messages the onboard process uses

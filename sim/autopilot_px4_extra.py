@@ -14,6 +14,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.link import frames
+from sim.autopilot_config import EARTH_RADIUS_M
 
 G_MPS2 = 9.80665
 P0_HPA = 1013.25
@@ -71,8 +72,6 @@ def _distance_sensor(ap: Any, st: Any, tb: int) -> None:
 
 
 def _gps_raw_int(ap: Any, st: Any, tb: int) -> None:
-    from sim.autopilot_px4_telemetry import EARTH_RADIUS_M
-
     rel = st.pos_enu_m - ap.home_enu_m
     lat = ap.cfg.home_lat_deg + math.degrees(rel[1] / EARTH_RADIUS_M)
     lon = ap.cfg.home_lon_deg + math.degrees(rel[0] / (EARTH_RADIUS_M * math.cos(math.radians(ap.cfg.home_lat_deg))))

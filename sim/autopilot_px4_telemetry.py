@@ -12,11 +12,11 @@ from pymavlink.dialects.v20 import common as mavlink
 from flightstack.link import frames
 from flightstack.link import messages as msgs
 from flightstack.link import profiles as pf
+from sim.autopilot_config import EARTH_RADIUS_M
 from sim.autopilot_px4_extra import EXTRA_SENDERS as _EXTRA_SENDERS
 
 FM = pf.FlightMode
 
-EARTH_RADIUS_M = 6_378_137.0
 # AUTOPILOT_VERSION capabilities (the global-int target, SET_POSITION_TARGET_GLOBAL_INT, is not implemented)
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
