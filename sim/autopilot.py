@@ -225,8 +225,7 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
                 if lag > self.max_lag_skip_s:
                     self.n_overruns += 1
                     logger.warning("mock autopilot %.2f s behind real time; skipping the plant ahead", lag)
-                    self._k = int(now / self.dt_s)
-                    self.t_s = self._k * self.dt_s
+                    self._skip_ahead(now)
                 sleep = self._wall0 + self.t_s + self.dt_s - time.monotonic()
                 if sleep > 0:
                     self._stop.wait(sleep)
@@ -349,6 +348,17 @@ class MockAutopilot(Px4Commands, Px4Telemetry):
                     self._send_param(name, i)
         elif mtype == "PARAM_SET" and self._for_us(m):
             self._param_set(m)
+
+    def _skip_ahead(self, now_s: float) -> None:
+        """Jump the simulation clock to the wall clock ``now_s`` after the mock fell too far behind. The lag is
+        the simulator's (its process got no CPU), not the link's: the time of the last setpoint moves with the
+        clock, so the offboard-loss check does not see the skipped time as a setpoint gap."""
+        k_new = int(now_s / self.dt_s)
+        skipped_s = (k_new - self._k) * self.dt_s
+        self._k = k_new
+        self.t_s = k_new * self.dt_s
+        if math.isfinite(self._sp_last_s) and skipped_s > 0:
+            self._sp_last_s = min(self._sp_last_s + skipped_s, self.t_s)
 
     def _on_setpoint(self) -> None:
         t = self.t_s

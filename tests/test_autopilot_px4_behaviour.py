@@ -209,3 +209,27 @@ def test_mode_after_landing_from_offboard_stays_offboard_and_odometry_ned(px4):
     t_od = c.of("ODOMETRY")[-1][0]
     lp = min(c.of("LOCAL_POSITION_NED"), key=lambda x: abs(x[0] - t_od))[1]
     np.testing.assert_allclose([od.vx, od.vy, od.vz], [lp.vx, lp.vy, lp.vz], atol=0.1)
+
+
+def test_skipping_ahead_after_the_mock_fell_behind_is_no_setpoint_gap():
+    """A mock that got no CPU for seconds jumps its clock to the wall clock; the setpoints kept arriving on the
+    link meanwhile, so the offboard-loss check must not count the skipped time (it did: a loaded 2-core machine's
+    flights failed on a 2 s 'gap' the link never had). A real gap after the jump still counts."""
+    p_client, p_ap = _free_udp_port(), _free_udp_port()
+    ap = MockAutopilot(AutopilotConfig(listen_port=p_ap, send_port=p_client, record=False))
+    ap.open()
+    try:
+        for _ in range(200):  # 1 s of plant time
+            ap._tick()
+        ap._on_setpoint()
+        t_sp = ap.t_s
+        ap._skip_ahead(t_sp + 2.5)  # 2.5 s behind: jump
+        assert ap.t_s >= t_sp + 2.5 - ap.dt_s
+        assert ap._stream_ok()  # the last setpoint is as recent as it was before the jump
+        gap_before = ap.t_s - ap._sp_last_s
+        assert gap_before <= 0.01
+        for _ in range(int(1.2 / ap.dt_s)):  # then 1.2 s with no setpoint at all: a real loss
+            ap._tick()
+        assert not ap._stream_ok()
+    finally:
+        ap.conn.close()
