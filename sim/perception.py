@@ -260,6 +260,11 @@ class SimPerception:
         publisher: where snapshots go (its vehicle must be ``config.vehicle``).
         config: options.
         pose: returns the vehicle position (3,) in ENU, or None if unknown / too old.
+        offset: the frame the map is published in (default the world frame): returns the rigid map
+            ``(R (3, 3), p (3,))`` applied to every published obstacle, ``x -> R x + p`` (world -> that frame;
+            e.g. the autopilot's estimate frame: ``R = R_est R_true^T``, ``p = p_est - R p_true`` at the same
+            time), or None when unknown (nothing published, counted as ``no_pose``). Which obstacles are sensed
+            is still decided by ``pose()`` in the world frame.
         ids: stable ids per obstacle (default :func:`world_obstacle_ids`).
         clock: the stamps' time base (default ``time.time``, the receivers' default).
         limits: bus limits (``max_obstacles`` caps a snapshot; ``max_faces`` is checked at start).
@@ -270,6 +275,7 @@ class SimPerception:
 
     def __init__(self, obstacles: Sequence[Polytope], publisher: ObstaclePublisher, config: PerceptionConfig,
                  pose: Callable[[], np.ndarray | None], *, ids: Sequence[str] | None = None,
+                 offset: Callable[[], tuple[np.ndarray, np.ndarray] | None] | None = None,
                  clock: Callable[[], float] = time.time, limits: BusLimits | None = None) -> None:
         self.obstacles = list(obstacles)
         self.cfg = config
@@ -279,6 +285,7 @@ class SimPerception:
                                         f"{config.vehicle!r} (config.vehicle)")
         self.publisher = publisher
         self._pose = pose
+        self._offset = offset
         self._clock = clock
         self.ids = list(world_obstacle_ids(self.obstacles) if ids is None else ids)
         if len(self.ids) != len(self.obstacles):
@@ -330,12 +337,16 @@ class SimPerception:
             idx = np.sort(keep)
         return [int(j) for j in idx]
 
-    def snapshot_at(self, pos_enu_m: Any, stamp_s: float, seq: int) -> ObstacleSnapshot:
-        """The snapshot seen from ``pos_enu_m`` (noise drawn from the noise stream when enabled)."""
+    def snapshot_at(self, pos_enu_m: Any, stamp_s: float, seq: int,
+                    frame_map: tuple[np.ndarray, np.ndarray] | None = None) -> ObstacleSnapshot:
+        """The snapshot seen from ``pos_enu_m`` (noise drawn from the noise stream when enabled), every obstacle
+        mapped by ``frame_map = (R, p)``, ``x -> R x + p``, when given (world -> the published frame)."""
         cfg = self.cfg
         tracked = []
         for j in self.visible(pos_enu_m):
             poly = self.obstacles[j]
+            if frame_map is not None:
+                poly = poly.transformed(np.asarray(frame_map[0], float), np.asarray(frame_map[1], float))
             if cfg.noisy:
                 poly = perturb_obstacle(poly, self._rng_noise, translate_std_m=cfg.translate_std_m,
                                         inflate_std_m=cfg.inflate_std_m, allow_shrink=cfg.allow_shrink)
@@ -350,7 +361,8 @@ class SimPerception:
         self.n_ticks += 1
         cfg = self.cfg
         pos = self._pose()
-        if pos is None:
+        off = self._offset() if (pos is not None and self._offset is not None) else None
+        if pos is None or (self._offset is not None and off is None):
             self.n_no_pose += 1
             if mono - self._last_no_pose_log > 5.0:
                 self._last_no_pose_log = mono
@@ -363,7 +375,7 @@ class SimPerception:
         seq = self._seq
         self._seq += 1
         stamp = now - (cfg.stamp_lag_s if late else 0.0)
-        snap = self.snapshot_at(pos, stamp, seq)
+        snap = self.snapshot_at(pos, stamp, seq, off)
         ids = tuple(o.id for o in snap.obstacles)
         if drop:
             self.n_dropped += 1

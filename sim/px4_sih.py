@@ -226,6 +226,19 @@ class TruthRecorder:
             "quat_ned_frd_wxyz": q_ned, "rates_frd_radps": a[:, 10:13], "origin_lla": np.asarray(origin),
         }
 
+    def pose_at(self, t: float, search: int = 50) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The true position (ENU, metres from the first sample) and attitude (``quat_wxyz``, FLU -> ENU) of the
+        sample received nearest to ``t`` (``time.time()``) among the last ``search`` ones, and that sample's ``t``;
+        None before any sample."""
+        with self._lock:
+            if not self._rows:
+                return None
+            first = self._rows[0]
+            tail = self._rows[-search:]
+        row = min(tail, key=lambda r: abs(r[0] - t))
+        ned = lla_to_ned_m(np.array([row[3]]), np.array([row[4]]), np.array([row[5]]), first[3:6])[0]
+        return frames.ned_to_enu(ned), frames.quat_ned_frd_to_enu_flu(np.asarray(row[6:10])), float(row[0])
+
     def latest(self) -> dict[str, np.ndarray] | None:
         """The newest sample as in :meth:`arrays` (one row, positions about the first sample), or None."""
         with self._lock:

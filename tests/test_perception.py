@@ -636,3 +636,32 @@ def test_process_world_file_and_state_pose_source(tmp_path) -> None:
             _stop(proc)
         if sess is not None:
             sess.close()
+
+
+def test_frame_map_moves_the_published_map_but_not_what_is_sensed(sessions, paper) -> None:
+    """``offset``: the map goes out in another frame (the autopilot's estimate frame), ``x -> R x + p``; which
+    obstacles are sensed is still decided by the true pose in the world frame; no frame map -> nothing sent."""
+    sc, _, _ = paper
+    s_perc, _, _ = sessions
+    yaw = np.radians(4.0)
+    R = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    p = np.array([0.3, -0.2, 0.6])
+    frame: list = [(R, p)]
+    pub = ObstaclePublisher(s_perc, "uavframe")
+    true_pos = np.array([0.0, 10.0, 1.0])
+    perc = SimPerception(sc.obstacles, pub, PerceptionConfig(vehicle="uavframe"), lambda: true_pos,
+                         offset=lambda: frame[0])
+    plain = SimPerception(sc.obstacles, pub, PerceptionConfig(vehicle="uavframe"), lambda: true_pos)
+    try:
+        snap = perc.snapshot_at(true_pos, time.time(), 0, frame[0])
+        ref = plain.snapshot_at(true_pos, time.time(), 0)
+        assert [o.id for o in snap.obstacles] == [o.id for o in ref.obstacles] and snap.obstacles
+        for got, world in zip(snap.obstacles, ref.obstacles, strict=True):
+            c_world = world.polytope.center
+            np.testing.assert_allclose(got.polytope.center, R @ c_world + p, atol=1e-9)
+            assert got.polytope.contains(R @ c_world + p) and not np.allclose(got.polytope.b, world.polytope.b)
+        assert perc.tick().outcome == "sent"
+        frame[0] = None
+        assert perc.tick().outcome == "no_pose"
+    finally:
+        pub.close()

@@ -60,9 +60,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"inject a fault T s after tracking starts; KIND in {', '.join(FAULT_KINDS)}")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="wall-clock limit for the whole flight (default: scenario limit + 60 s)")
-    parser.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+    parser.add_argument("--autopilot", choices=("px4", "ardupilot", "px4-sitl"), default="px4",
                         help="mock autopilot personality (sim-autopilot --personality) and the onboard link profile "
-                        "(link.autopilot)")
+                        "(link.autopilot); px4-sitl: real PX4 SITL (SIH) from PX4_SITL_DIR or --px4-sitl-dir "
+                        "(flightstack.sitl.px4)")
+    parser.add_argument("--px4-sitl-dir", default=None, metavar="DIR",
+                        help="with --autopilot px4-sitl: the px4-sitl kit's WORKDIR (default $PX4_SITL_DIR)")
+    parser.add_argument("--perception-frame", choices=("estimate", "truth"), default="estimate",
+                        help="with --autopilot px4-sitl: obstacles in the autopilot's estimate frame (measured "
+                        "relative to the true pose, as a camera mapped with the estimate; default) or a prior map "
+                        "in the true world frame (the estimate's error counts in full)")
     parser.add_argument("--autopilot-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for `flightstack sim-autopilot`, one token per use "
                         "(e.g. --autopilot-arg=--gust-std=0.5)")
@@ -153,6 +160,17 @@ def run(args: argparse.Namespace) -> int:
                                      f"--fleet; got {why}")
         elif args.resume:
             raise ValueError("--resume: only with --seeds (a batch)")
+        if args.autopilot == "px4-sitl":
+            for bad, why in ((faults, "--fault"), (args.pilot_start, "--pilot-start"), (args.fleet, "--fleet"),
+                             (args.autopilot_arg, "--autopilot-arg"), (args.perception_arg, "--perception-arg")):
+                if bad:
+                    raise ValueError(f"--autopilot px4-sitl: {why} is not supported with real PX4 (mock only)")
+            from sim.px4_sih import Px4SitlMissing, px4_sitl_dir
+
+            try:
+                px4_sitl_dir(args.px4_sitl_dir)
+            except Px4SitlMissing as exc:
+                raise ValueError(f"--autopilot px4-sitl: {exc}") from None
     except ValueError as exc:
         sys.stderr.write(f"flightstack sitl: error: {exc}\n")
         return EXIT_USAGE
@@ -186,7 +204,15 @@ def run(args: argparse.Namespace) -> int:
 
 def _fly_one(args: argparse.Namespace, seed: int, work: Path, planner_options: dict[str, Any],
              overrides: dict[str, Any], faults: list[Fault]) -> SitlResult:
-    """One SITL flight of ``seed`` with the command line's options (:func:`run_sitl`)."""
+    """One SITL flight of ``seed`` with the command line's options (:func:`run_sitl`, or
+    :func:`flightstack.sitl.px4.run_px4_sitl` for real PX4)."""
+    if args.autopilot == "px4-sitl":
+        from flightstack.sitl.px4 import run_px4_sitl
+
+        return run_px4_sitl(args.scenario, seed, planner=args.planner, planner_options=planner_options,
+                            overrides=overrides, work=work, timeout_s=args.timeout, sitl_dir=args.px4_sitl_dir,
+                            perception_frame=args.perception_frame, nice=args.nice, vehicle=args.vehicle,
+                            zenoh_port=args.zenoh_port, progress=None if args.json else say)
     return run_sitl(args.scenario, seed, planner=args.planner, planner_options=planner_options,
                     overrides=overrides, faults=faults, work=work, timeout_s=args.timeout,
                     autopilot_args=list(args.autopilot_arg), pilot_start=args.pilot_start, nice=args.nice,

@@ -23,6 +23,8 @@ def run_seeds(args: argparse.Namespace, seeds: list[int], planner_options: dict[
                "overrides": overrides, "faults": [f.__dict__ for f in faults], "autopilot": args.autopilot,
                "autopilot_args": list(args.autopilot_arg), "perception_args": list(args.perception_arg),
                "pilot_start": bool(args.pilot_start), "seeds": seeds}
+    if args.autopilot == "px4-sitl":
+        options["perception_frame"] = args.perception_frame
 
     def save(flight_dir: Path, result: SitlResult) -> None:
         if result.trajectory is not None and len(result.trajectory["t"]):

@@ -79,6 +79,7 @@ def flight_record(seed: int, sitl_result: SitlResult | dict[str, Any], flight_di
     return {
         "seed": int(seed),
         "scenario": result.get("scenario"),
+        "px4": result.get("px4"),
         "planner": result.get("planner"),
         "success": bool(result.get("success")),
         "failure": "; ".join(reasons) if not result.get("success") else None,

@@ -81,6 +81,8 @@ class SitlResult(SitlVerdict):
     onboard_transitions: list[dict[str, Any]]
     onboard_commands: list[dict[str, Any]]
     phases: list[str] = field(default_factory=list)
+    #: real PX4 SITL runs (``--autopilot px4-sitl``): the PX4 record (flightstack.sitl.px4_record), else None
+    px4: dict[str, Any] | None = None
     scenario_obj: Any = _memory()
     onboard_summary: dict[str, Any] | None = _memory()
     trajectory: dict[str, np.ndarray] | None = _memory()
