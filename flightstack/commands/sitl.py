@@ -13,6 +13,11 @@ Exit code 0 only on success (goal reached, landed, no collision), 1 on a failed 
 like ``flightstack fly --save``, plus the processes' logs, the onboard and perception summaries and the .rrd
 recording. Faults: ``--fault KIND@T[:ARG]`` (:mod:`flightstack.sitl.faults`); a batch: ``--seeds``
 (:mod:`flightstack.sitl.batch`); two vehicles: ``--fleet`` (:mod:`flightstack.sitl.fleet`).
+
+``--autopilot px4-sitl``: real PX4 SITL (SIH) instead of the mock (:mod:`flightstack.sitl.px4`; the px4-sitl kit's
+build from ``PX4_SITL_DIR`` or ``--px4-sitl-dir``, else exit 2 naming both), judged on SIH's truth; obstacles in
+the estimate's frame (default) or, with ``--perception-frame truth``, a prior map in the true frame. It also saves
+``estimate.npz``, ``px4_record.json`` and ``px4/`` (truth.npz, PX4's console log and .ulg) in the run folder.
 """
 
 from __future__ import annotations

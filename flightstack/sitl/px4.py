@@ -17,10 +17,12 @@ d0``. The judge uses the truth in the world frame and the scenario unshifted.
 Perception (in this process, 10 Hz, the sensing box around the TRUE pose, published from the hub's session):
 
 - ``estimate`` (default): a camera on the vehicle mapped with the vehicle's own estimate. Every obstacle point
-  is ``p_est + R_est R_true^T (p_world - p_true)`` with ``(p_est, R_est)`` the onboard's latest state and
-  ``(p_true, R_true)`` the truth sample received nearest to the state's stamp (the map moves with the
-  estimate's drift). The rotation is kept: SIH's EKF2 yaw differs from the truth by 3 deg (p95 in flight, up to
-  5 deg, measured on the first wall flight), 0.4 m at 8 m range. The yaw error is recorded
+  is ``p_est + R_est R_true^T (p_world - p_true)`` with ``(p_est, R_est)`` PX4's latest estimate
+  (:class:`flightstack.sitl.px4_estimate.Px4Estimate`: LOCAL_POSITION_NED and ATTITUDE_QUATERNION at 50 Hz on
+  PX4's GCS link, stamped at reception; not the onboard's bus state, which is stamped after the solve) and
+  ``(p_true, R_true)`` the truth sample received nearest to it (the map moves with the estimate's drift). The
+  rotation is kept: SIH's EKF2 yaw differs from the truth by 2-9 deg (p95 in flight), up to 38 deg in
+  transients (wall flights, make_table.py): 0.4 m at 8 m range for 3 deg. The yaw error is recorded
   (``estimate_error.yaw_deg``).
 - ``truth``: a prior map in the true world frame, expressed in the local frame through ``d0`` only: the
   estimate's error after the start counts in full.
@@ -49,6 +51,7 @@ from flightstack.sitl.machine import cpu_times, machine_info, usage_between
 from flightstack.sitl.onboard_config import sitl_sections, write_checked_onboard_config
 from flightstack.sitl.phases import PhaseReporter
 from flightstack.sitl.processes import PERCEPTION_RATE_HZ, TRACK_PATTERN, Child, child_env, free_port, stop_children
+from flightstack.sitl.px4_estimate import Px4Estimate
 from flightstack.sitl.px4_record import flight_record, truth_trajectory
 from flightstack.sitl.result import SitlResult, analyse
 
@@ -114,16 +117,16 @@ def estimate_at_rest(px4: Any, start_w: np.ndarray, duration_s: float = 1.0, tim
 class EstimateFramePerception:
     """The in-process perception of a PX4 flight and the estimate-vs-truth series (see the module docstring)."""
 
-    def __init__(self, hub: BusHub, px4: Any, scenario: Any, start_w: np.ndarray, d0: np.ndarray, frame: str,
-                 vehicle: str, seed: int) -> None:
+    def __init__(self, hub: BusHub, px4: Any, estimate: Px4Estimate, scenario: Any, start_w: np.ndarray,
+                 d0: np.ndarray, frame: str, vehicle: str, seed: int) -> None:
         from flightstack.bus import ObstaclePublisher
         from sim.perception import PerceptionConfig, SimPerception
         from sim.truth import TruthPublisher
 
-        self.hub, self.px4, self.start_w, self.d0, self.frame = hub, px4, start_w, d0, frame
+        self.hub, self.px4, self.est, self.start_w, self.d0, self.frame = hub, px4, estimate, start_w, d0, frame
         self.rows: list[tuple[float, ...]] = []  # t, est xyz, true-world xyz, est yaw, true yaw, dt
         self.n_stale = 0
-        self._last_seq: int | None = None
+        self._last_t: float | None = None
         self.publisher = ObstaclePublisher(hub.session, vehicle)
         self.truth_pub = TruthPublisher(hub.session, vehicle)  # SIH's truth on the bus (world frame), as the mock
         cfg = PerceptionConfig(vehicle=vehicle, rate_hz=PERCEPTION_RATE_HZ, sensing_box_m=scenario.sensing_box_m,
@@ -153,28 +156,29 @@ class EstimateFramePerception:
             return None
         return self.start_w + np.asarray(last["pos_enu_m"], float)
 
-    def _pair(self) -> tuple[Any, np.ndarray, np.ndarray, float] | None:
-        """The onboard's latest state (if fresh), the true world position nearest its stamp, and their dt."""
-        st = self.hub.latest_state()
-        if st is None or time.time() - float(st.stamp_s) > ESTIMATE_MAX_AGE_S:
+    def _pair(self) -> tuple[tuple[float, np.ndarray, np.ndarray], np.ndarray, np.ndarray, float] | None:
+        """PX4's latest estimate ``(t, pos, quat)`` (if fresh), the true world position and attitude nearest its
+        reception time, and their time difference."""
+        est = self.est.latest(ESTIMATE_MAX_AGE_S)
+        if est is None:
             return None
-        tr = self.px4.truth.pose_at(float(st.stamp_s))
+        tr = self.px4.truth.pose_at(est[0])
         if tr is None:
             return None
-        return st, self.start_w + tr[0], tr[1], float(st.stamp_s) - tr[2]
+        return est, self.start_w + tr[0], tr[1], est[0] - tr[2]
 
     def _offset_estimate(self) -> tuple[np.ndarray, np.ndarray] | None:
         from flightstack.rotations import quat_to_rotation_matrix
 
-        if self.hub.latest_state() is None:
-            return self._offset_d0()  # before the onboard's first state: the pair at rest (no planning yet)
         pair = self._pair()
         if pair is None:
+            if self.est.n_pos == 0 or self.est.n_att == 0:
+                return self._offset_d0()  # before PX4's first estimate here: the pair at rest (no planning yet)
             self.n_stale += 1
             return None
-        st, p_true_w, q_true, _ = pair
-        R = quat_to_rotation_matrix(st.quat_wxyz) @ quat_to_rotation_matrix(q_true).T
-        return R, np.asarray(st.pos_enu_m, float) - R @ p_true_w
+        (_, p_est, q_est), p_true_w, q_true, _ = pair
+        R = quat_to_rotation_matrix(q_est) @ quat_to_rotation_matrix(q_true).T
+        return R, p_est - R @ p_true_w
 
     def _offset_d0(self) -> tuple[np.ndarray, np.ndarray]:
         return np.eye(3), self.d0
@@ -190,16 +194,12 @@ class EstimateFramePerception:
                                            last["quat_wxyz"], float(last["t"]))
                 except Exception as exc:  # noqa: BLE001 - a closed session at shutdown: keep recording
                     logger.debug("truth publish failed: %s", exc)
-            st = self.hub.latest_state()
-            if st is None or st.seq == self._last_seq or last is None:
-                continue
-            self._last_seq = st.seq
             pair = self._pair()
-            if pair is None:
+            if pair is None or pair[0][0] == self._last_t:
                 continue
-            _, p_true_w, _, dt = pair
-            self.rows.append((float(st.stamp_s), *np.asarray(st.pos_enu_m, float), *p_true_w,
-                              float(yaw_from_quat(st.quat_wxyz)), float(yaw_from_quat(last["quat_wxyz"])), dt))
+            (t_est, p_est, q_est), p_true_w, q_true, dt = pair
+            self._last_t = t_est
+            self.rows.append((t_est, *p_est, *p_true_w, float(yaw_from_quat(q_est)), float(yaw_from_quat(q_true)), dt))
 
     def series(self) -> dict[str, np.ndarray]:
         a = np.asarray(self.rows, float).reshape(-1, 10)
@@ -235,6 +235,7 @@ def run_px4_sitl(scenario_name: str, seed: int, *, planner: str, planner_options
     children: list[Child] = []
     hub: BusHub | None = None
     percep: EstimateFramePerception | None = None
+    est = Px4Estimate()
     onboard: Child | None = None
     ob_rc: int | None = None
     rest: dict[str, Any] = {}
@@ -257,7 +258,8 @@ def run_px4_sitl(scenario_name: str, seed: int, *, planner: str, planner_options
         write_checked_onboard_config(work / "onboard.toml", sections, overrides)
         hub = BusHub(endpoint, vehicle)
         reporter = PhaseReporter(hub, vehicle, local.goal_enu_m, say)
-        percep = EstimateFramePerception(hub, px4, scenario, start_w, d0, perception_frame, vehicle, seed)
+        est.start()  # after Px4Sih's readiness wait has released the GCS port
+        percep = EstimateFramePerception(hub, px4, est, scenario, start_w, d0, perception_frame, vehicle, seed)
         percep.start()
         onboard = Child("onboard", [sys.executable, "-m", "flightstack.cli", "run", "--config",
                                     str(work / "onboard.toml")], child_env(work / "home"), work / "onboard.log",
@@ -279,6 +281,7 @@ def run_px4_sitl(scenario_name: str, seed: int, *, planner: str, planner_options
     finally:
         if percep is not None:
             percep.stop()
+        est.stop()
         bus_seen = stop_children(children, hub)
         px4.stop()
     cpu1 = cpu_times()
@@ -308,7 +311,7 @@ def _result(scenario: Any, seed: int, planner: str, work: Path, px4: Any, percep
             np.savez(f, **series)
     rec = flight_record(scenario, traj, series, ob_summary, verdict, frame=frame, rest=rest, machine=machine,
                         px4=px4, perception=percep.perception.summary() if percep else {},
-                        n_stale=percep.n_stale if percep else 0)
+                        n_stale=percep.n_stale if percep else 0, estimate_counts=percep.est.counts() if percep else {})
     (work / "px4_record.json").write_text(json.dumps(rec, indent=1, default=float))
     if reporter is not None:
         reporter.say(f"verdict: {'SUCCESS' if verdict.success else 'FAILED'} (goal reached {verdict.reached_goal}, "

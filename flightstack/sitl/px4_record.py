@@ -100,7 +100,8 @@ def _failsafes(ob_summary: dict[str, Any]) -> list[Any]:
 
 def flight_record(scenario: Any, traj: dict[str, np.ndarray], series: dict[str, np.ndarray],
                   ob_summary: dict[str, Any], verdict: Any, *, frame: str, rest: dict[str, Any],
-                  machine: dict[str, Any], px4: Any, perception: dict[str, Any], n_stale: int) -> dict[str, Any]:
+                  machine: dict[str, Any], px4: Any, perception: dict[str, Any], n_stale: int,
+                  estimate_counts: dict[str, int] | None = None) -> dict[str, Any]:
     """The JSON record of one real PX4 flight (see the module docstring)."""
     start_z = 0.0
     try:
@@ -130,4 +131,6 @@ def flight_record(scenario: Any, traj: dict[str, np.ndarray], series: dict[str, 
                 "ulogs": [p.name for p in px4.ulogs], "console_log": str(px4.console_log),
                 "truth_samples": len(px4.truth)},
         "perception": {"counts": perception.get("counts"), "n_estimate_stale": n_stale},
+        "estimate_source": "PX4 GCS link: LOCAL_POSITION_NED + ATTITUDE_QUATERNION at 50 Hz, stamped at reception",
+        "estimate_counts": estimate_counts or {},
     }
