@@ -83,3 +83,62 @@ def test_real_px4_wall_flight_reaches_the_goal_and_lands_without_contact(tmp_pat
     assert not o["collision_by_truth"] and rec["ground_contact_in_flight"] is False, (o, rec["ground"])
     assert o["reached_goal_by_truth"] and o["landed_by_truth"], (o, r.stdout[-3000:])
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+
+
+def _udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_px4_estimate_asks_for_50_hz_and_converts_ned_to_enu() -> None:
+    """Px4Estimate over real loopback UDP: it requests the two streams from "PX4" (a socket standing where PX4's
+    GCS link listens) and turns LOCAL_POSITION_NED / ATTITUDE_QUATERNION (NED/FRD) into ENU / FLU."""
+    import socket
+    import time
+
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from flightstack.sitl.px4_estimate import Px4Estimate
+
+    px4_port, listen = _udp_port(), _udp_port()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as px4:
+        px4.bind(("127.0.0.1", px4_port))
+        px4.settimeout(0.2)
+        est = Px4Estimate(listen_port=listen, px4_port=px4_port)
+        est.start()
+        try:
+            parser = mavlink2.MAVLink(None)
+            asked: set[int] = set()
+            t_end = time.monotonic() + 5.0
+            while len(asked) < 2 and time.monotonic() < t_end:
+                try:
+                    data = px4.recv(65535)
+                except TimeoutError:
+                    continue
+                for m in parser.parse_buffer(data) or []:
+                    if m.get_type() == "COMMAND_LONG" and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+                        assert m.param2 == pytest.approx(20000.0)
+                        asked.add(int(m.param1))
+            assert asked == {31, 32}
+            assert est.latest() is None
+            mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+            yaw = np.radians(30.0)  # NED yaw 30 deg (east of north) -> ENU yaw 60 deg
+            q_ned = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+            for _ in range(3):
+                px4.sendto(mav.attitude_quaternion_encode(0, *q_ned, 0, 0, 0).pack(mav), ("127.0.0.1", listen))
+                px4.sendto(mav.local_position_ned_encode(0, 1.0, 2.0, -3.0, 0, 0, 0).pack(mav), ("127.0.0.1", listen))
+                time.sleep(0.05)
+            assert est.n_pos == 3 and est.n_att == 3
+            got = est.latest()
+            assert got is not None
+            np.testing.assert_allclose(got[1], [2.0, 1.0, 3.0])
+            from flightstack.rotations import yaw_from_quat
+
+            assert float(yaw_from_quat(got[2])) == pytest.approx(np.radians(60.0), abs=1e-6)
+            time.sleep(0.3)
+            assert est.latest(max_age_s=0.2) is None  # too old
+        finally:
+            est.stop()
