@@ -10,7 +10,7 @@ Run folder layout (``out_dir``):
 - ``results.jsonl``: one JSON line per finished trial (appended and flushed as each finishes, so a crash at trial 70
   keeps 1..69); ``resume=True`` skips the (seed, method) pairs already there (errored trials are retried).
 - ``run.json``: the run's configuration (methods, seeds, compute_scale, workers, planner options).
-- ``summary.json``: per-method summary (:func:`summarize`) + machine metadata (``tools/_benchmeta.py``).
+- ``summary.json``: per-method summary (:func:`summarize`) + machine metadata (:mod:`sim.bench_metadata`).
 - ``table.md``: the paper's Table I layout.
 - ``trials/<method>/seed_<seed>/``: ``FlightResult.save`` per trial with ``save_trajectories``.
 
@@ -396,18 +396,13 @@ def table_markdown(summary: dict[str, Any], title: str = "Benchmark comparison o
 
 
 def machine_metadata() -> dict[str, Any]:
-    """Machine and version metadata (``tools/_benchmeta.py`` where the source tree has it, else the platform)."""
-    tools = Path(__file__).resolve().parents[1] / "tools"
-    if (tools / "_benchmeta.py").exists():
-        sys.path.insert(0, str(tools))
-        try:
-            from _benchmeta import bench_metadata
+    """Machine and version metadata (:mod:`sim.bench_metadata`; the platform alone if that fails)."""
+    try:
+        from sim.bench_metadata import bench_metadata
 
-            return bench_metadata(("casadi", "rotorpy"))
-        except Exception as exc:  # metadata must not break a run
-            logger.warning("bench: metadata failed: %s", exc)
-        finally:
-            sys.path.remove(str(tools))
+        return bench_metadata(("casadi", "rotorpy"))
+    except Exception as exc:  # metadata must not break a run
+        logger.warning("bench: metadata failed: %s", exc)
     import platform
 
     return {"platform": platform.platform(), "cpu_count": os.cpu_count()}

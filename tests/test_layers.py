@@ -218,3 +218,17 @@ def test_no_module_over_600_lines(pkg: str):
     big = {str(p.relative_to(ROOT)): n for p in sorted((ROOT / pkg).rglob("*.py"))
            if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_MODULE_LINES}
     assert not big, f"modules over {MAX_MODULE_LINES} lines: {big}"
+
+
+@pytest.mark.parametrize("pkg", ["flightstack", "sim"])
+def test_installed_code_loads_no_tools_script(pkg: str):
+    """flightstack/ and sim/ are what gets installed; tools/ is not, so nothing there may be loaded by path."""
+    bad = []
+    for path in sorted((ROOT / pkg).rglob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            names_tools = isinstance(node, ast.Constant) and node.value in ("tools", "_benchmeta", "plot_bench")
+            loads_by_path = isinstance(node, ast.Attribute) and node.attr == "spec_from_file_location"
+            if names_tools or loads_by_path:
+                bad.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert not bad, f"installed code reaching into tools/: {bad}"

@@ -7,14 +7,13 @@ Example::
 
 Seeds ``--first-seed .. --first-seed + trials - 1``, the same for every method. Per-trial JSON lines are appended
 to ``OUT/results.jsonl`` as trials finish (``--resume`` skips the (seed, method) pairs already there), then
-``summary.json``, ``table.md`` and the plots (``tools/plot_bench.py``) are written. Exit code 0 when every trial
+``summary.json``, ``table.md`` and the plots (:mod:`sim.bench_plots`) are written. Exit code 0 when every trial
 ran (whatever its outcome), 1 when some trial errored, 2 on invalid arguments.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -55,15 +54,9 @@ def _error(msg: str) -> int:
 
 
 def _plot(out: Path) -> None:
-    path = Path(__file__).resolve().parents[2] / "tools" / "plot_bench.py"
-    if not path.exists():
-        sys.stderr.write(f"flightstack bench: {path} not found; no figures\n")
-        return
-    spec = importlib.util.spec_from_file_location("_plot_bench", path)
-    mod = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(mod)
-    for f in mod.make_plots(out):
+    from sim.bench_plots import make_plots
+
+    for f in make_plots(out):
         print(f"wrote {f}")
 
 
