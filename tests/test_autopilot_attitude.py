@@ -37,11 +37,11 @@ def test_attitude_offboard_climbs_and_tilts():
     ap = MockAutopilot(AutopilotConfig(listen_port=p_ap, send_port=p_on))
     ap.open()
     th = threading.Thread(target=ap.run, kwargs={"duration_s": 30.0}, daemon=True)
-    th.start()
     cmd = Commander(MavlinkConnection(f"udpin://127.0.0.1:{p_on}"))
     try:
-        with pytest.raises(LinkTimeoutError, match="HEARTBEAT"):
+        with pytest.raises(LinkTimeoutError, match="HEARTBEAT"):  # no autopilot heard yet (it is not running)
             cmd.send_trajectory_setpoint(TrajectorySetpoint.hold((0.0, 0.0, 1.0), 0.0))  # never blocks
+        th.start()
         cmd.wait_heartbeat(timeout_s=10.0)
         level = frames.quat_from_euler_zyx(0.0, 0.0, 0.0)
         _stream_att(cmd, level, 0.5, 1.5)  # hover thrust (MPC_THR_HOVER = 0.5) while on the ground
@@ -60,5 +60,6 @@ def test_attitude_offboard_climbs_and_tilts():
     finally:
         cmd.close()
         ap.stop()
-        th.join(timeout=5.0)
+        if th.ident is not None:
+            th.join(timeout=5.0)
     assert not ap.decoder.n_rejected and not ap.rejected

@@ -213,9 +213,9 @@ def test_sitl_pilot_start_then_pilot_mode_change_stops_commanding(tmp_path):
     assert "FAILSAFE/pilot_override" in tr, tr
     t_mode = next(e["t_s"] for e in r.autopilot_events if e["event"] == "mode" and e["new"] == "POSCTL")
     sp = np.asarray(r.setpoint_t)
-    # the mock announces a mode change with an immediate HEARTBEAT (PX4 itself waits for its 1 Hz beat, so
-    # there the reaction takes up to ~1.1 s): we stop within a loop tick or two of learning it
-    late = sp[sp > t_mode + 0.3]
+    # the mock shows a mode change with its next 1 Hz HEARTBEAT, as PX4 does (up to ~1.03 s later, measured):
+    # we stop within a loop tick or two of learning it
+    late = sp[sp > t_mode + 1.05 + 0.3]
     assert late.size == 0, f"{late.size} setpoints arrived after the pilot took over (first at {late[:1]})"
     t_over = next(t["t"] for t in r.onboard_transitions if t["to"] == "FAILSAFE/pilot_override")
     assert not [c for c in r.onboard_commands if c["t"] > t_over + 0.5], r.onboard_commands

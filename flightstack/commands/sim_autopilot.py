@@ -47,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--heartbeat-jitter", type=float, default=None, metavar="S",
                         help="heartbeat interval = 1.008 s + |N(0, S)| (default 0.004: PX4 idle, measured; 0.35: "
                              "PX4 on a loaded machine)")
+    parser.add_argument("--heartbeat-on-change", action="store_true",
+                        help="an extra HEARTBEAT at once on an arming or mode change (PX4 waits for its 1 Hz beat; "
+                             "a fleet run uses it so two vehicles started together see their start together)")
     parser.add_argument("--streams", choices=("px4", "used"), default="used",
                         help="used (default): the messages the onboard process reads, at PX4's rates (~185 msgs/s); "
                              "px4: PX4's whole API-link volume (~400 msgs/s, measured)")
@@ -98,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
                              deny_takeoff=args.deny_takeoff,
                              seed=args.fault_seed)
         hb = {} if args.heartbeat_jitter is None else {"heartbeat_jitter_s": args.heartbeat_jitter}
+        if args.heartbeat_on_change:
+            hb["heartbeat_on_change"] = True
         cfg = AutopilotConfig(listen_port=args.listen_port, send_port=args.send_port, system_id=args.system_id,
                               plant_rate_hz=args.rate_hz, seed=args.seed, start_enu_m=_vec3("start", args.start),
                               start_yaw_rad=args.start_yaw, wind_enu_mps=_vec3("wind", args.wind),

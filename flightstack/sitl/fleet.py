@@ -218,7 +218,10 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
                 py, "-m", "flightstack.cli", "sim-autopilot", "--listen-port", str(s["ap_port"]),
                 "--send-port", str(s["ob_port"]), "--seed", str(seed), "--start", str(sc.start_enu_m[0]),
                 str(sc.start_enu_m[1]), "0.0", "--save", str(d / "autopilot"), "--zenoh-connect", endpoint,
-                "--zenoh-connect", s["perc_ep"], "--vehicle", v, "--truth-rate", str(TRUTH_RATE_HZ)],
+                "--zenoh-connect", s["perc_ep"], "--vehicle", v, "--truth-rate", str(TRUTH_RATE_HZ),
+                # one ground station starts both: with PX4's 1 Hz beats each onboard would learn of its start up to
+                # 1 s apart (the beats' phases differ), and the crossing's geometry would depend on that phase
+                "--heartbeat-on-change"],
                 env, d / "autopilot.log", nice=nice)
             s["onboard"] = Child(f"onboard-{v}", [py, "-m", "flightstack.cli", "run", "--config",
                                                   str(d / "onboard.toml")],
