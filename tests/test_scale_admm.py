@@ -378,6 +378,54 @@ def test_blocked_tick_reserves_the_escape_share_for_the_escape() -> None:
     assert pl._may_block(s0) and not pl._may_block(s0 + np.array([0, 0.5, 0, 0, 0, 0, 0, 0, 0]))
 
 
+def test_a_rejected_plan_through_the_wall_counts_as_stalled() -> None:
+    """A plan that progresses but fails the exact check is not flown (the vehicle flies a fallback): while the
+    vehicle stays put it counts as stalled and the escape fires after ``escape_after`` ticks; a vehicle that moves,
+    or plans that pass the check, never fire it."""
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape_after=3))
+    opt = pl.optimizer
+    st = VehicleState(4.0, np.array([0.0, 4.3, 1.0]), np.zeros(3), np.zeros(3))
+    s0 = np.asarray(st.as_vector(), float)
+    s_ref = pl._reference(_straight((0, 0, 1), (0, 10, 1), 5.0), st.t_s, s0)
+    through = np.tile(s0, (opt.horizon + 1, 1))
+    through[:, 1] = np.linspace(4.3, 7.0, opt.horizon + 1)  # straight through the wall (y 4.85..5.15)
+    assert _exact_alpha(pl, WALL, through).min() < 1.0
+    assert [opt._stall_update(through, True, s_ref, s0) for _ in range(4)] == [False] * 4  # accepted: progress
+    assert [opt._stall_update(through, False, s_ref, s0) for _ in range(4)] == [False, False, True, True]
+    opt._stall_pos.clear()
+    moving = [opt._stall_update(through, False, s_ref, s0 + np.r_[0, 0.3 * k, 0, np.zeros(6)]) for k in range(4)]
+    assert moving == [False] * 4  # the vehicle gets on (0.3 m a tick): not blocked
+    hover = np.tile(s0, (opt.horizon + 1, 1))  # no progress and rejected (e.g. the ADMM failed): fires at once
+    assert opt._stall_update(hover, False, s_ref, s0)
+
+
+def test_a_pending_escape_runs_before_the_plain_admm(monkeypatch) -> None:
+    """After a blocked tick with no time left for the candidates (``_escape_pending``), the next tick tries them
+    first, against the warm start, and the plain ADMM only runs (with the rest of the budget) when none is taken."""
+    calls: list[int | None] = []
+    for gain, took in ((0.9, True), (1e-9, False)):
+        pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape_after=3, escape_gain=gain))
+        opt = pl.optimizer
+        real = opt._admm
+
+        def spy(*args, **kw):
+            calls.append(args[6] if len(args) > 6 else kw.get("max_iterations"))
+            return real(*args, **kw)
+
+        monkeypatch.setattr(opt, "_admm", spy)
+        opt._escape_pending = True
+        calls.clear()
+        st = VehicleState(4.0, np.array([0.0, 4.3, 1.0]), np.zeros(3), np.zeros(3))
+        plan = pl.plan(st, _straight((0, 0, 1), (0, 10, 1), 5.0), WALL)
+        n_esc = sum(1 for c in calls if c == opt.config.escape_iterations)
+        assert calls[0] == opt.config.escape_iterations and n_esc >= 1, calls  # a candidate first
+        if took:
+            assert "took" in plan.message and None not in calls, (plan.message, calls)
+            assert plan.states[-1, 1] > 5.15 and _exact_alpha(pl, WALL, plan.states).min() >= 1.0
+        else:  # none beats a near-zero cost bound: the plain ADMM ran after the candidates
+            assert "took" not in plan.message and calls[-1] is None and calls.index(None) == n_esc, calls
+
+
 @pytest.mark.parametrize(
     ("field", "value", "expect"),
     [("horizon", 0, "an int >= 1"), ("horizon", 2.5, "an int >= 1"), ("max_iterations", True, "an int >= 1"),

@@ -10,7 +10,15 @@ iterations with the true reference) and returns the cheapest safe one when its t
 times the plan's own. The next steps warm-start from it, so the detour is kept.
 
 The escape shares ``budget_s``: on a tick where it can fire the plain ADMM stops at ``1 - escape_share`` of the
-budget and the candidates split the rest (rotating order across ticks when time runs out).
+budget and the candidates split the rest, each given at least the time of one iteration and its check (rotating
+order across ticks when time runs out). When a blocked tick had no time left for a candidate, the next
+tick runs the candidates first (against the warm start, the previous plan shifted) and the plain ADMM gets what is
+left. (Before, the plain ADMM always went first: with a hog on one of 2 cores its iterations took ~20 ms, nothing was
+left for a candidate on any tick, and the wall flight held 30 s in front of the wall.)
+
+A plan the exact check rejects counts as stalled while the vehicle is far from the goal (the vehicle flies a
+fallback, not that plan): an ADMM that keeps proposing a path through the wall blocks the vehicle as surely as
+one that stops in front of it.
 """
 
 from __future__ import annotations
@@ -50,6 +58,26 @@ class LocalMinimumEscape:
         end = states[-1, 0:3]
         progress = float(np.dot(end - s0[0:3], to_goal / dist))
         return float(np.linalg.norm(goal - end)) > cfg.escape_lag_m and progress < cfg.escape_progress_m
+
+    def _stall_update(self, states: np.ndarray | None, usable: bool, s_ref: np.ndarray, s0: np.ndarray) -> bool:
+        """Record this tick's plan in the stall history; True when the escape should fire.
+
+        Stalled: the plan (``states``, None when the ADMM failed) makes no progress (:meth:`_stalled`), or it is
+        unusable (the exact check rejected it: the vehicle flies a fallback instead) while the vehicle is far from
+        the goal. Fires when the vehicle is blocked (``escape_after`` stalled plans in a row while it moved less
+        than ``escape_motion_m``), or at once when a plan that makes no progress is also unusable."""
+        cfg = self.config
+        plan_stalled = self._stalled(states, s_ref, s0)
+        stalled = plan_stalled or (not usable and self._stalled(None, s_ref, s0))
+        if not stalled:
+            self._stall_pos.clear()
+            self._escape_pending = False
+            return False
+        self._stall_pos.append(s0[0:3].copy())
+        blocked = len(self._stall_pos) >= cfg.escape_after and float(
+            np.linalg.norm(self._stall_pos[-1] - self._stall_pos[-cfg.escape_after])
+        ) < cfg.escape_motion_m
+        return blocked or (plan_stalled and not usable)
 
     def _may_block(self, s0: np.ndarray) -> bool:
         """This tick's plan would make the vehicle count as blocked if it stalls too: ``escape_after - 1`` stalled
@@ -100,6 +128,18 @@ class LocalMinimumEscape:
             out.append((label, g))
         return out
 
+    def _escape_from_warm_start(self, it, s0: torch.Tensor, s0_np: np.ndarray, s_ref: np.ndarray,
+                                geom: ADMMGeometry, chosen: list[Polytope], keys: tuple[str, ...], stats: ADMMStats,
+                                deadline_s: float):
+        """The escape before the plain ADMM (a tick after a blocked one ran out of time for its candidates): the
+        plan to beat is the warm start ``it`` rolled out (the previous plan shifted), checked exactly. Returns what
+        :meth:`_escape` returns."""
+        inputs = it.inputs.detach().cpu().numpy()
+        states = rollout_np(self.model, s0_np, inputs)
+        report = self._check(states, geom)
+        own_cost = self.tracking_cost(states, inputs, s_ref) if report.safe else math.inf
+        return self._escape(s0, s0_np, s_ref, geom, chosen, keys, report, stats, own_cost, deadline_s)
+
     def _escape(
         self,
         s0: torch.Tensor,
@@ -144,10 +184,13 @@ class LocalMinimumEscape:
         for m, (label, guide) in enumerate(order):
             t_c = time.perf_counter()
             left = end_s - t_c
-            if left < 2.0 * iter_s + check_s:  # not even two ADMM iterations and the check: next tick
-                tried.append(f"{', '.join(g[0] for g in order[m:])}: no time left")
+            if left < iter_s + check_s:  # not even the guide QP, one iteration and the check: next tick
+                tried.append(f"{', '.join(g[0] for g in order[m:])}: no time left ({1e3 * left:.0f} ms left, "
+                             f"iteration ~{1e3 * iter_s:.0f} ms, check ~{1e3 * check_s:.0f} ms)")
                 break
-            cand_deadline = t_c + min(cfg.escape_budget_s, left / (n - m))
+            # an equal share of what is left, but at least a candidate's minimum (guide QP, one iteration, check):
+            # those that do not fit come first on the next tick
+            cand_deadline = t_c + min(cfg.escape_budget_s, max(left / (n - m), iter_s + check_s))
             n_tried += 1
             it = self._cold_iterate(s0, geom, keys)
             ok, _ = self.state_update(it, geom, s0, guide, stats, with_collision=False)

@@ -158,43 +158,42 @@ class ScaleADMMOptimizer(ADMMIteration, WarmStart, LocalMinimumEscape):
         stats = ADMMStats()
 
         # the whole call stays inside budget_s: on a tick where the escape can fire, the plain ADMM gets
-        # (1 - escape_share) of it and the detour candidates share the rest
+        # (1 - escape_share) of it and the detour candidates share the rest; when the last blocked tick had no time
+        # left for the candidates (escape pending), they go first this tick and the plain ADMM gets what is left
         deadline_s = t_start + cfg.budget_s
         escape_armed = cfg.escape and geom.M > 0 and (self._escape_pending or self._may_block(s0_np))
-        main_deadline_s = t_start + cfg.budget_s * (1.0 - cfg.escape_share) if escape_armed else deadline_s
-        t_loop0 = time.perf_counter()
-        status, k_done, r_pri, r_dual, failure = self._admm(it, geom, s0, s_ref, stats, main_deadline_s)
-        t_loop = time.perf_counter() - t_loop0
-        self.last_iterate = it
-
-        inputs = it.inputs.detach().cpu().numpy()
-        states = rollout_np(self.model, s0_np, inputs)
-        report: SafetyReport | None = None
-        usable = not failure
-        if usable:
-            report = self._check(states, geom)
-            usable = report.safe
         escape_note = ""
-        if cfg.escape and geom.M > 0:
-            stalled = self._stalled(states if not failure else None, s_ref, s0_np)
-            if stalled:
-                self._stall_pos.append(s0_np[0:3].copy())
-            else:
-                self._stall_pos.clear()
-            # blocked: escape_after stalled plans in a row while the vehicle itself moved < escape_motion_m
-            blocked = len(self._stall_pos) >= cfg.escape_after and float(
-                np.linalg.norm(self._stall_pos[-1] - self._stall_pos[-cfg.escape_after])
-            ) < cfg.escape_motion_m
-            if not stalled:
-                self._escape_pending = False
-            if stalled and (blocked or not usable):
-                own_cost = self.tracking_cost(states, inputs, s_ref) if usable else math.inf
-                esc = self._escape(s0, s0_np, s_ref, geom, chosen, keys, report, stats, own_cost, deadline_s)
-                if esc is not None:
-                    it, states, inputs, report, status, k_done, escape_note = esc
-                    failure = ""
-                    self.last_iterate = it
-                    self._stall_pos.clear()
+        esc = None
+        escaped_first = escape_armed and self._escape_pending
+        if escaped_first:
+            esc = self._escape_from_warm_start(it, s0, s0_np, s_ref, geom, chosen, keys, stats, deadline_s)
+        main_deadline_s = t_start + cfg.budget_s * (1.0 - cfg.escape_share) if escape_armed else deadline_s
+        status, k_done, r_pri, r_dual, failure = PlanStatus.MAX_ITERATIONS, 0, math.nan, math.nan, ""
+        states = inputs = None
+        report: SafetyReport | None = None
+        t_loop = 0.0
+        if esc is None:
+            t_loop0 = time.perf_counter()
+            status, k_done, r_pri, r_dual, failure = self._admm(
+                it, geom, s0, s_ref, stats, deadline_s if escaped_first else main_deadline_s)
+            t_loop = time.perf_counter() - t_loop0
+            self.last_iterate = it
+            inputs = it.inputs.detach().cpu().numpy()
+            states = rollout_np(self.model, s0_np, inputs)
+            usable = not failure
+            if usable:
+                report = self._check(states, geom)
+                usable = report.safe
+            if cfg.escape and geom.M > 0:
+                fire = self._stall_update(states if not failure else None, usable, s_ref, s0_np)
+                if fire and not escaped_first:
+                    own_cost = self.tracking_cost(states, inputs, s_ref) if usable else math.inf
+                    esc = self._escape(s0, s0_np, s_ref, geom, chosen, keys, report, stats, own_cost, deadline_s)
+        if esc is not None:
+            it, states, inputs, report, status, k_done, escape_note = esc
+            failure = ""
+            self.last_iterate = it
+            self._stall_pos.clear()
         dyn_defect = float(np.max(np.abs(states - it.states.detach().cpu().numpy())))
         it.t0_s = problem.t_s
         return Candidate(
