@@ -504,8 +504,11 @@ def test_brake_config_needs_settle_below_min_speed():
         cfg(failsafe={"brake_on_stop": False, "brake_on_stale_obstacles": True, "brake_settle_speed_mps": 0.5})
     with pytest.raises(ConfigError, match="brake_settle_speed_mps"):
         cfg(failsafe={"brake_on_stop": False, "brake_on_planner": True, "brake_settle_speed_mps": 0.5})
+    with pytest.raises(ConfigError, match="brake_settle_speed_mps"):
+        cfg(failsafe={"brake_on_stop": False, "brake_on_planner": False, "brake_on_land": True,
+                      "brake_settle_speed_mps": 0.5})
     off = cfg(failsafe={"brake_on_stop": False, "brake_on_stale_obstacles": False, "brake_on_planner": False,
-                        "brake_settle_speed_mps": 0.5})
+                        "brake_on_land": False, "brake_settle_speed_mps": 0.5})
     assert off.failsafe.brake_on_stop is False and off.failsafe.brake_on_stale_obstacles is False
 
 
@@ -537,6 +540,33 @@ def test_mission_time_limit_lands_with_failure_code():
     s.fly_to_track()
     d = s.step(mission_over=True)
     assert d.phase == Phase.LAND
+    for _ in range(15):
+        s.respond(s.step())
+    assert ("land",) in s.commands
+    d = s.step(in_air=False, armed=False)
+    assert d.exit_code == EXIT_MISSION_FAILED and "time limit" in s.sm.outcome
+
+
+@pytest.mark.parametrize("case", ["at_speed", "slow", "off"])
+def test_mission_time_limit_at_speed_brakes_on_the_planner_before_the_landing(case):
+    """The mission time limit (or the goal) while flying at speed: no bare position hold at speed before the
+    descent; the landing brakes on the planner first, then holds land_hold_s where the vehicle stopped, then
+    lands there."""
+    s = Sim(cfg(failsafe={"brake_on_land": case != "off"}))
+    s.fly_to_track()
+    s.set(pos_enu_m=(0.0, 3.5, 1.6), speed_mps=0.3 if case == "slow" else 2.7)
+    d = s.step(mission_over=True)
+    assert d.phase == Phase.LAND
+    if case != "at_speed":
+        assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 3.5, 1.6) and d.hold_reference is None
+        return
+    assert "brake on the planner from 2.7 m/s at (0.00, 3.50, 1.60) first" in s.sm.transitions[-1][3]
+    assert d.stream == "plan" and d.run_planner and d.hold_reference.pos_enu_m == (0.0, 3.5, 1.6)
+    d = s.step(3, pos_enu_m=(0.0, 4.1, 1.6), speed_mps=1.0, plan_ok=True)
+    assert d.stream == "plan" and d.hold_reference.pos_enu_m == (0.0, 4.1, 1.6) and ("land",) not in s.commands
+    d = s.step(pos_enu_m=(0.0, 4.2, 1.6), speed_mps=0.1, plan_ok=True)
+    assert any("landing: braking ended" in e and "holding at (0.00, 4.20, 1.60)" in e for e in d.events), d.events
+    assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 4.2, 1.6) and d.hold_reference is None
     for _ in range(15):
         s.respond(s.step())
     assert ("land",) in s.commands

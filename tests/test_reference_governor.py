@@ -83,7 +83,10 @@ def test_off_is_the_paper_time_indexed_reference() -> None:
 
 
 @pytest.mark.parametrize("kw, field", [({"lead_s": -1.0}, "lead_s"), ({"lead_s": math.nan}, "lead_s"),
-                                       ({"search_back_s": 0.0}, "search_back_s"), ({"step_s": math.inf}, "step_s")])
+                                       ({"search_back_s": 0.0}, "search_back_s"), ({"step_s": math.inf}, "step_s"),
+                                       ({"pace_gain": -0.1}, "pace_gain"), ({"pace_gain": True}, "pace_gain"),
+                                       ({"min_pace": 0.0}, "min_pace"), ({"min_pace": 1.5}, "min_pace"),
+                                       ({"pace_tau_s": 0.0}, "pace_tau_s")])
 def test_bad_settings_name_the_field(kw, field) -> None:
     with pytest.raises(ValueError, match=rf"ReferenceGovernor\.{field}: .*expected"):
         ReferenceGovernor(**kw)
@@ -91,7 +94,7 @@ def test_bad_settings_name_the_field(kw, field) -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.floats(0.0, 0.3), st.floats(-3.0, 3.0), st.floats(-2.0, 2.0)), min_size=2, max_size=40))
-def test_property_bounded_lead_monotone_and_never_ahead_of_real_time(steps) -> None:
+def test_property_bounded_lead_monotone_never_behind_the_vehicle_nor_ahead_of_time_and_vehicle(steps) -> None:
     g = ReferenceGovernor(lead_s=0.4)
     t, y, prev = 0.0, 0.0, None
     for dt, dy, dx in steps:
@@ -99,7 +102,9 @@ def test_property_bounded_lead_monotone_and_never_ahead_of_real_time(steps) -> N
         y = max(0.0, y + dy)
         p = np.array([dx, y, 1.0])
         tau = g.time_for(REF, t, p)
-        assert tau <= t + 1e-12
+        # ahead of real time only where the vehicle is (or was: the reference time never runs backwards)
+        assert tau <= max(t, y / 4.0 + 0.05, prev if prev is not None else 0.0) + 1e-12
+        assert tau >= min(y / 4.0, 20.0) - 0.05 - 1e-9  # never behind the vehicle's projection (grid 0.05 s)
         if prev is not None:
             assert tau >= prev - 1e-12
         # never more than lead ahead of the vehicle's projection (the straight path: y / 4), unless monotonicity
@@ -138,3 +143,62 @@ def test_planner_configs_reject_a_bad_lead_naming_the_field(cls_path, bad) -> No
     config = getattr(importlib.import_module(mod), cls)
     with pytest.raises(ValueError, match=rf"{cls}\.reference_lead_s: .*expected None or a finite number >= 0"):
         config(reference_lead_s=bad)
+
+
+def test_a_vehicle_carried_on_past_the_reference_resumes_from_its_projection() -> None:
+    """After a link loss or a telemetry freeze the vehicle may be ahead of the real-time reference: the reference
+    time jumps to its projection (the plan goes on from where it is), never pulling it back."""
+    g = ReferenceGovernor(lead_s=0.5)
+    for k in range(20):  # on time to t = 1.9 s (y = 7.6 m)
+        g.time_for(REF, 0.1 * k, np.array([0.0, 0.4 * k, 1.0]))
+    tau = g.time_for(REF, 2.0, np.array([0.0, 14.0, 1.0]))  # carried on to y = 14 m (reference t = 3.5 s)
+    assert tau == pytest.approx(3.5, abs=0.05)
+    w = reference_window(REF, 2.1, 0.1, 17, 0.0, g, np.array([0.0, 14.4, 1.0]))
+    assert w[0, 1] >= 14.4 - 0.2 and np.all(np.diff(w[:, 1]) > 0)  # from the vehicle on, forward
+
+
+def test_late_plans_slow_the_reference_in_proportion_and_it_recovers() -> None:
+    """Plans stopped at the compute deadline lower the pace (the window is the reference flown slower: positions
+    and velocities scaled); on-time plans bring it back to 1. Without a gain the pace stays 1."""
+    g = ReferenceGovernor(lead_s=0.5, pace_gain=0.5, min_pace=0.5, pace_tau_s=1.0)
+    y = 0.0
+    for k in range(60):  # 6 s of late plans, the vehicle on the (slowed) reference
+        t = 0.1 * k
+        w = reference_window(REF, t, 0.1, 17, 0.0, g, np.array([0.0, y, 1.0]))
+        g.note_plan(t, late=True)
+        y = w[1, 1]
+    assert g.pace == pytest.approx(0.5, abs=0.02)
+    assert np.allclose(w[:, 4], 4.0 * g.pace, atol=0.05)  # flown at half the reference speed
+    assert np.allclose(np.diff(w[:, 1]), 0.1 * 4.0 * g.pace, atol=0.02)
+    assert y < 0.75 * 4.0 * 6.0  # well behind where the real-time reference is (24 m)
+    half = ReferenceGovernor(lead_s=0.5, pace_gain=0.5)
+    for k in range(100):  # every other plan late: pace ~ 1 - 0.5 * 0.5
+        half.note_plan(0.1 * k, late=k % 2 == 0)
+    assert half.pace == pytest.approx(0.75, abs=0.03)
+    for k in range(60, 120):
+        g.note_plan(0.1 * k, late=False)
+    assert g.pace > 0.99
+    off = ReferenceGovernor(lead_s=0.5)  # pace_gain 0 (the class default)
+    for k in range(30):
+        off.note_plan(0.1 * k, late=True)
+    assert off.pace == 1.0
+
+
+def test_the_supervisor_slows_the_reference_after_deadline_plans() -> None:
+    """Under the supervisor the pace follows the optimizer's DEADLINE statuses (a budget too small for the ADMM
+    to converge); the plan records the pace it was planned at."""
+    from flightstack.geometry import Polytope
+    from flightstack.planners.base import VehicleState
+    from flightstack.planners.registry import make_planner
+
+    box = [Polytope.box((0.5, 0.5, 1.0), (0.6, 6.0, 1.0), name="box")]
+    tight = make_planner("scale_admm", budget_s=1e-4, reference_pace_gain=0.5)  # deadline after one iteration
+    ok = make_planner("scale_admm", budget_s=30.0, reference_pace_gain=0.5)
+    for planner in (tight, ok):
+        s = np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0, 0], float)
+        for k in range(15):
+            plan = planner.plan(VehicleState(0.1 * k, s[0:3], s[3:6], s[6:9]), REF, box)
+            s = plan.states[1].copy()
+    assert make_planner("scale_admm").optimizer.config.reference_pace_gain == 0.0  # the default: off
+    assert plan.info["reference_pace"] == 1.0 and ok.governor.pace == 1.0
+    assert tight.governor.pace < 0.65

@@ -408,7 +408,7 @@ def test_a_pending_escape_runs_before_the_plain_admm(monkeypatch) -> None:
         opt = pl.optimizer
         real = opt._admm
 
-        def spy(*args, **kw):
+        def spy(*args, real=real, **kw):
             calls.append(args[6] if len(args) > 6 else kw.get("max_iterations"))
             return real(*args, **kw)
 

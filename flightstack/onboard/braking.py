@@ -1,9 +1,9 @@
 """Braking on the planner (a part of :class:`~flightstack.onboard.state_machine.MissionStateMachine`).
 
-After a stop request (``failsafe.brake_on_stop``), stale obstacle data (``failsafe.brake_on_stale_obstacles``) or
-the planner failsafe (``failsafe.brake_on_planner``) at speed, the state machine keeps the planner running with a
-reference that holds the vehicle where it is (re-anchored every tick) until the vehicle is slow; then the fault's
-usual position hold starts there.
+After a stop request (``failsafe.brake_on_stop``), stale obstacle data (``failsafe.brake_on_stale_obstacles``),
+the planner failsafe (``failsafe.brake_on_planner``) or a landing started (``failsafe.brake_on_land``) at speed,
+the state machine keeps the planner running with a reference that holds the vehicle where it is (re-anchored every
+tick) until the vehicle is slow; then the fault's usual position hold (or the landing's) starts there.
 """
 
 from __future__ import annotations
@@ -38,7 +38,8 @@ class PlannerBraking:
     _brake_bad_plans: int
 
     def _can_brake(self, obs: Observation, enabled: bool) -> bool:
-        """Braking on the planner applies: switched on, from TRACK, link and telemetry up, at speed."""
+        """Braking on the planner applies: switched on, from TRACK (a landing: decided before it leaves TRACK), link
+        and telemetry up, at speed."""
         return (enabled and self.phase == Phase.TRACK and obs.telemetry_ok and obs.link_ok
                 and obs.pos_enu_m is not None and obs.speed_mps is not None
                 and obs.speed_mps >= self.cfg.failsafe.brake_min_speed_mps)
@@ -92,6 +93,7 @@ class PlannerBraking:
         self.entered_s = obs.now_s  # the hold (sigterm_hold_s, hold_timeout_s) counts from here
         self._clear_since = None
         where = "" if obs.pos_enu_m is None else f" at {pos_text(obs.pos_enu_m)}"
-        d.events.append(f"{'stop request' if stop else self.fault.value}: braking ended after {elapsed:.1f} s "
+        what = "stop request" if stop else "landing" if self.phase == Phase.LAND else self.fault.value
+        d.events.append(f"{what}: braking ended after {elapsed:.1f} s "
                         f"({why}); holding{where}")
         return False

@@ -139,13 +139,21 @@ class MissionStateMachine(PlannerBraking):
             self._start_land(d, obs, f"failsafe action 'land' ({fault.value})")
 
     def _start_land(self, d: Decision, obs: Observation, reason: str) -> None:
+        braking = self._can_brake(obs, self.cfg.failsafe.brake_on_land)  # from TRACK at speed: brake first
         self._brake_yaw_rad = None
         self._hold_sp = self._hold_here(obs)
         self._land_cmd_s = None
         self._landed_since = None
         self._saw_landing = False
         self._relocate_sp = None
-        self._go(d, obs, Phase.LAND, reason)
+        self._go(d, obs, Phase.LAND, reason + (f": {brake_text(obs)} first" if braking else ""))
+        if braking:  # _phase_land brakes on the planner until slow; the landing spot is found where it stopped
+            self._start_braking(obs)
+            return
+        self._find_landing_spot(d, obs)
+
+    def _find_landing_spot(self, d: Decision, obs: Observation) -> None:
+        """Land where the vehicle is, or first move to a spot whose descent column is clear."""
         if not (self._landing_spot is not None and self.cfg.mission.land_check_clear and obs.in_air
                 and obs.pos_enu_m is not None):
             return
@@ -449,6 +457,10 @@ class MissionStateMachine(PlannerBraking):
         if self._land_cmd_s is None:
             if self._pilot_check(d, obs):
                 return
+            if self._brake_yaw_rad is not None:
+                if self._braking(d, obs):
+                    return
+                self._find_landing_spot(d, obs)  # stopped: the landing's hold (land_hold_s) counts from here
             if self._relocating(d, obs):
                 return
             if self._elapsed(obs) < self.cfg.mission.land_hold_s and obs.link_ok and obs.in_air:

@@ -8,7 +8,17 @@ time ``tau`` that advances at most at the real-time rate and is never more than 
 projection onto the reference path, so the reference the planner sees moves at the reference's own speed, from
 at most ``lead_s`` ahead of the vehicle. Time lost stays lost (the navigation time grows by it); nothing sprints.
 
-``lead_s = None`` switches it off (``tau = t``: the paper's time-indexed tracking).
+The reference time is never behind the vehicle's projection either: a vehicle carried on past where the
+real-time reference is (a link loss, a telemetry freeze, a restart) resumes from its projection and is never pulled
+back over what it has already passed.
+
+Pace: when plans come late (the optimizer stopped at its compute deadline), the reference slows down in
+proportion: ``pace = max(min_pace, 1 - pace_gain * late)``, ``late`` a running mean (time constant ``pace_tau_s``) of
+the share of late plans; ``tau`` advances at ``pace`` times the real-time rate and the window the planner tracks is
+the reference flown at ``pace`` (positions sampled at ``pace * dt``, velocities times ``pace``). Slow compute makes
+the vehicle slower, so each plan's latency costs less distance.
+
+``lead_s = None`` switches it off (``tau = t``: the paper's time-indexed tracking; no pace).
 """
 
 from __future__ import annotations
@@ -34,18 +44,25 @@ class ReferenceGovernor:
         lead_s: the reference is at most this far (in reference time) ahead of the vehicle's projection onto the
             reference path; None = off.
         search_back_s: the projection searches the path from this much before the last reference time (a vehicle
-            pushed back, e.g. by braking, is found) up to ``lead_s`` after the real-time one.
+            pushed back, e.g. by braking, is found) up to this much (at least ``lead_s``) after it (a vehicle carried
+            on is found).
         step_s: sampling of the projection search.
     """
 
-    def __init__(self, lead_s: float | None = 0.5, search_back_s: float = 2.0, step_s: float = 0.05) -> None:
+    def __init__(self, lead_s: float | None = 0.5, search_back_s: float = 2.0, step_s: float = 0.05,
+                 pace_gain: float = 0.0, min_pace: float = 0.5, pace_tau_s: float = 1.0) -> None:
         check_optional_nonnegative("ReferenceGovernor.lead_s", lead_s)
-        for name, v in (("search_back_s", search_back_s), ("step_s", step_s)):
+        for name, v in (("search_back_s", search_back_s), ("step_s", step_s), ("pace_tau_s", pace_tau_s)):
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ReferenceGovernor.{name}: {v!r}, expected a finite number > 0")
+        if isinstance(pace_gain, bool) or not (isinstance(pace_gain, int | float) and 0.0 <= pace_gain < math.inf):
+            raise ValueError(f"ReferenceGovernor.pace_gain: {pace_gain!r}, expected a finite number >= 0")
+        if isinstance(min_pace, bool) or not (isinstance(min_pace, int | float) and 0.0 < min_pace <= 1.0):
+            raise ValueError(f"ReferenceGovernor.min_pace: {min_pace!r}, expected a number in (0, 1]")
         self.lead_s = None if lead_s is None else float(lead_s)
         self.search_back_s = float(search_back_s)
         self.step_s = float(step_s)
+        self.pace_gain, self.min_pace, self.pace_tau_s = float(pace_gain), float(min_pace), float(pace_tau_s)
         self.reset()
 
     def reset(self) -> None:
@@ -54,6 +71,22 @@ class ReferenceGovernor:
         self._t: float | None = None
         self._t_end: float = math.inf
         self._ref_id: int | None = None
+        self._late = 0.0
+        self._late_t: float | None = None
+
+    @property
+    def pace(self) -> float:
+        """The rate at which the reference is flown now (1 = its own speed; lower while plans come late)."""
+        if self.lead_s is None:
+            return 1.0
+        return max(self.min_pace, 1.0 - self.pace_gain * self._late)
+
+    def note_plan(self, t_s: float, late: bool) -> None:
+        """Record whether the plan computed at time ``t_s`` came late (its optimizer stopped at the deadline)."""
+        t_s = float(t_s)
+        dt = 0.1 if self._late_t is None or t_s <= self._late_t else t_s - self._late_t
+        self._late += (float(bool(late)) - self._late) * (1.0 - math.exp(-dt / self.pace_tau_s))
+        self._late_t = t_s
 
     @property
     def delay_s(self) -> float:
@@ -70,14 +103,15 @@ class ReferenceGovernor:
             return t_s
         fresh = self._tau is None or self._t is None or t_s < self._t or id(reference) != self._ref_id
         tau_prev = min(t_s, float(reference.t_s[0])) if fresh else self._tau
-        nominal = t_s if fresh else min(t_s, tau_prev + (t_s - self._t))  # advances at most at the real-time rate
+        # advances at most at the pace times the real-time rate
+        nominal = t_s if fresh else min(t_s, tau_prev + self.pace * (t_s - self._t))
         lo = max(float(reference.t_s[0]), tau_prev - self.search_back_s)
-        hi = max(lo, min(float(reference.t_s[-1]), nominal + self.lead_s))
+        hi = max(lo, min(float(reference.t_s[-1]), max(nominal, tau_prev) + max(self.lead_s, self.search_back_s)))
         grid = np.arange(lo, hi + 0.5 * self.step_s, self.step_s)
         pts = np.stack([np.interp(grid, reference.t_s, reference.pos_enu_m[:, a]) for a in range(3)], axis=1)
         d2 = np.sum((pts - np.asarray(pos_enu_m, float)[None, :3]) ** 2, axis=1)
         tau_proj = float(grid[int(np.argmin(d2))])
-        tau = min(nominal, tau_proj + self.lead_s)
+        tau = max(min(nominal, tau_proj + self.lead_s), tau_proj)  # never behind the vehicle's projection
         tau = max(tau, tau_prev) if not fresh else tau  # never runs backwards
         self._tau, self._t, self._ref_id = tau, t_s, id(reference)
         self._t_end = float(reference.t_s[-1])
@@ -88,9 +122,14 @@ def reference_window(
     reference: Reference, t0_s: float, dt_s: float, n: int, yaw_rad: float,
     governor: ReferenceGovernor | None = None, pos_enu_m: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Reference states ``(n, 9)`` for a plan from real time ``t0_s``: from the governed reference time (when a
-    ``governor`` and ``pos_enu_m`` are given), yaw unwrapped to the branch nearest ``yaw_rad``."""
-    tau = governor.time_for(reference, t0_s, pos_enu_m) if governor is not None and pos_enu_m is not None else t0_s
-    s_ref = reference.window(tau, dt_s, n)
+    """Reference states ``(n, 9)`` for a plan from real time ``t0_s``: from the governed reference time at the
+    governor's pace (when a ``governor`` and ``pos_enu_m`` are given), yaw unwrapped to the branch nearest
+    ``yaw_rad``."""
+    pace = 1.0
+    tau = t0_s
+    if governor is not None and pos_enu_m is not None:
+        tau, pace = governor.time_for(reference, t0_s, pos_enu_m), governor.pace
+    s_ref = reference.window(tau, dt_s * pace, n)
+    s_ref[:, 3:6] *= pace
     s_ref[:, YAW] += math.tau * round((yaw_rad - s_ref[0, YAW]) / math.tau)
     return s_ref

@@ -68,6 +68,13 @@ class SupervisorConfig:
     reference_lead_s: float | None = param(DEFAULT_LEAD_S, lo=0.0, unit="s",
                                            doc="reference tracked at most this far ahead of the vehicle's "
                                                "projection onto it; None = time-indexed")
+    reference_pace_gain: float = param(0.0, lo=0.0, doc="the reference slows to 1 - this x the running share of "
+                                       "plans stopped at the compute deadline; 0 = never slows (default: with 0.5 "
+                                       "a blocked vehicle's detours no longer beat its own plan, see "
+                                       "docs/decisions/reference-pace.md)")
+    reference_min_pace: float = param(0.5, lo=0.0, lo_open=True, hi=1.0, doc="... but not below this pace")
+    reference_pace_tau_s: float = param(1.0, lo=0.0, lo_open=True, unit="s",
+                                        doc="time constant of that running share")
     safety_margin: float = param(0.0, lo=0.0, doc="a plan is accepted when alpha* >= 1 + safety_margin")
     safety_exact_lp: bool = param(True, doc="re-solve the deciding triples of the check with the exact LP")
     safety_lp_band: float = param(0.02, lo=0.0, doc="triples within this of the threshold get the exact LP")
@@ -231,7 +238,8 @@ class SupervisedPlanner:
         self.supervisor_config = config or SupervisorConfig.from_config(optimizer.config)
         self._rebuild = rebuild
         sc = self.supervisor_config
-        self.governor = ReferenceGovernor(sc.reference_lead_s)
+        self.governor = ReferenceGovernor(sc.reference_lead_s, pace_gain=sc.reference_pace_gain,
+                                          min_pace=sc.reference_min_pace, pace_tau_s=sc.reference_pace_tau_s)
         self.parts_pack = getattr(optimizer, "parts_pack", None) or PartsPack.from_parts(list(optimizer.parts))
         self.floor = self._make_floor(sc)
         self.fallback = FallbackChain(optimizer.model, optimizer.horizon, optimizer.dt_s, sc, self._timed_check)
@@ -297,6 +305,7 @@ class SupervisedPlanner:
                           self.check_time_s, z_min)
         t_setup = time.perf_counter() - t_start
         cand = opt.solve(problem, self._warm)
+        self.governor.note_plan(state.t_s, cand.status == PlanStatus.DEADLINE)  # late plans slow the reference
         states, inputs, status, report = cand.states, cand.inputs, cand.status, cand.report
         full: tuple[np.ndarray, np.ndarray] | None = None
         message = ""
@@ -342,6 +351,7 @@ class SupervisedPlanner:
         if callable(cost):
             info["tracking_cost"] = cost(states, inputs, s_ref)
         info["reference_delay_s"] = self.governor.delay_s
+        info["reference_pace"] = self.governor.pace
         info["supervision"] = sc.supervision
         info.update(self._clearance_info(report))
         plan = Plan(
