@@ -63,6 +63,14 @@ def diagnose(run_dir: Path) -> dict:
     return out
 
 
+def _commit() -> str:
+    """The code the run flew: the short commit, ``-dirty`` with uncommitted changes."""
+    git = ["git", "-C", str(REPO)]
+    head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True)
+    return head + ("-dirty" if dirty.stdout.strip() else "")
+
+
 def one(kind: str, i: int, tmp: Path) -> dict:
     res = tmp / f"{kind}{i}.json"
     cmd = [str(REPO / ".venv/bin/flightstack"), "sitl", "--headless", "--zenoh-port", "0", "--result-json", str(res)]
@@ -84,7 +92,7 @@ def one(kind: str, i: int, tmp: Path) -> dict:
     rec: dict = {"run": i, "kind": kind, "cmd": " ".join(cmd[1:]), "rc": p.returncode, "wall_s": round(wall, 1),
                  "loadavg_before": load0, "loadavg_after": os.getloadavg(),
                  "machine_busy_fraction": round(1 - (idle1 - idle0) / max(tot1 - tot0, 1), 3),
-                 "ncpu": os.cpu_count()}
+                 "ncpu": os.cpu_count(), "commit": _commit()}
     try:
         r = json.loads(res.read_text())
     except (OSError, ValueError) as exc:

@@ -57,14 +57,23 @@ def _skips(r: dict) -> int:
                if isinstance(d, dict))
 
 
+def _by_code(runs: list[dict]) -> list[tuple[str, list[dict]]]:
+    """The runs grouped by the code they flew (``commit``; the first runs recorded none), in order of first run."""
+    groups: dict[str, list[dict]] = {}
+    for r in runs:
+        c = r.get("commit")
+        groups.setdefault(f"code {c}" if c else "code before 5386322 (2026-12-21 09:06-09:35 UTC)", []).append(r)
+    return list(groups.items())
+
+
 def main() -> None:
     lines = ["# Flights with a CPU hog on 1 of the 2 cores (issue 18)", "",
              "Made by `measure.py` (one flight at a time; other sessions shared the machine: see the busy fraction).",
              ""]
-    wall = _load("wall")
-    if wall:
+    for code, wall in _by_code(_load("wall")):
         ok = sum(bool(r.get("success")) for r in wall)
-        lines += [f"## Wall SITL flight (`make demo`'s command + `--fault cpu-hog@0:1`): {ok}/{len(wall)} succeeded",
+        lines += [f"## Wall SITL flight (`make demo`'s command + `--fault cpu-hog@0:1`), {code}: {ok}/{len(wall)} "
+                  "succeeded",
                   "", "| run | success | reached | landed | collision | misses/ticks | solve median/p95/max ms | "
                   "max setpoint gap s | hog CPU s | machine busy | load 1 min | mock autopilot skips | why not |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -77,13 +86,13 @@ def main() -> None:
                 f"{_f(r.get('max_setpoint_gap_s'), '.2f')} | {_f(hog[0].get('cpu_s') if hog else None)} | "
                 f"{r.get('machine_busy_fraction')} | {r['loadavg_before'][0]:.2f} | {_skips(r)} | {_why(r)} |")
         lines.append("")
-    fleet = _load("fleet")
-    if fleet:
+    for code, fleet in _by_code(_load("fleet")):
         ok = sum(bool(r.get("success")) for r in fleet)
         flew = [r for r in fleet if all(v.get("reached_goal") for v in (r.get("vehicles") or {}).values())
                 and r.get("vehicles")]
         kept = sum(bool((r.get("separation") or {}).get("ok")) for r in flew)
-        lines += [f"## Fleet crossing (`sitl --fleet crossing` inside `CpuHog(1)`): {ok}/{len(fleet)} succeeded, "
+        lines += [f"## Fleet crossing (`sitl --fleet crossing` inside `CpuHog(1)`), {code}: {ok}/{len(fleet)} "
+                  "succeeded, "
                   f"{len(flew)}/{len(fleet)} with both vehicles at their goals, of which {kept} kept the bodies "
                   ">= 0.2 m apart by the exact test (runs where a vehicle never crossed say nothing about it)", "",
                   "| run | success | min centre distance m | min alpha* (parts grown 0.2 m) | bodies touched | "
