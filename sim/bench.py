@@ -128,6 +128,7 @@ def run_trial(
             "plan_n_obstacles": [int(p.n_obstacles) for p in plans],
             "plan_t_s": [round(float(p.t_start_s), 3) for p in plans],
             "time_limit_s": float(max_time_s if max_time_s is not None else sc.time_limit_s),
+            "collision_cause": res.collision_cause,  # sim.collision_cause: what was flown at the contact
         })
         if save_dir is not None:
             res.save(Path(save_dir))

@@ -102,6 +102,7 @@ class FlightResult:
     reference_pos_enu_m: np.ndarray
     wall_time_s: float = 0.0
     collision_samples: int = 0
+    collision_cause: dict[str, Any] | None = None  # sim.collision_cause.attribute_collision of the first contact
     options: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -172,6 +173,7 @@ class FlightResult:
             "outcome": self.outcome,
             "metrics": self.metrics(),
             "collision_event": None if self.collision is None else self.collision.to_dict(),
+            "collision_cause": self.collision_cause,
             "config": {
                 "compute_scale": self.compute_scale,
                 "planner_period_s": self.planner_period_s,

@@ -55,6 +55,7 @@ from flightstack.geometry import Polytope
 from flightstack.plan_check import plan_problem
 from flightstack.planners.obstacle_select import select_obstacles
 from flightstack.types import Plan, PlanStatus, TrajectorySetpoint, VehicleState
+from sim.collision_cause import attribute_collision
 from sim.flight_result import FlightResult, PlanRecord
 from sim.judge import (
     DEFAULT_COST_WEIGHTS,
@@ -394,6 +395,13 @@ def fly(
     cost_s, cost_u = _navigation_cost(ts[:K], pos[:K], vel[:K], quat[:K], plan_idx[:K], plans, plan_objs, ref,
                                       weights, spp, planner_period_s)
     outcome = outcome_of(collision is not None, reached)
+    cause = None
+    if collision is not None:
+        by_record = _plans_by_record(plans, plan_objs)
+        k = min(collision.step, K - 1)
+        ci = int(plan_idx[k])
+        cause = attribute_collision(collision, by_record.get(ci), plans[ci] if 0 <= ci < len(plans) else None,
+                                    parts, obstacles, pos[k], vel[k])
     final = pos[K - 1]
     if collision is not None:
         call_record("log_event", collision.t_s, f"collision: {collision.part_name} vs {collision.obstacle_name} "
@@ -413,7 +421,7 @@ def fly(
         obstacles=obstacles, robot_parts=parts, goal_enu_m=goal.copy(), goal_tolerance_m=scenario.goal_tolerance_m,
         start_enu_m=start.copy(), bounds_enu_m=np.asarray(scenario.bounds_enu_m, float).copy(),
         reference_t_s=np.asarray(ref.t_s, float).copy(), reference_pos_enu_m=np.asarray(ref.pos_enu_m, float).copy(),
-        wall_time_s=time.perf_counter() - wall0, collision_samples=collision_samples,
+        wall_time_s=time.perf_counter() - wall0, collision_samples=collision_samples, collision_cause=cause,
         options={"stop_on_collision": stop_on_collision, "stop_at_goal": stop_at_goal, "sensing": sensing,
                  "sensing_box_m": list(scenario.sensing_box_m), "max_time_s": max_time_s, "warmup": warmup,
                  "warmup_wall_s": warmup_wall_s},
@@ -425,17 +433,18 @@ def fly(
 
 
 
+def _plans_by_record(plans: list[PlanRecord], plan_objs: list[Plan]) -> dict[int, Plan]:
+    """The applied plans by their record index."""
+    applied = [r.index for r in plans if r.applied]
+    return dict(zip(applied, plan_objs, strict=True))
+
+
 def _navigation_cost(ts: list[float], pos: list[np.ndarray], vel: list[np.ndarray], quat: list[np.ndarray],
                      plan_idx: list[int], plans: list[PlanRecord], plan_objs: list[Plan], ref: Any,
                      weights: dict[str, np.ndarray], spp: int, period: float) -> tuple[float, float]:
     """The judge's navigation cost (:func:`sim.judge.navigation_cost`) over the control steps of the flown samples,
     with the input each step's plan in force scheduled for it."""
-    by_record = {}
-    j = 0
-    for r in plans:
-        if r.applied:
-            by_record[r.index] = plan_objs[j]
-            j += 1
+    by_record = _plans_by_record(plans, plan_objs)
     steps = range(0, len(ts), spp)
     inputs = [_scheduled_input(by_record.get(int(plan_idx[n])), ts[n], weights["u_hover"]) for n in steps]
     return navigation_cost([ts[n] for n in steps], [pos[n] for n in steps], [vel[n] for n in steps],

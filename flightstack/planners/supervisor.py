@@ -353,6 +353,7 @@ class SupervisedPlanner:
         info["reference_delay_s"] = self.governor.delay_s
         info["reference_pace"] = self.governor.pace
         info["supervision"] = sc.supervision
+        info["plan_source"] = "fallback" if "; fallback: " in message else "optimizer"  # what the vehicle flies
         info.update(self._clearance_info(report))
         plan = Plan(
             t0_s=state.t_s, dt_s=opt.dt_s, states=states, inputs=inputs, status=status,
