@@ -1,38 +1,44 @@
-"""RDA baseline (Han et al. 2023, "RDA: an accelerated collision-free motion planner ..."): ADMM with
-distance-based dual SOCPs, one per (robot part, obstacle) over the horizon, solved in a CPU thread pool.
+"""RDA baseline (Han et al. 2023, "RDA: an accelerated collision-free motion planner ..."), faithful to the
+original code (hanruihua/RDA_planner, commit f53b868, ``RDA_planner/rda_solver.py`` and ``mpc.py``; file:line
+citations in the config fields and docs/baselines/rda.md): ADMM with distance-based dual SOCPs, one per (robot
+part, obstacle) over the horizon, on the nearest ``max_obstacles`` obstacles.
 
 Constraints (signed distance, as OBCA): for part i (body frame ``G_i x <= h_i``) at the pose ``(R_t, p_t)`` and
 obstacle j (world ``A_j y <= b_j``), duals ``lam >= 0`` (obstacle faces), ``mu >= 0`` (part faces)::
 
-    I_ijt = (A_j p_t - b_j)^T lam - h_i^T mu - dis >= 0,     H_ijt = G_i^T mu + R_t^T A_j^T lam = 0,
+    I_ijt = (A_j p_t - b_j)^T lam - h_i^T mu - dis_t - z_ijt = 0,  z >= 0,    H_ijt = G_i^T mu + R_t^T A_j^T lam = 0,
     ||A_j^T lam||_2 <= 1,
 
-with ``dis`` the required distance (``d_min_m``). ADMM with scaled multipliers ``zeta`` (I, one-sided) and
-``xi`` (H), penalty ``sigma`` (the paper: 300 for RDA and the proposed method), in RDA's order (primal, dual,
-multipliers; the first primal step of an MPC call uses the warm-started duals, none on a cold start):
+with RDA's adaptive safety distance ``d_min_m <= dis_t <= d_max_m`` (one per step, shared by every pair), rewarded
+by ``-distance_gain * sum_t dis_t`` in the primal cost (``rda_solver.py:1031-1032, 940-947``). ADMM with scaled
+multipliers ``zeta`` (I) and ``xi`` (H), penalties ``rho1`` (I, primal step), ``rho1_dual`` (I, dual step: the
+original passes 1, ``rda_solver.py:257``), ``rho2`` (H, both steps); ``penalties="paper"`` is one ``sigma = 300``
+everywhere. RDA's order per iteration (``rda_solver.py:612-637``):
 
-1. dual step (RDA's "LamMu" problem): for each (i, j) one SOCP over all T steps, parameterised once with cvxpy
-   (DPP) and solved by clarabel, in a thread pool (one problem instance per worker thread)::
+1. primal step (``rda_solver.py:330-387``): one SQP step of the state/input problem with the same tracking cost,
+   linearised model and box bounds as the proposed planner (:class:`~flightstack.solvers.state_qp.StateInputQP`),
+   plus ``rho1/2 neg(I + zeta)^2`` (the accelerated form; exact: I is linear in (p, dis), with z and the duals
+   fixed; one slack per (i, j, t)), ``rho2/2 ||H + xi||^2`` (``R(s)`` linearised about the iterate) and the
+   distance reward over ``dis``: one sparse piqp QP.
+2. dual step (RDA's "LamMu" problem, ``rda_solver.py:389-421``): for each (i, j) one SOCP over all T steps,
+   ``min rho1_dual/2 sum_t neg(I + zeta)^2 + rho2/2 sum_t ||H + xi||^2`` (:mod:`~flightstack.planners.rda_socp`:
+   clarabel on cached problem data, exact face counts), in a thread pool (clarabel releases the GIL). RDA's slack
+   ``z >= 0`` is a variable of that problem whose optimum is any value in ``[0, max(0, x)]``, ``x = I + zeta`` at
+   ``z = 0``; an interior-point solver (ECOS in the original) returns the centre of that interval (clarabel on the
+   original's formulation: ``z / x`` = 0.47-0.52, measured), so we set ``z = max(0, x) / 2``. (The upper end, the
+   unique ``z`` of RDA's non-accelerated form, keeps the clearance from ever shrinking: the vehicle stalls in
+   front of a far wall.) ``socp_grouping="step"`` (one SOCP per (i, j, t)) gives the same solution with more,
+   smaller solves.
+3. multipliers (``rda_solver.py:639-690``): ``zeta <- zeta + I - z`` (so ``x / 2`` where ``x > 0``, else ``x``),
+   ``xi <- xi + H``.
 
-       min  sigma/2 sum_t neg(I_ijt + zeta_ijt)^2 + sigma/2 sum_t ||H_ijt + xi_ijt||^2
-       s.t. ||A_j^T lam_t|| <= 1, lam >= 0, mu >= 0.
-
-   RDA's slack ``z >= 0`` of ``I - dis - z = 0`` does not change that optimum (any ``z`` in ``[0, I + zeta]``);
-   it enters only the multiplier update, as ``z = max(0, I + zeta)``: the augmented-Lagrangian method for the
-   inequality ``I >= 0`` (scaled multiplier ``zeta <= 0``). The SOCP separates over t, so
-   ``socp_grouping="step"`` (one SOCP per (i, j, t)) gives the same solution with more, smaller solves.
-2. primal step: one SQP step of the state/input problem with the same tracking cost, linearised model and box
-   bounds as the proposed planner (:class:`~flightstack.solvers.state_qp.StateInputQP`), plus
-   ``sigma/2 neg(I + zeta)^2`` (exact: I is linear in p; one slack per (i, j, t) with one linear inequality)
-   and ``sigma/2 ||H + xi||^2`` (``R(s)`` linearised about the iterate), one sparse piqp QP.
-3. multipliers: ``zeta <- zeta + I - z`` (= ``min(0, zeta + I)``), ``xi <- xi + H``.
-
-Stopping as RDA: primal residual ``||(H, I - z)||_2`` and mean dual change ``||d lam||^2 + ||d mu||^2`` over the
-(i, j) problems both below ``iter_threshold``, or ``max_iterations``. RDA's adaptive distance variable
-(``min_sd <= dis <= max_sd`` with a reward) is fixed at ``d_min_m`` here (the state QP carries no extra
-variables). No deadline of its own (as the original). :class:`RDAPlanner` is :class:`RDAOptimizer` under the one
-supervisor (:class:`~flightstack.planners.supervisor.SupervisedPlanner`: obstacle selection, reference governor,
-exact acceptance check and fallback chain; ``supervision="bare"`` sends the ADMM plan as the original RDA does).
+Stopping as RDA (``rda_solver.py:588-596``): primal residual ``||H||_2`` (``rda_solver.py:687-688``) and the mean
+over the (i, j) problems of ``||d lam||^2 + ||d mu||^2 + ||d z||^2`` (``rda_solver.py:783-787, 736-737``) both below
+``iter_threshold``, or ``max_iterations``. Fewer obstacles than ``max_obstacles``: the original repeats the last
+one (``rda_solver.py:488-490``); ``pad_obstacles`` counts it that many times (a weight; solved once). No deadline
+of its own (as the original). :class:`RDAPlanner` is :class:`RDAOptimizer` under the one supervisor
+(:class:`~flightstack.planners.supervisor.SupervisedPlanner`: obstacle selection, reference governor, exact
+acceptance check and fallback chain; ``supervision="bare"`` sends the ADMM plan as the original RDA does).
 """
 
 from __future__ import annotations
@@ -59,38 +65,69 @@ from flightstack.planners.base import PlanStatus
 from flightstack.planners.baseline_setup import planner_setup
 from flightstack.planners.config_fields import config_from_dict
 from flightstack.planners.moving import note_snapshots
+from flightstack.planners.rda_socp import SOLVED, RDADualSOCP
 from flightstack.planners.safety import shifted_inputs
 from flightstack.planners.supervisor import Candidate, Problem, SupervisedPlanner, SupervisorConfig
 from flightstack.solvers.state_qp import tracking_cost
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RDAConfig", "RDAOptimizer", "RDAPlanner", "RDADualSOCP", "rda_residuals"]
+__all__ = ["PENALTIES", "RDAConfig", "RDAOptimizer", "RDAPlanner", "RDADualSOCP", "rda_residuals"]
 
 _DEFAULT_QS = (4.0, 4.0, 4.0, 0.5, 0.5, 0.5, 0.1, 0.1, 0.5)  # = ScaleADMMConfig defaults (same cost)
 _DEFAULT_QU = (0.5, 0.5, 0.2, 0.05)
 
 
+_ORIG = "RDA_planner f53b868"
+# (rho1, rho2, rho1_dual) per named setting
+PENALTIES: dict[str, tuple[float, float, float]] = {
+    "original": (200.0, 1.0, 1.0),  # rda_solver.py:200-201 (ro1, ro2), rda_solver.py:257 (1 on I in the dual step)
+    "paper": (300.0, 300.0, 300.0),  # the paper's sigma = 300 for RDA and the proposed method, every term
+}
+
+
 @dataclass(frozen=True)
 class RDAConfig(SupervisorConfig):
     """Settings of :class:`RDAPlanner`: the supervisor's (:class:`~flightstack.planners.supervisor.SupervisorConfig`,
-    the same defaults as the proposed planner's, so every method flies the same safety net and reference) and the
-    optimizer's below."""
+    the same defaults as the proposed planner's, so every method flies the same safety net and reference; except
+    ``max_obstacles``, the original's) and the optimizer's below. Citations: hanruihua/RDA_planner, commit f53b868.
+    """
 
-    horizon: int = param(16, lo=1, doc="prediction horizon T (steps)")
-    dt_s: float = param(0.1, lo=0.0, lo_open=True, unit="s", doc="prediction step")
-    sigma: float = param(300.0, lo=0.0, lo_open=True, doc="ADMM penalty on I and H (paper: 300)")
+    max_obstacles: int = param(5, lo=0, doc=f"nearest obstacles per plan ({_ORIG} mpc.py:78 max_obs_num=5; "
+                                            "its examples use 3-11)")
+    horizon: int = param(16, lo=1, doc="prediction horizon T (steps; the protocol's, the original's is 10, "
+                                       "mpc.py:71)")
+    dt_s: float = param(0.1, lo=0.0, lo_open=True, unit="s", doc="prediction step (mpc.py:72 sample_time=0.1)")
+    penalties: str = param("original", choices=tuple(PENALTIES),
+                           doc="named ADMM penalties: original (rho1=200, rho2=1, 1 on I in the dual step; "
+                               "rda_solver.py:200-201, 257) or paper (sigma=300 on every term)")
+    sigma: float | None = param(None, lo=0.0, lo_open=True,
+                                doc="one penalty for every term (overrides penalties); None = from penalties")
+    rho1: float | None = param(None, lo=0.0, lo_open=True, doc="penalty on I in the primal step; None = penalties")
+    rho2: float | None = param(None, lo=0.0, lo_open=True, doc="penalty on H (both steps); None = penalties")
+    rho1_dual: float | None = param(None, lo=0.0, lo_open=True,
+                                    doc="penalty on I in the dual step; None = penalties")
     Q_s: tuple[float, ...] = param(_DEFAULT_QS, lo=0.0, doc="state tracking weights (9)")
     Q_u: tuple[float, ...] = param(_DEFAULT_QU, lo=0.0, doc="input weights from hover (4)")
     Q_terminal: tuple[float, ...] | None = param(None, lo=0.0, doc="terminal state weights (9); None = Q_s")
-    d_min_m: float = param(0.05, lo=0.0, unit="m", doc="required signed distance per part and obstacle")
-    max_iterations: int = param(5, lo=1, doc="ADMM iteration cap")
-    iter_threshold: float = param(0.2, lo=0.0, lo_open=True, doc="RDA's stopping threshold on both residuals")
-    threads: int = param(0, lo=0, doc="dual SOCP worker threads; 0 = os.cpu_count()")
+    d_min_m: float = param(0.1, lo=0.0, unit="m", doc="adaptive safety distance's lower bound (rda_solver.py:198 "
+                                                      "min_sd=0.1)")
+    d_max_m: float = param(1.0, lo=0.0, unit="m", doc="adaptive safety distance's upper bound (rda_solver.py:197 "
+                                                      "max_sd=1.0); = d_min_m: a fixed distance")
+    distance_gain: float = param(8.0, lo=0.0, doc="reward per metre of safety distance and step "
+                                                  "(rda_solver.py:196 slack_gain=8)")
+    pad_obstacles: bool = param(True, doc="fewer than max_obstacles: the last obstacle counts for the missing ones "
+                                          "(rda_solver.py:488-490)")
+    max_iterations: int = param(4, lo=1, doc="ADMM iteration cap (mpc.py:73 iter_num=4)")
+    iter_threshold: float = param(0.2, lo=0.0, lo_open=True,
+                                  doc="stopping threshold on both residuals (rda_solver.py:22, mpc.py:61)")
+    threads: int = param(4, lo=0, doc="dual SOCP worker threads (mpc.py:79 process_num=4 processes); "
+                                      "0 = os.cpu_count()")
     socp_grouping: str = param("horizon", choices=("horizon", "step"),
                                doc="horizon: one SOCP per (part, obstacle); step: per (part, obstacle, step)")
-    obstacle_faces: int = param(8, lo=1, doc="obstacles padded to at least this many faces")
-    part_faces: int = param(10, lo=1, doc="robot parts padded to at least this many faces")
+    socp_tol: float = param(1e-8, lo=0.0, lo_open=True,
+                            doc="clarabel gap/feasibility tolerance (ECOS's 1e-8; the original solves with ECOS, "
+                                "rda_solver.py:768)")
     state_bounds: bool = param(True, doc="hard speed/tilt bounds of the model")
     warm_start: bool = param(True, doc="warm-start from the previous iterate (shifted, remapped by obstacle)")
     qp_eps_abs: float = param(1e-7, lo=0.0, lo_open=True, doc="piqp absolute tolerance")
@@ -102,6 +139,16 @@ class RDAConfig(SupervisorConfig):
             v = getattr(self, name)
             if v is not None and len(v) != n:
                 raise ParamError(f"RDAConfig.{name}: {v!r}, expected {n} finite weights >= 0")
+        if self.d_max_m < self.d_min_m:
+            raise ParamError(f"RDAConfig.d_max_m: {self.d_max_m!r}, expected >= d_min_m ({self.d_min_m!r})")
+
+    def penalty_weights(self) -> tuple[float, float, float]:
+        """``(rho1, rho2, rho1_dual)``: the named ``penalties``, then ``sigma``, then the single overrides."""
+        w = PENALTIES[self.penalties]
+        if self.sigma is not None:
+            w = (self.sigma,) * 3
+        return (w[0] if self.rho1 is None else self.rho1, w[1] if self.rho2 is None else self.rho2,
+                w[2] if self.rho1_dual is None else self.rho1_dual)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RDAConfig:
@@ -112,81 +159,37 @@ class RDAConfig(SupervisorConfig):
         return asdict(self)
 
 
-def _pad(A: np.ndarray, b: np.ndarray, F: int) -> tuple[np.ndarray, np.ndarray]:
+def _pad_zero(A: np.ndarray, b: np.ndarray, F: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows appended as zeros (``0 x <= 0``, as the original pads, ``rda_solver.py:509-510``); their multipliers
+    are held at 0 (the original leaves them free: any value is optimal)."""
     k = A.shape[0]
-    if k >= F:
-        return A[:F].copy(), b[:F].copy()
-    return np.concatenate([A, np.repeat(A[-1:], F - k, 0)]), np.concatenate([b, np.repeat(b[-1:], F - k)])
-
-
-class RDADualSOCP:
-    """RDA's dual problem for one (part, obstacle) over ``K`` steps, cvxpy-parameterised once (DPP), clarabel.
-
-    Variables ``lam (F, K) >= 0``, ``mu (nr, K) >= 0``. Parameters: ``gap (F, K)`` = ``A p_t - b``, ``AR`` list of
-    K ``(F, 3)`` = ``A R_t``, ``A (F, 3)``, ``G (nr, 3)``, ``h (nr,)``, ``kz (K,)`` = ``zeta - dis``,
-    ``xi (K, 3)``. Objective ``sigma/2 ||neg(I + kz)||^2 + sigma/2 ||H + xi||^2`` (module docstring).
-    """
-
-    def __init__(self, F: int, nr: int, K: int, sigma: float) -> None:
-        import cvxpy as cp
-
-        self.cp = cp
-        self.F, self.nr, self.K = F, nr, K
-        self.lam = cp.Variable((F, K), nonneg=True)
-        self.mu = cp.Variable((nr, K), nonneg=True)
-        self.gap = cp.Parameter((F, K))
-        self.AR = [cp.Parameter((F, 3)) for _ in range(K)]
-        self.A = cp.Parameter((F, 3))
-        self.G = cp.Parameter((nr, 3))
-        self.h = cp.Parameter(nr)
-        self.kz = cp.Parameter(K)
-        self.xi = cp.Parameter((K, 3))
-        Im = cp.sum(cp.multiply(self.gap, self.lam), axis=0) - self.h @ self.mu + self.kz
-        Hm = cp.vstack([self.G.T @ self.mu[:, t] + self.AR[t].T @ self.lam[:, t] for t in range(K)]) + self.xi
-        obj = 0.5 * sigma * cp.sum_squares(cp.neg(Im)) + 0.5 * sigma * cp.sum_squares(Hm)
-        self.prob = cp.Problem(cp.Minimize(obj), [cp.norm(self.A.T @ self.lam, 2, axis=0) <= 1])
-        self.n_solves = 0
-
-    def solve(self, gap, AR, A, G, h, kz, xi) -> tuple[np.ndarray, np.ndarray, str]:
-        """Returns ``lam (F, K)``, ``mu (nr, K)``, cvxpy status."""
-        self.gap.value = gap
-        for t in range(self.K):
-            self.AR[t].value = AR[t]
-        self.A.value, self.G.value, self.h.value = A, G, h
-        self.kz.value, self.xi.value = kz, xi
-        try:
-            self.prob.solve(solver=self.cp.CLARABEL)
-            status = str(self.prob.status)
-        except self.cp.error.SolverError as exc:
-            status = f"solver_error: {exc}"
-        self.n_solves += 1
-        if self.lam.value is None or self.mu.value is None:
-            return np.zeros((self.F, self.K)), np.zeros((self.nr, self.K)), status
-        return np.maximum(self.lam.value, 0.0), np.maximum(self.mu.value, 0.0), status
+    return np.concatenate([A, np.zeros((F - k, 3))]), np.concatenate([b, np.zeros(F - k)])
 
 
 @dataclass
 class _Iterate:
     states: np.ndarray  # (T+1, 9)
     inputs: np.ndarray  # (T, 4)
-    lam: np.ndarray  # (N, M, T, F)
-    mu: np.ndarray  # (N, M, T, nr)
+    lam: np.ndarray  # (N, M, T, F) (padded faces: 0)
+    mu: np.ndarray  # (N, M, T, nr) (padded faces: 0)
     zeta: np.ndarray  # (N, M, T)
     xi: np.ndarray  # (N, M, T, 3)
     z: np.ndarray  # (N, M, T)
     keys: tuple[str, ...] = ()
     t0_s: float = 0.0
     has_duals: bool = False
+    dis: np.ndarray | None = None  # (T,) the adaptive safety distance of the last primal step; None = d_min_m
+    weights: np.ndarray | None = None  # (M,) how often each obstacle counts (pad_obstacles); None = once
 
 
 def rda_residuals(G, h, A, b, R, p, lam, mu, d_min):
-    """``I (N, M, T)`` and ``H (N, M, T, 3)`` of the module docstring (numpy).
+    """``I (N, M, T)`` (without ``z``) and ``H (N, M, T, 3)`` of the module docstring (numpy).
 
     ``G (N, nr, 3)``, ``h (N, nr)`` parts (body), ``A (M, F, 3)``, ``b (M, F)`` obstacles, ``R (T, 3, 3)``,
-    ``p (T, 3)``, ``lam (N, M, T, F)``, ``mu (N, M, T, nr)``.
+    ``p (T, 3)``, ``lam (N, M, T, F)``, ``mu (N, M, T, nr)``, ``d_min``: the safety distance, a number or ``(T,)``.
     """
     gap = np.einsum("mfa,ta->mtf", A, p) - b[:, None, :]  # (M, T, F)
-    Im = np.einsum("mtf,nmtf->nmt", gap, lam) - np.einsum("nr,nmtr->nmt", h, mu) - d_min
+    Im = np.einsum("mtf,nmtf->nmt", gap, lam) - np.einsum("nr,nmtr->nmt", h, mu) - np.asarray(d_min, float)
     a = np.einsum("mfa,nmtf->nmta", A, lam)  # A^T lam (world)
     Hm = np.einsum("nrc,nmtr->nmtc", G, mu) + np.einsum("tab,nmta->nmtb", R, a)
     return Im, Hm
@@ -217,9 +220,11 @@ class RDAOptimizer:
         self.parts = setup.parts
         self.parts_pack = setup.parts_pack
         self.Q_s, self.Q_u, self.Q_terminal, self.u_hover = setup.Q_s, setup.Q_u, setup.Q_terminal, setup.u_hover
-        nr = max(cfg.part_faces, max(p.n_faces for p in self.parts))
-        GH = [_pad(np.asarray(p.A), np.asarray(p.b), nr) for p in self.parts]
-        self._G = np.stack([g for g, _ in GH])  # (N, nr, 3) body frame
+        self.rho1, self.rho2, self.rho1_dual = cfg.penalty_weights()
+        self.part_faces = [p.n_faces for p in self.parts]
+        nr = max(self.part_faces)
+        GH = [_pad_zero(np.asarray(p.A), np.asarray(p.b), nr) for p in self.parts]
+        self._G = np.stack([g for g, _ in GH])  # (N, nr, 3) body frame, zero rows past each part's faces
         self._h = np.stack([h for _, h in GH])  # (N, nr)
         self.nr = nr
         self.s_min, self.s_max = self.model.state_bounds()
@@ -228,12 +233,13 @@ class RDAOptimizer:
         self.u_min, self.u_max = self.model.input_bounds()
         self.threads = cfg.threads or (os.cpu_count() or 1)
         self._pool: ThreadPoolExecutor | None = None
-        self._local = threading.local()
+        self._socps: dict[tuple[int, int, int], RDADualSOCP] = {}
+        self._lock = threading.Lock()
         self._warm: _Iterate | None = None
         self.last_iterate: _Iterate | None = None
 
     def reset(self) -> None:
-        """Forget the last iterate (compiled SOCPs and the pool are kept)."""
+        """Forget the last iterate (the SOCP patterns and the pool are kept)."""
         self._warm = None
         self.last_iterate = None
 
@@ -246,6 +252,15 @@ class RDAOptimizer:
     def __del__(self) -> None:  # pragma: no cover - best effort
         with contextlib.suppress(Exception):
             self.close()
+
+    def obstacle_weights(self, M: int) -> np.ndarray:
+        """How often each of ``M`` selected obstacles counts: once, the last one ``max_obstacles - M + 1`` times
+        with ``pad_obstacles`` (the original repeats it, ``rda_solver.py:488-490``)."""
+        w = np.ones(M)
+        cfg = self.config
+        if cfg.pad_obstacles and 0 < M < cfg.max_obstacles:
+            w[-1] += cfg.max_obstacles - M
+        return w
 
     def solve(self, problem: Problem, warm: _Iterate | None) -> Candidate:
         """The ADMM from the warm start (RDA's order); never raises on solver trouble (``Candidate.failure``).
@@ -260,18 +275,18 @@ class RDAOptimizer:
         if any(mv is not None for mv in problem.scene.movers):
             note_snapshots(self.name)
         M = len(chosen)
-        F = max([cfg.obstacle_faces] + [o.n_faces for o in chosen])
-        AB = [_pad(np.asarray(o.A), np.asarray(o.b), F) for o in chosen]
+        n_faces = [o.n_faces for o in chosen]
+        F = max([1] + n_faces)
+        AB = [_pad_zero(np.asarray(o.A), np.asarray(o.b), F) for o in chosen]
         A = np.stack([a for a, _ in AB]) if M else np.zeros((0, F, 3))
         b = np.stack([v for _, v in AB]) if M else np.zeros((0, F))
         s_ref = problem.s_ref
         it = self._initial_iterate(s0, problem.t_s, M, F, keys)
+        it.weights = self.obstacle_weights(M)
         dual_s = state_s = mult_s = 0.0
-        n_socps = 0
-        socp_fail = 0
+        n_socps = socp_fail = k_done = 0
         failure = ""
         r_pri = r_dual = 0.0
-        k_done = 0
         status = PlanStatus.MAX_ITERATIONS
         for k in range(cfg.max_iterations if M else 1):
             # RDA's order: primal (with the current duals; none on a cold start), duals, multipliers
@@ -286,12 +301,10 @@ class RDAOptimizer:
                 status = PlanStatus.CONVERGED
                 break
             t0 = time.perf_counter()
-            lam_prev, mu_prev = it.lam.copy(), it.mu.copy()
-            n, nf = self.dual_update(it, A, b)
+            n, nf, r_dual = self.dual_update(it, A, b, n_faces)
             n_socps += n
             socp_fail += nf
             dual_s += time.perf_counter() - t0
-            r_dual = float((((it.lam - lam_prev) ** 2).sum((2, 3)) + ((it.mu - mu_prev) ** 2).sum((2, 3))).mean())
             t0 = time.perf_counter()
             r_pri = self.multiplier_update(it, A, b)
             mult_s += time.perf_counter() - t0
@@ -311,84 +324,97 @@ class RDAOptimizer:
             warm = it if cfg.warm_start else None
         if socp_fail:
             message += f"; {socp_fail} dual SOCPs not solved"
+        dis = it.dis if it.dis is not None else np.full(self.horizon, cfg.d_min_m)
         return Candidate(
             states=states, inputs=inputs, status=status, iterations=k_done, failure=message if failure else "",
             label="RDA plan", summary=f"({message})", message=message,
             residuals={"primal": r_pri, "dual": r_dual},
             timings_s={"dual": dual_s, "state": state_s, "multiplier": mult_s},
-            info={"n_socps": n_socps, "socp_failures": socp_fail, "threads": self.threads}, warm=warm,
+            info={"n_socps": n_socps, "socp_failures": socp_fail, "threads": self.threads,
+                  "safety_distance_m": (float(dis.min()), float(dis.max()))}, warm=warm,
         )
 
     # ------------------------------------------------------------------ ADMM steps
-    def _socp(self, K: int, F: int) -> RDADualSOCP:
-        cache = getattr(self._local, "socps", None)
-        if cache is None:
-            cache = self._local.socps = {}
-        key = (K, F)
-        if key not in cache:
-            cache[key] = RDADualSOCP(F, self.nr, K, self.config.sigma)
-        return cache[key]
+    def _socp(self, K: int, F: int, nr: int) -> RDADualSOCP:
+        key = (K, F, nr)
+        with self._lock:
+            if key not in self._socps:
+                self._socps[key] = RDADualSOCP(F, nr, K, tol=self.config.socp_tol)
+            return self._socps[key]
 
-    def dual_update(self, it: _Iterate, A: np.ndarray, b: np.ndarray) -> tuple[int, int]:
-        """Step 1: the dual SOCPs of all (part, obstacle) pairs at the current states, in the thread pool.
+    def dual_update(self, it: _Iterate, A: np.ndarray, b: np.ndarray,
+                    n_faces: list[int] | None = None) -> tuple[int, int, float]:
+        """Step 2: the dual SOCPs of all (part, obstacle) pairs at the current states, in the thread pool;
+        ``n_faces[j]``: obstacle j's face count (rows past it are padding; None = every row is a face).
 
-        Returns (number of SOCPs solved, number not solved to optimality)."""
+        Returns (number of SOCPs solved, number not solved, RDA's dual residual: the weighted mean over the pairs of
+        ``||d lam||^2 + ||d mu||^2 + ||d z||^2``, inf when a SOCP failed, as ``rda_solver.py:793``)."""
         cfg = self.config
         N, M, T, F = len(self.parts), A.shape[0], self.horizon, A.shape[1]
+        nf_obs = list(n_faces) if n_faces is not None else [F] * M
         S = it.states[1:]
         with torch.no_grad():
             R = self.model.rotation(torch.as_tensor(S)).numpy()  # (T, 3, 3)
         p = S[:, 0:3]
         gap = np.einsum("mfa,ta->mft", A, p) - b[:, :, None]  # (M, F, T)
         AR = np.einsum("mfa,tab->mtfb", A, R)  # (M, T, F, 3)
-        kz = it.zeta - cfg.d_min_m  # (N, M, T)
+        dis = it.dis if it.dis is not None else np.full(T, cfg.d_min_m)
+        kz = it.zeta - dis  # (N, M, T)
         K = T if cfg.socp_grouping == "horizon" else 1
         jobs = [(i, j, t0) for i in range(N) for j in range(M) for t0 in range(0, T, K)]
 
         def work(job):
             i, j, t0 = job
-            sl = slice(t0, t0 + K)
-            prob = self._socp(K, F)
-            lam, mu, st = prob.solve(gap[j][:, sl], AR[j, sl], A[j], self._G[i], self._h[i], kz[i, j, sl],
-                                     it.xi[i, j, sl])
+            sl, fj, ri = slice(t0, t0 + K), nf_obs[j], self.part_faces[i]
+            prob = self._socp(K, fj, ri)
+            lam, mu, st = prob.solve(gap[j, :fj, sl], AR[j, sl, :fj], A[j, :fj], self._G[i, :ri], self._h[i, :ri],
+                                     kz[i, j, sl], it.xi[i, j, sl], self.rho1_dual, self.rho2)
             return i, j, sl, lam, mu, st
 
-        if self.threads > 1:
+        if self.threads > 1 and len(jobs) > 1:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="rda-socp")
             results = list(self._pool.map(work, jobs))
         else:
             results = [work(jb) for jb in jobs]
-        n_fail = 0
+        lam_prev, mu_prev, z_prev = it.lam.copy(), it.mu.copy(), it.z.copy()
+        failed = np.zeros((N, M), dtype=bool)
         for i, j, sl, lam, mu, st in results:
-            if st not in ("optimal", "optimal_inaccurate"):
-                n_fail += 1
-                continue  # keep the previous duals of this pair
-            it.lam[i, j, sl] = lam.T
-            it.mu[i, j, sl] = mu.T
+            if st not in SOLVED:
+                failed[i, j] = True
+                continue  # keep the previous duals of this pair (rda_solver.py:791-793)
+            it.lam[i, j, sl, : lam.shape[0]] = lam.T
+            it.mu[i, j, sl, : mu.shape[0]] = mu.T
         it.has_duals = True
-        Im, _ = self._residuals(it, A, b, it.states)
-        it.z = np.maximum(0.0, Im + it.zeta)
-        return len(jobs), n_fail
+        Im, _ = self._residuals(it, A, b, it.states, dis)
+        it.z = 0.5 * np.maximum(0.0, Im + it.zeta)  # the centre of the optimal interval (module docstring)
+        it.z[failed] = z_prev[failed]
+        per_pair = (((it.lam - lam_prev) ** 2).sum((2, 3)) + ((it.mu - mu_prev) ** 2).sum((2, 3))
+                    + ((it.z - z_prev) ** 2).sum(2))
+        per_pair[failed] = math.inf
+        w = it.weights if it.weights is not None else np.ones(M)
+        r_dual = float((per_pair * w[None, :]).sum() / (N * w.sum())) if M else 0.0
+        return len(jobs), int(sum(st not in SOLVED for *_, st in results)), r_dual
 
-    def _residuals(self, it: _Iterate, A, b, states) -> tuple[np.ndarray, np.ndarray]:
+    def _residuals(self, it: _Iterate, A, b, states, dis) -> tuple[np.ndarray, np.ndarray]:
         S = states[1:]
         with torch.no_grad():
             R = self.model.rotation(torch.as_tensor(S)).numpy()
-        return rda_residuals(self._G, self._h, A, b, R, S[:, 0:3], it.lam, it.mu, self.config.d_min_m)
+        return rda_residuals(self._G, self._h, A, b, R, S[:, 0:3], it.lam, it.mu, dis)
 
     def state_update(self, it: _Iterate, s0, s_ref, A, b) -> tuple[bool, str]:
-        """Step 2: one sparse piqp QP over (s_1..s_T, u_0..u_{T-1}, e) (module docstring). Returns (ok, msg)."""
+        """Step 1: one sparse piqp QP over ``(s_1..s_T, u_0..u_{T-1}, e, dis)`` (module docstring); sets the states,
+        inputs and ``it.dis``. Returns (ok, msg)."""
         cfg = self.config
-        sig = cfg.sigma
         T, ns, nu = self.horizon, 9, 4
         N, M = it.lam.shape[0], it.lam.shape[1]
         Al, Bl, cl = self.model.linearize_np(it.states[:-1], it.inputs)  # as the proposed planner's state step
         S_bar = it.states[1:]
         Hs = np.zeros((T, ns, ns))
         gs = np.zeros((T, ns))
-        use = M > 0 and it.has_duals
-        if use:
+        B = N * M * T
+        w = np.ones(M) if it.weights is None else np.asarray(it.weights, float)
+        if B:
             with torch.no_grad():
                 st = torch.as_tensor(S_bar)
                 R = self.model.rotation(st).numpy()
@@ -398,21 +424,22 @@ class RDAOptimizer:
             r0 = Hm + it.xi  # (N, M, T, 3)
             J = np.einsum("tabk,nmta->nmtbk", dR, a)  # d(R^T a)_b / dtheta_k  (N, M, T, 3, 3)
             th = S_bar[:, 6:9]
-            JtJ = np.einsum("nmtbk,nmtbl->tkl", J, J)
-            Jr = np.einsum("nmtbk,nmtb->tk", J, r0 - np.einsum("nmtbk,tk->nmtb", J, th))
-            Hs[:, 6:9, 6:9] += sig * JtJ
-            gs[:, 6:9] += sig * Jr
-        # P (upper triangle) and q
+            JtJ = np.einsum("m,nmtbk,nmtbl->tkl", w, J, J)
+            Jr = np.einsum("m,nmtbk,nmtb->tk", w, J, r0 - np.einsum("nmtbk,tk->nmtb", J, th))
+            Hs[:, 6:9, 6:9] += self.rho2 * JtJ
+            gs[:, 6:9] += self.rho2 * Jr
+        # P (upper triangle) and q over (s, u, e (B), dis (T, with obstacles))
         W = np.tile(self.Q_s, (T, 1))
         W[-1] = self.Q_terminal
         nz = T * (ns + nu)
-        B = N * M * T if use else 0
-        n = nz + B
+        nd = T if B else 0
+        n = nz + B + nd
+        e_w = self.rho1 * np.broadcast_to(w[None, :, None], (N, M, T)).ravel()
         blocks = [sp.csc_matrix(np.triu(Hs[t] + np.diag(2.0 * W[t]))) for t in range(T)]
-        Pu = sp.block_diag(blocks + [sp.diags(np.tile(2.0 * self.Q_u, T))] + ([sp.identity(B) * sig] if B else []),
-                           format="csc")
+        extra = [sp.diags(e_w), sp.csc_matrix((nd, nd))] if B else []
+        Pu = sp.block_diag(blocks + [sp.diags(np.tile(2.0 * self.Q_u, T))] + extra, format="csc")
         q = np.concatenate([(-2.0 * W * s_ref[1:] + gs).ravel(), np.tile(-2.0 * self.Q_u * self.u_hover, T),
-                            np.zeros(B)])
+                            np.zeros(B), np.full(nd, -cfg.distance_gain)])
         # dynamics: s_{t+1} - A_t s_t - B_t u_t = c_t  (t = 0: A_0 s_0 moved to the right-hand side)
         rows, cols, vals = [], [], []
         for t in range(T):
@@ -434,14 +461,15 @@ class RDAOptimizer:
         beq[0] += Al[0] @ s0
         G = h_l = h_u = None
         if B:
-            # e_b >= -(I_b + zeta_b):  a_b^T p_t + e_b >= -k_b,  k_b = I_b - a_b^T p_bar_t + zeta_b
-            Im, _ = rda_residuals(self._G, self._h, A, b, R, S_bar[:, 0:3], it.lam, it.mu, cfg.d_min_m)
-            kb = Im - np.einsum("nmta,ta->nmt", a, S_bar[:, 0:3]) + it.zeta
+            # e_b >= -(I_b + zeta_b), I_b = I0_b(p) - dis_t - z_b:  a_b^T p_t - dis_t + e_b >= -k_b,
+            # k_b = I0_b - a_b^T p_bar_t - z_b + zeta_b  (I0: I without dis)
+            I0, _ = rda_residuals(self._G, self._h, A, b, R, S_bar[:, 0:3], it.lam, it.mu, 0.0)
+            kb = I0 - np.einsum("nmta,ta->nmt", a, S_bar[:, 0:3]) - it.z + it.zeta
             tt = np.broadcast_to(np.arange(T)[None, None, :], (N, M, T)).ravel()
             rb = np.arange(B)
-            g_rows = np.concatenate([np.repeat(rb, 3), rb])
-            g_cols = np.concatenate([(tt[:, None] * ns + np.arange(3)[None, :]).ravel(), nz + rb])
-            g_vals = np.concatenate([a.reshape(-1, 3).ravel(), np.ones(B)])
+            g_rows = np.concatenate([np.repeat(rb, 3), rb, rb])
+            g_cols = np.concatenate([(tt[:, None] * ns + np.arange(3)[None, :]).ravel(), nz + rb, nz + B + tt])
+            g_vals = np.concatenate([a.reshape(-1, 3).ravel(), np.ones(B), -np.ones(B)])
             G = sp.csc_matrix((g_vals, (g_rows, g_cols)), shape=(B, n))
             h_l = -kb.ravel()
             h_u = np.full(B, np.inf)
@@ -449,8 +477,9 @@ class RDAOptimizer:
         z_min = getattr(self, "_z_min", None)
         if z_min is not None:  # the floor: a lower bound on the height per step
             s_lo[:, 2] = np.maximum(s_lo[:, 2], z_min)
-        x_l = np.concatenate([s_lo.ravel(), np.tile(self.u_min, T), np.zeros(B)])
-        x_u = np.concatenate([np.tile(self.s_max, T), np.tile(self.u_max, T), np.full(B, np.inf)])
+        x_l = np.concatenate([s_lo.ravel(), np.tile(self.u_min, T), np.zeros(B), np.full(nd, cfg.d_min_m)])
+        x_u = np.concatenate([np.tile(self.s_max, T), np.tile(self.u_max, T), np.full(B, np.inf),
+                              np.full(nd, cfg.d_max_m)])
         solver = piqp.SparseSolver()
         solver.settings.verbose = False
         solver.settings.eps_abs = cfg.qp_eps_abs
@@ -464,17 +493,19 @@ class RDAOptimizer:
             return False, "non-finite QP solution"
         it.states = np.vstack([s0, x[: T * ns].reshape(T, ns)])
         it.inputs = x[T * ns : nz].reshape(T, nu)
+        if nd:
+            it.dis = np.clip(x[nz + B :], cfg.d_min_m, cfg.d_max_m)
         return True, ""
 
     def multiplier_update(self, it: _Iterate, A, b) -> float:
-        """Step 3: ``zeta <- min(0, zeta + I)`` (= ``zeta + I - z``), ``xi <- xi + H`` at the new states; returns the
-        primal residual ``||(H, I - z)||``."""
-        Im, Hm = self._residuals(it, A, b, it.states)
-        it.z = np.maximum(0.0, Im + it.zeta)
-        rI = Im - it.z
-        it.zeta = it.zeta + rI
+        """Step 3: ``zeta <- zeta + I - z``, ``xi <- xi + H`` at the states and duals of the dual step; returns RDA's primal residual ``||H||`` (each obstacle counted by its weight)."""
+        dis = it.dis if it.dis is not None else np.full(self.horizon, self.config.d_min_m)
+        Im, Hm = self._residuals(it, A, b, it.states, dis)
+        it.zeta = it.zeta + Im - it.z
         it.xi = it.xi + Hm
-        return float(math.sqrt(float((Hm**2).sum() + (rI**2).sum())))
+        M = Hm.shape[1]
+        w = np.ones(M) if it.weights is None else np.asarray(it.weights, float)
+        return float(math.sqrt(float(np.einsum("m,nmtc->", w, Hm**2))))
 
     # ------------------------------------------------------------------ helpers
     def tracking_cost(self, states: np.ndarray, inputs: np.ndarray, s_ref: np.ndarray) -> float:
@@ -493,16 +524,20 @@ class RDAOptimizer:
             S = self.model.rollout(torch.as_tensor(s0), torch.as_tensor(U)).numpy()
         it = _Iterate(states=S, inputs=U, lam=np.zeros((N, M, T, F)), mu=np.zeros((N, M, T, nr)),
                       zeta=np.zeros((N, M, T)), xi=np.zeros((N, M, T, 3)), z=np.zeros((N, M, T)), keys=tuple(keys))
-        if w is not None and w.lam.shape[3] == F:
-            old = {key: jj for jj, key in enumerate(w.keys)}
+        if w is not None:
             idx = np.minimum(np.arange(T) + k, T - 1)
+            if w.dis is not None:
+                it.dis = w.dis[idx].copy()
+            old = {key: jj for jj, key in enumerate(w.keys)}
+            Fc = min(F, w.lam.shape[3])  # the same obstacle has the same faces; the rest is zero padding
             for j, key in enumerate(keys):
                 if key in old:
                     jj = old[key]
-                    it.lam[:, j] = w.lam[:, jj][:, idx]
+                    it.lam[:, j, :, :Fc] = w.lam[:, jj][:, idx, :Fc]
                     it.mu[:, j] = w.mu[:, jj][:, idx]
                     it.zeta[:, j] = w.zeta[:, jj][:, idx]
                     it.xi[:, j] = w.xi[:, jj][:, idx]
+                    it.z[:, j] = w.z[:, jj][:, idx]
             it.has_duals = True
         return it
 
