@@ -54,8 +54,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-import piqp
-import scipy.sparse as sp
 import torch
 
 from flightstack.geometry import Polytope
@@ -65,6 +63,8 @@ from flightstack.planners.base import PlanStatus
 from flightstack.planners.baseline_setup import planner_setup
 from flightstack.planners.config_fields import config_from_dict
 from flightstack.planners.moving import note_snapshots
+from flightstack.planners.rda_primal import rda_residuals
+from flightstack.planners.rda_primal import state_update as primal_state_update
 from flightstack.planners.rda_socp import SOLVED, RDADualSOCP
 from flightstack.planners.safety import shifted_inputs
 from flightstack.planners.supervisor import Candidate, Problem, SupervisedPlanner, SupervisorConfig
@@ -93,41 +93,59 @@ class RDAConfig(SupervisorConfig):
     ``max_obstacles``, the original's) and the optimizer's below. Citations: hanruihua/RDA_planner, commit f53b868.
     """
 
-    max_obstacles: int = param(5, lo=0, doc=f"nearest obstacles per plan ({_ORIG} mpc.py:78 max_obs_num=5; "
-                                            "its examples use 3-11)")
-    horizon: int = param(16, lo=1, doc="prediction horizon T (steps; the protocol's, the original's is 10, "
-                                       "mpc.py:71)")
+    max_obstacles: int = param(
+        5, lo=0, doc=f"nearest obstacles per plan ({_ORIG} mpc.py:78 max_obs_num=5; its examples use 3-11)"
+    )
+    horizon: int = param(16, lo=1, doc="prediction horizon T (steps; the protocol's, the original's is 10, mpc.py:71)")
     dt_s: float = param(0.1, lo=0.0, lo_open=True, unit="s", doc="prediction step (mpc.py:72 sample_time=0.1)")
-    penalties: str = param("original", choices=tuple(PENALTIES),
-                           doc="named ADMM penalties: original (rho1=200, rho2=1, 1 on I in the dual step; "
-                               "rda_solver.py:200-201, 257) or paper (sigma=300 on every term)")
-    sigma: float | None = param(None, lo=0.0, lo_open=True,
-                                doc="one penalty for every term (overrides penalties); None = from penalties")
+    penalties: str = param(
+        "original",
+        choices=tuple(PENALTIES),
+        doc="named ADMM penalties: original (rho1=200, rho2=1, 1 on I in the dual step; "
+        "rda_solver.py:200-201, 257) or paper (sigma=300 on every term)",
+    )
+    sigma: float | None = param(
+        None, lo=0.0, lo_open=True, doc="one penalty for every term (overrides penalties); None = from penalties"
+    )
     rho1: float | None = param(None, lo=0.0, lo_open=True, doc="penalty on I in the primal step; None = penalties")
     rho2: float | None = param(None, lo=0.0, lo_open=True, doc="penalty on H (both steps); None = penalties")
-    rho1_dual: float | None = param(None, lo=0.0, lo_open=True,
-                                    doc="penalty on I in the dual step; None = penalties")
+    rho1_dual: float | None = param(None, lo=0.0, lo_open=True, doc="penalty on I in the dual step; None = penalties")
     Q_s: tuple[float, ...] = param(_DEFAULT_QS, lo=0.0, doc="state tracking weights (9)")
     Q_u: tuple[float, ...] = param(_DEFAULT_QU, lo=0.0, doc="input weights from hover (4)")
     Q_terminal: tuple[float, ...] | None = param(None, lo=0.0, doc="terminal state weights (9); None = Q_s")
-    d_min_m: float = param(0.1, lo=0.0, unit="m", doc="adaptive safety distance's lower bound (rda_solver.py:198 "
-                                                      "min_sd=0.1)")
-    d_max_m: float = param(1.0, lo=0.0, unit="m", doc="adaptive safety distance's upper bound (rda_solver.py:197 "
-                                                      "max_sd=1.0); = d_min_m: a fixed distance")
-    distance_gain: float = param(8.0, lo=0.0, doc="reward per metre of safety distance and step "
-                                                  "(rda_solver.py:196 slack_gain=8)")
-    pad_obstacles: bool = param(True, doc="fewer than max_obstacles: the last obstacle counts for the missing ones "
-                                          "(rda_solver.py:488-490)")
+    d_min_m: float = param(
+        0.1, lo=0.0, unit="m", doc="adaptive safety distance's lower bound (rda_solver.py:198 min_sd=0.1)"
+    )
+    d_max_m: float = param(
+        1.0,
+        lo=0.0,
+        unit="m",
+        doc="adaptive safety distance's upper bound (rda_solver.py:197 max_sd=1.0); = d_min_m: a fixed distance",
+    )
+    distance_gain: float = param(
+        8.0, lo=0.0, doc="reward per metre of safety distance and step (rda_solver.py:196 slack_gain=8)"
+    )
+    pad_obstacles: bool = param(
+        True, doc="fewer than max_obstacles: the last obstacle counts for the missing ones (rda_solver.py:488-490)"
+    )
     max_iterations: int = param(4, lo=1, doc="ADMM iteration cap (mpc.py:73 iter_num=4)")
-    iter_threshold: float = param(0.2, lo=0.0, lo_open=True,
-                                  doc="stopping threshold on both residuals (rda_solver.py:22, mpc.py:61)")
-    threads: int = param(4, lo=0, doc="dual SOCP worker threads (mpc.py:79 process_num=4 processes); "
-                                      "0 = os.cpu_count()")
-    socp_grouping: str = param("horizon", choices=("horizon", "step"),
-                               doc="horizon: one SOCP per (part, obstacle); step: per (part, obstacle, step)")
-    socp_tol: float = param(1e-8, lo=0.0, lo_open=True,
-                            doc="clarabel gap/feasibility tolerance (ECOS's 1e-8; the original solves with ECOS, "
-                                "rda_solver.py:768)")
+    iter_threshold: float = param(
+        0.2, lo=0.0, lo_open=True, doc="stopping threshold on both residuals (rda_solver.py:22, mpc.py:61)"
+    )
+    threads: int = param(
+        4, lo=0, doc="dual SOCP worker threads (mpc.py:79 process_num=4 processes); 0 = os.cpu_count()"
+    )
+    socp_grouping: str = param(
+        "horizon",
+        choices=("horizon", "step"),
+        doc="horizon: one SOCP per (part, obstacle); step: per (part, obstacle, step)",
+    )
+    socp_tol: float = param(
+        1e-8,
+        lo=0.0,
+        lo_open=True,
+        doc="clarabel gap/feasibility tolerance (ECOS's 1e-8; the original solves with ECOS, rda_solver.py:768)",
+    )
     state_bounds: bool = param(True, doc="hard speed/tilt bounds of the model")
     warm_start: bool = param(True, doc="warm-start from the previous iterate (shifted, remapped by obstacle)")
     qp_eps_abs: float = param(1e-7, lo=0.0, lo_open=True, doc="piqp absolute tolerance")
@@ -147,8 +165,11 @@ class RDAConfig(SupervisorConfig):
         w = PENALTIES[self.penalties]
         if self.sigma is not None:
             w = (self.sigma,) * 3
-        return (w[0] if self.rho1 is None else self.rho1, w[1] if self.rho2 is None else self.rho2,
-                w[2] if self.rho1_dual is None else self.rho1_dual)
+        return (
+            w[0] if self.rho1 is None else self.rho1,
+            w[1] if self.rho2 is None else self.rho2,
+            w[2] if self.rho1_dual is None else self.rho1_dual,
+        )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RDAConfig:
@@ -180,19 +201,6 @@ class _Iterate:
     has_duals: bool = False
     dis: np.ndarray | None = None  # (T,) the adaptive safety distance of the last primal step; None = d_min_m
     weights: np.ndarray | None = None  # (M,) how often each obstacle counts (pad_obstacles); None = once
-
-
-def rda_residuals(G, h, A, b, R, p, lam, mu, d_min):
-    """``I (N, M, T)`` (without ``z``) and ``H (N, M, T, 3)`` of the module docstring (numpy).
-
-    ``G (N, nr, 3)``, ``h (N, nr)`` parts (body), ``A (M, F, 3)``, ``b (M, F)`` obstacles, ``R (T, 3, 3)``,
-    ``p (T, 3)``, ``lam (N, M, T, F)``, ``mu (N, M, T, nr)``, ``d_min``: the safety distance, a number or ``(T,)``.
-    """
-    gap = np.einsum("mfa,ta->mtf", A, p) - b[:, None, :]  # (M, T, F)
-    Im = np.einsum("mtf,nmtf->nmt", gap, lam) - np.einsum("nr,nmtr->nmt", h, mu) - np.asarray(d_min, float)
-    a = np.einsum("mfa,nmtf->nmta", A, lam)  # A^T lam (world)
-    Hm = np.einsum("nrc,nmtr->nmtc", G, mu) + np.einsum("tab,nmta->nmtb", R, a)
-    return Im, Hm
 
 
 class RDAOptimizer:
@@ -326,12 +334,23 @@ class RDAOptimizer:
             message += f"; {socp_fail} dual SOCPs not solved"
         dis = it.dis if it.dis is not None else np.full(self.horizon, cfg.d_min_m)
         return Candidate(
-            states=states, inputs=inputs, status=status, iterations=k_done, failure=message if failure else "",
-            label="RDA plan", summary=f"({message})", message=message,
+            states=states,
+            inputs=inputs,
+            status=status,
+            iterations=k_done,
+            failure=message if failure else "",
+            label="RDA plan",
+            summary=f"({message})",
+            message=message,
             residuals={"primal": r_pri, "dual": r_dual},
             timings_s={"dual": dual_s, "state": state_s, "multiplier": mult_s},
-            info={"n_socps": n_socps, "socp_failures": socp_fail, "threads": self.threads,
-                  "safety_distance_m": (float(dis.min()), float(dis.max()))}, warm=warm,
+            info={
+                "n_socps": n_socps,
+                "socp_failures": socp_fail,
+                "threads": self.threads,
+                "safety_distance_m": (float(dis.min()), float(dis.max())),
+            },
+            warm=warm,
         )
 
     # ------------------------------------------------------------------ ADMM steps
@@ -342,8 +361,9 @@ class RDAOptimizer:
                 self._socps[key] = RDADualSOCP(F, nr, K, tol=self.config.socp_tol)
             return self._socps[key]
 
-    def dual_update(self, it: _Iterate, A: np.ndarray, b: np.ndarray,
-                    n_faces: list[int] | None = None) -> tuple[int, int, float]:
+    def dual_update(
+        self, it: _Iterate, A: np.ndarray, b: np.ndarray, n_faces: list[int] | None = None
+    ) -> tuple[int, int, float]:
         """Step 2: the dual SOCPs of all (part, obstacle) pairs at the current states, in the thread pool;
         ``n_faces[j]``: obstacle j's face count (rows past it are padding; None = every row is a face).
 
@@ -367,8 +387,17 @@ class RDAOptimizer:
             i, j, t0 = job
             sl, fj, ri = slice(t0, t0 + K), nf_obs[j], self.part_faces[i]
             prob = self._socp(K, fj, ri)
-            lam, mu, st = prob.solve(gap[j, :fj, sl], AR[j, sl, :fj], A[j, :fj], self._G[i, :ri], self._h[i, :ri],
-                                     kz[i, j, sl], it.xi[i, j, sl], self.rho1_dual, self.rho2)
+            lam, mu, st = prob.solve(
+                gap[j, :fj, sl],
+                AR[j, sl, :fj],
+                A[j, :fj],
+                self._G[i, :ri],
+                self._h[i, :ri],
+                kz[i, j, sl],
+                it.xi[i, j, sl],
+                self.rho1_dual,
+                self.rho2,
+            )
             return i, j, sl, lam, mu, st
 
         if self.threads > 1 and len(jobs) > 1:
@@ -389,8 +418,11 @@ class RDAOptimizer:
         Im, _ = self._residuals(it, A, b, it.states, dis)
         it.z = 0.5 * np.maximum(0.0, Im + it.zeta)  # the centre of the optimal interval (module docstring)
         it.z[failed] = z_prev[failed]
-        per_pair = (((it.lam - lam_prev) ** 2).sum((2, 3)) + ((it.mu - mu_prev) ** 2).sum((2, 3))
-                    + ((it.z - z_prev) ** 2).sum(2))
+        per_pair = (
+            ((it.lam - lam_prev) ** 2).sum((2, 3))
+            + ((it.mu - mu_prev) ** 2).sum((2, 3))
+            + ((it.z - z_prev) ** 2).sum(2)
+        )
         per_pair[failed] = math.inf
         w = it.weights if it.weights is not None else np.ones(M)
         r_dual = float((per_pair * w[None, :]).sum() / (N * w.sum())) if M else 0.0
@@ -403,102 +435,14 @@ class RDAOptimizer:
         return rda_residuals(self._G, self._h, A, b, R, S[:, 0:3], it.lam, it.mu, dis)
 
     def state_update(self, it: _Iterate, s0, s_ref, A, b) -> tuple[bool, str]:
-        """Step 1: one sparse piqp QP over ``(s_1..s_T, u_0..u_{T-1}, e, dis)`` (module docstring); sets the states,
-        inputs and ``it.dis``. Returns (ok, msg)."""
-        cfg = self.config
-        T, ns, nu = self.horizon, 9, 4
-        N, M = it.lam.shape[0], it.lam.shape[1]
-        Al, Bl, cl = self.model.linearize_np(it.states[:-1], it.inputs)  # as the proposed planner's state step
-        S_bar = it.states[1:]
-        Hs = np.zeros((T, ns, ns))
-        gs = np.zeros((T, ns))
-        B = N * M * T
-        w = np.ones(M) if it.weights is None else np.asarray(it.weights, float)
-        if B:
-            with torch.no_grad():
-                st = torch.as_tensor(S_bar)
-                R = self.model.rotation(st).numpy()
-                dR = self.model.rotation_jacobian(st)[..., 6:9].numpy()  # (T, 3, 3, 3) dR[a,b]/dtheta_k
-            a = np.einsum("mfa,nmtf->nmta", A, it.lam)  # (N, M, T, 3)
-            Hm = np.einsum("nrc,nmtr->nmtc", self._G, it.mu) + np.einsum("tab,nmta->nmtb", R, a)
-            r0 = Hm + it.xi  # (N, M, T, 3)
-            J = np.einsum("tabk,nmta->nmtbk", dR, a)  # d(R^T a)_b / dtheta_k  (N, M, T, 3, 3)
-            th = S_bar[:, 6:9]
-            JtJ = np.einsum("m,nmtbk,nmtbl->tkl", w, J, J)
-            Jr = np.einsum("m,nmtbk,nmtb->tk", w, J, r0 - np.einsum("nmtbk,tk->nmtb", J, th))
-            Hs[:, 6:9, 6:9] += self.rho2 * JtJ
-            gs[:, 6:9] += self.rho2 * Jr
-        # P (upper triangle) and q over (s, u, e (B), dis (T, with obstacles))
-        W = np.tile(self.Q_s, (T, 1))
-        W[-1] = self.Q_terminal
-        nz = T * (ns + nu)
-        nd = T if B else 0
-        n = nz + B + nd
-        e_w = self.rho1 * np.broadcast_to(w[None, :, None], (N, M, T)).ravel()
-        blocks = [sp.csc_matrix(np.triu(Hs[t] + np.diag(2.0 * W[t]))) for t in range(T)]
-        extra = [sp.diags(e_w), sp.csc_matrix((nd, nd))] if B else []
-        Pu = sp.block_diag(blocks + [sp.diags(np.tile(2.0 * self.Q_u, T))] + extra, format="csc")
-        q = np.concatenate([(-2.0 * W * s_ref[1:] + gs).ravel(), np.tile(-2.0 * self.Q_u * self.u_hover, T),
-                            np.zeros(B), np.full(nd, -cfg.distance_gain)])
-        # dynamics: s_{t+1} - A_t s_t - B_t u_t = c_t  (t = 0: A_0 s_0 moved to the right-hand side)
-        rows, cols, vals = [], [], []
-        for t in range(T):
-            r = t * ns + np.arange(ns)
-            rows.append(r)
-            cols.append(t * ns + np.arange(ns))
-            vals.append(np.ones(ns))
-            if t > 0:
-                ii, jj = np.meshgrid(r, (t - 1) * ns + np.arange(ns), indexing="ij")
-                rows.append(ii.ravel())
-                cols.append(jj.ravel())
-                vals.append(-Al[t].ravel())
-            ii, jj = np.meshgrid(r, T * ns + t * nu + np.arange(nu), indexing="ij")
-            rows.append(ii.ravel())
-            cols.append(jj.ravel())
-            vals.append(-Bl[t].ravel())
-        Aeq = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(T * ns, n))
-        beq = cl.copy()
-        beq[0] += Al[0] @ s0
-        G = h_l = h_u = None
-        if B:
-            # e_b >= -(I_b + zeta_b), I_b = I0_b(p) - dis_t - z_b:  a_b^T p_t - dis_t + e_b >= -k_b,
-            # k_b = I0_b - a_b^T p_bar_t - z_b + zeta_b  (I0: I without dis)
-            I0, _ = rda_residuals(self._G, self._h, A, b, R, S_bar[:, 0:3], it.lam, it.mu, 0.0)
-            kb = I0 - np.einsum("nmta,ta->nmt", a, S_bar[:, 0:3]) - it.z + it.zeta
-            tt = np.broadcast_to(np.arange(T)[None, None, :], (N, M, T)).ravel()
-            rb = np.arange(B)
-            g_rows = np.concatenate([np.repeat(rb, 3), rb, rb])
-            g_cols = np.concatenate([(tt[:, None] * ns + np.arange(3)[None, :]).ravel(), nz + rb, nz + B + tt])
-            g_vals = np.concatenate([a.reshape(-1, 3).ravel(), np.ones(B), -np.ones(B)])
-            G = sp.csc_matrix((g_vals, (g_rows, g_cols)), shape=(B, n))
-            h_l = -kb.ravel()
-            h_u = np.full(B, np.inf)
-        s_lo = np.tile(self.s_min, (T, 1))
-        z_min = getattr(self, "_z_min", None)
-        if z_min is not None:  # the floor: a lower bound on the height per step
-            s_lo[:, 2] = np.maximum(s_lo[:, 2], z_min)
-        x_l = np.concatenate([s_lo.ravel(), np.tile(self.u_min, T), np.zeros(B), np.full(nd, cfg.d_min_m)])
-        x_u = np.concatenate([np.tile(self.s_max, T), np.tile(self.u_max, T), np.full(B, np.inf),
-                              np.full(nd, cfg.d_max_m)])
-        solver = piqp.SparseSolver()
-        solver.settings.verbose = False
-        solver.settings.eps_abs = cfg.qp_eps_abs
-        solver.settings.eps_rel = cfg.qp_eps_rel
-        solver.setup(sp.triu(Pu, format="csc"), q, Aeq, beq.ravel(), G, h_l, h_u, x_l, x_u)
-        status = solver.solve()
-        if status != piqp.PIQP_SOLVED:
-            return False, f"piqp status {status}"
-        x = np.asarray(solver.result.x, dtype=float)
-        if not np.all(np.isfinite(x)):
-            return False, "non-finite QP solution"
-        it.states = np.vstack([s0, x[: T * ns].reshape(T, ns)])
-        it.inputs = x[T * ns : nz].reshape(T, nu)
-        if nd:
-            it.dis = np.clip(x[nz + B :], cfg.d_min_m, cfg.d_max_m)
-        return True, ""
+        """Step 1: one sparse piqp QP over ``(s_1..s_T, u_0..u_{T-1}, e, dis)`` (module docstring,
+        :func:`~flightstack.planners.rda_primal.state_update`); sets the states, inputs and ``it.dis``. Returns (ok,
+        msg)."""
+        return primal_state_update(self, it, s0, s_ref, A, b)
 
     def multiplier_update(self, it: _Iterate, A, b) -> float:
-        """Step 3: ``zeta <- zeta + I - z``, ``xi <- xi + H`` at the states and duals of the dual step; returns RDA's primal residual ``||H||`` (each obstacle counted by its weight)."""
+        """Step 3: ``zeta <- zeta + I - z``, ``xi <- xi + H`` at the states and duals of the dual step; returns
+        RDA's primal residual ``||H||`` (each obstacle counted by its weight)."""
         dis = it.dis if it.dis is not None else np.full(self.horizon, self.config.d_min_m)
         Im, Hm = self._residuals(it, A, b, it.states, dis)
         it.zeta = it.zeta + Im - it.z
@@ -522,8 +466,16 @@ class RDAOptimizer:
             w = None
         with torch.no_grad():
             S = self.model.rollout(torch.as_tensor(s0), torch.as_tensor(U)).numpy()
-        it = _Iterate(states=S, inputs=U, lam=np.zeros((N, M, T, F)), mu=np.zeros((N, M, T, nr)),
-                      zeta=np.zeros((N, M, T)), xi=np.zeros((N, M, T, 3)), z=np.zeros((N, M, T)), keys=tuple(keys))
+        it = _Iterate(
+            states=S,
+            inputs=U,
+            lam=np.zeros((N, M, T, F)),
+            mu=np.zeros((N, M, T, nr)),
+            zeta=np.zeros((N, M, T)),
+            xi=np.zeros((N, M, T, 3)),
+            z=np.zeros((N, M, T)),
+            keys=tuple(keys),
+        )
         if w is not None:
             idx = np.minimum(np.arange(T) + k, T - 1)
             if w.dis is not None:
