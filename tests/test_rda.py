@@ -168,7 +168,7 @@ def test_rda_primal_qp_matches_a_cvxpy_model_of_the_step():
     solution equals a cvxpy solve of the same step, and the distance stays in its bounds."""
     sc = make_scenario("corridor", 0)
     pl = RDAPlanner(RDAConfig(horizon=5, threads=1, max_obstacles=4))
-    obs = sc.obstacles[:2]
+    obs = sc.obstacles[1::-1]  # the binding wall last: it gets the weight
     it, A, b = _dual_iterate(pl, sc, obs)
     it.weights = pl.obstacle_weights(2)
     np.testing.assert_array_equal(it.weights, [1.0, 3.0])
@@ -185,10 +185,11 @@ def test_rda_primal_qp_matches_a_cvxpy_model_of_the_step():
 
 def test_rda_obstacle_weight_equals_the_original_repeating_the_last_obstacle():
     """rda_solver.py:488-490 repeats the last obstacle up to max_obs_num: the weighted primal step with 2 obstacles
-    equals the unweighted one with the last obstacle listed 3 more times."""
+    equals the unweighted one with the last obstacle listed 3 more times. The last one is the wall whose I term
+    binds, so the weight reaches the slack penalty as well as the H term."""
     sc = make_scenario("corridor", 0)
     pl = RDAPlanner(RDAConfig(horizon=5, threads=1, max_obstacles=5))
-    it, A, b = _dual_iterate(pl, sc, sc.obstacles[:2])
+    it, A, b = _dual_iterate(pl, sc, sc.obstacles[1::-1])
     rep = [0, 1, 1, 1, 1]
     it2 = _Iterate(
         states=it.states.copy(),
