@@ -6,7 +6,7 @@
 - Fig. 2: top view (x over y) of one case (the first seed flown by every method, with saved trajectories):
   obstacle footprints, reference, flown path, collision point.
 - Fig. 4a: compute time per control loop vs the number of obstacles in range (median and p95 per count).
-- Fig. 4b/c: one full dual update, RDA (N*M dual SOCPs over T steps, cvxpy + clarabel in a thread pool, as
+- Fig. 4b/c: one full dual update, RDA (N*M dual SOCPs over T steps, clarabel on cached data in a thread pool, as
   :class:`flightstack.planners.rda.RDAPlanner`) vs ours (N*M*T dual QPs -> one batched Lemke call,
   :func:`flightstack.solvers.dual_lcp.solve_dual_qps`, cold and warm-started), for M obstacles nearest to a point
   of the paper world's dense half and horizon T; median of ``repeats`` timed calls after a warm-up, written to
@@ -214,8 +214,9 @@ def dual_update_grid(M_list=(1, 2, 4, 8, 16), T_list=(4, 8, 12, 16), repeats: in
     out["torch_threads"] = torch.get_num_threads()
     out["rda_threads"] = threads or None
     out["note"] = ("one full dual update at the reference states near y = 48 m of the paper world (seed "
-                   f"{seed}); RDA: N*M SOCPs over T steps (cvxpy+clarabel, thread pool); proposed: N*M*T dual QPs, "
-                   "one batched float64 Lemke call on the CPU (cold; warm = from the previous call's bases)")
+                   f"{seed}); RDA: N*M SOCPs over T steps (clarabel on cached data, thread pool); proposed: "
+                   "N*M*T dual QPs, one batched float64 Lemke call on the CPU (cold; warm = from the previous "
+                   "call's bases)")
     return out
 
 
