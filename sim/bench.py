@@ -259,6 +259,12 @@ def run_benchmark(
             sys.stderr.write(msg + "\n")
     threads = max(1, ncpu // workers) if workers > 1 else None
     opts = planner_options or {}
+    prev_run = out / "run.json"
+    if resume and prev_run.exists():
+        before = json.loads(prev_run.read_text()).get("planner_options") or {}
+        if before != opts:
+            raise BenchError(f"planner_options: {opts!r}, but the run in {out} used {before!r}; resume with the "
+                             "same options or use a new folder")
     cfg = {"schema": "flightstack.bench_run/1", "scenario": scenario, "methods": methods, "seeds": seeds,
            "compute_scale": compute_scale, "max_time_s": max_time_s, "workers": workers,
            "threads_per_trial": threads, "planner_options": opts, "save_trajectories": save_trajectories,

@@ -131,3 +131,26 @@ def test_bench_cpu_hog_recorded_in_run_json(tmp_path):
     with pytest.raises(BenchError, match="cpu_hog"):
         run_benchmark(tmp_path / "bad", methods=["proposed"], seeds=[0], scenario="wall", progress=False,
                       cpu_hog=999)
+
+
+def test_bench_cli_planner_options_per_method(tmp_path):
+    """``--planner-option METHOD.KEY=VALUE`` reaches that method's planner and run.json; a bad key, value or method
+    is refused before any trial runs, naming it; a resume with other options is refused."""
+    out = tmp_path / "opts"
+    p = subprocess.run(_cli(out, "--trials", "1", "--no-plots", "--planner-option", "proposed.supervision=bare",
+                            "--planner-option", "proposed.budget_s=0.5"),
+                       capture_output=True, text=True, env=_env(tmp_path), cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert run["planner_options"] == {"proposed": {"supervision": "bare", "budget_s": 0.5}}
+    rec = load_results(out)[0]
+    assert rec["method"] == "proposed" and rec["outcome"] in ("timeout", "success", "collision")
+    for bad, msg in (("proposed.supervision=loose", "supervision"), ("rda.penalties=paper", "not in --methods"),
+                     ("teleport.x=1", "METHOD.KEY=VALUE"), ("proposed.no_such_option=1", "no_such_option")):
+        q = subprocess.run(_cli(tmp_path / "bad", "--planner-option", bad), capture_output=True, text=True,
+                           env=_env(tmp_path), cwd=ROOT, timeout=120)
+        assert q.returncode == 2 and msg in q.stderr, (bad, q.stderr)
+        assert not (tmp_path / "bad" / "results.jsonl").exists()
+    with pytest.raises(BenchError, match="planner_options"):
+        run_benchmark(out, methods=["proposed"], seeds=[0], scenario="wall", max_time_s=2.5, progress=False,
+                      resume=True, planner_options={"proposed": {"budget_s": 0.2}})

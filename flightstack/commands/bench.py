@@ -3,7 +3,7 @@
 Example::
 
     flightstack bench paper --trials 100 --methods proposed,obca,rda --compute-scale 1 --out runs/paper \\
-        [--workers W] [--resume] [--save-trajectories] [--cpu-hog N]
+        [--workers W] [--resume] [--save-trajectories] [--cpu-hog N] [--planner-option rda.penalties=paper]
 
 Seeds ``--first-seed .. --first-seed + trials - 1``, the same for every method. Per-trial JSON lines are appended
 to ``OUT/results.jsonl`` as trials finish (``--resume`` skips the (seed, method) pairs already there), then
@@ -17,6 +17,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 EXIT_OK, EXIT_TRIAL_ERRORS, EXIT_USAGE = 0, 1, 2
 
@@ -46,11 +47,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu-hog", type=int, default=0, metavar="N",
                    help="N real busy processes spin on N cores for the whole run (CPU contention; default 0)")
     p.add_argument("--note", default="", help="free text stored in summary.json and table.md")
+    p.add_argument("--planner-option", action="append", default=[], metavar="METHOD.KEY=VALUE",
+                   help="a planner option for one method (VALUE parsed as JSON, else a string), e.g. "
+                   "rda.penalties=paper or obca.supervision=bare; repeatable; stored in run.json")
 
 
 def _error(msg: str) -> int:
     sys.stderr.write(f"flightstack bench: error: {msg}\n")
     return EXIT_USAGE
+
+
+def _method_options(items: list[str], methods: list[str]) -> dict[str, dict[str, Any]]:
+    """``METHOD.KEY=VALUE`` items as per-method planner options; each is checked by building the method's planner
+    (a bad key or value fails here, naming it, not in a worker)."""
+    from flightstack.commands.fly import _parse_options
+    from sim.bench import METHODS
+
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        method, dot, rest = item.partition(".")
+        if not dot or method not in METHODS:
+            raise ValueError(f"--planner-option: {item!r}, expected METHOD.KEY=VALUE with METHOD one of "
+                             f"{sorted(METHODS)}")
+        if method not in methods:
+            raise ValueError(f"--planner-option: {item!r} is for {method!r}, which is not in --methods {methods}")
+        out.setdefault(method, {}).update(_parse_options([rest]))
+    from flightstack.planners.registry import make_planner
+
+    for method, opts in out.items():
+        try:
+            planner = make_planner(METHODS[method], **opts)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"--planner-option for {method!r}: {exc}") from exc
+        close = getattr(planner, "close", None)
+        if callable(close):
+            close()
+    return out
 
 
 def _plot(out: Path) -> None:
@@ -88,6 +120,10 @@ def run(args: argparse.Namespace) -> int:
     workers = args.workers if args.workers is not None else ncpu
     if workers < 1:
         return _error(f"--workers: {workers}, expected >= 1")
+    try:
+        options = _method_options(args.planner_option, methods)
+    except ValueError as exc:
+        return _error(str(exc))
     seeds = range(args.first_seed, args.first_seed + args.trials)
     sys.stderr.write(f"flightstack bench paper: {len(methods)} methods x {args.trials} seeds, compute_scale "
                      f"{args.compute_scale:g}, {workers} worker(s) on {ncpu} cores (latency is measured: one trial "
@@ -96,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         recs = run_benchmark(out, methods=methods, seeds=seeds, scenario=args.scenario,
                              compute_scale=args.compute_scale, max_time_s=args.max_time, workers=workers,
                              resume=args.resume, save_trajectories=args.save_trajectories,
-                             progress=not args.no_progress, cpu_hog=args.cpu_hog)
+                             progress=not args.no_progress, cpu_hog=args.cpu_hog, planner_options=options)
     except BenchError as exc:
         return _error(str(exc))
     summary = write_outputs(out, methods, args.note)
