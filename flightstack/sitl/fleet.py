@@ -41,6 +41,7 @@ from flightstack.sitl.hub import BusHub
 from flightstack.sitl.onboard_config import sitl_sections, write_checked_onboard_config
 from flightstack.sitl.phases import PhaseReporter
 from flightstack.sitl.processes import (
+    AUTOPILOT_PRIORITY_BOOST,
     PERCEPTION_RATE_HZ,
     PILOT_WAIT_PATTERN,
     TRACK_PATTERN,
@@ -222,7 +223,7 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
                 # one ground station starts both: with PX4's 1 Hz beats each onboard would learn of its start up to
                 # 1 s apart (the beats' phases differ), and the crossing's geometry would depend on that phase
                 "--heartbeat-on-change"],
-                env, d / "autopilot.log", nice=nice)
+                env, d / "autopilot.log", nice=nice - AUTOPILOT_PRIORITY_BOOST)
             s["onboard"] = Child(f"onboard-{v}", [py, "-m", "flightstack.cli", "run", "--config",
                                                   str(d / "onboard.toml")],
                                  env, d / "onboard.log", watch=TRACK_PATTERN, watch2=PILOT_WAIT_PATTERN, nice=nice)

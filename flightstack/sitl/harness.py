@@ -39,6 +39,7 @@ from flightstack.sitl.hub import BusHub
 from flightstack.sitl.onboard_config import sitl_sections, write_checked_onboard_config
 from flightstack.sitl.phases import PhaseReporter
 from flightstack.sitl.processes import (
+    AUTOPILOT_PRIORITY_BOOST,
     PERCEPTION_RATE_HZ,
     PILOT_WAIT_PATTERN,
     TRACK_PATTERN,
@@ -98,8 +99,8 @@ class _Flight:
         self.autopilot: Child | None = None
         self.onboard: Child | None = None
 
-    def start(self, name: str, cmd: list[str], log: str, **kw: Any) -> Child:
-        c = Child(name, cmd, self.env, self.work / log, nice=self.nice, **kw)
+    def start(self, name: str, cmd: list[str], log: str, nice_boost: int = 0, **kw: Any) -> Child:
+        c = Child(name, cmd, self.env, self.work / log, nice=self.nice - nice_boost, **kw)
         self.children.append(c)
         return c
 
@@ -235,7 +236,8 @@ def run_sitl(scenario_name: str, seed: int, *, planner: str, planner_options: di
             py, "-m", "flightstack.cli", "sim-autopilot", "--personality", personality, "--listen-port", str(ap_port),
             "--send-port", str(send_port), "--seed", str(seed), "--start", str(start[0]), str(start[1]), "0.0",
             "--save", str(ap_dir), "--zenoh-connect", endpoint, "--zenoh-connect", perception_ep, "--vehicle",
-            vehicle, "--truth-rate", str(TRUTH_RATE_HZ), *autopilot_args], "autopilot.log")
+            vehicle, "--truth-rate", str(TRUTH_RATE_HZ), *autopilot_args], "autopilot.log",
+            nice_boost=AUTOPILOT_PRIORITY_BOOST)
         fl.start_onboard()
         ob_rc = _fly(fl, scenario, faults, pilot_start, personality, ap_port, reporter,
                      wall0 + (timeout_s if timeout_s is not None else scenario.time_limit_s + 60.0))

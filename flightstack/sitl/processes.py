@@ -25,6 +25,11 @@ TRACK_PATTERN = re.compile(r"-> TRACK")
 #: The onboard process's log line when it waits for the pilot (mission.start = "pilot").
 PILOT_WAIT_PATTERN = re.compile(r"waiting for the pilot to select OFFBOARD")
 PERCEPTION_RATE_HZ = 10.0
+#: the simulated autopilot runs this much nicer-than-the-rest (lower nice = more CPU): on a vehicle the autopilot has
+#: its own processor, so contention on the companion computer (the onboard process, perception, a cpu-hog fault)
+#: must not starve the simulated vehicle (measured: a starved mock fell > 2 s behind real time and froze its plant,
+#: 2 of 10 fleet crossings under a hog touched). Needs root / CAP_SYS_NICE; else it runs at the others' priority.
+AUTOPILOT_PRIORITY_BOOST = 5
 TRUTH_RATE_HZ = 20.0  # the autopilot's truth feed: perception reads the latest pose at 10 Hz; less load than 50
 
 

@@ -50,7 +50,15 @@ from flightstack.sitl.hub import BusHub
 from flightstack.sitl.machine import cpu_times, machine_info, usage_between
 from flightstack.sitl.onboard_config import sitl_sections, write_checked_onboard_config
 from flightstack.sitl.phases import PhaseReporter
-from flightstack.sitl.processes import PERCEPTION_RATE_HZ, TRACK_PATTERN, Child, child_env, free_port, stop_children
+from flightstack.sitl.processes import (
+    AUTOPILOT_PRIORITY_BOOST,
+    PERCEPTION_RATE_HZ,
+    TRACK_PATTERN,
+    Child,
+    child_env,
+    free_port,
+    stop_children,
+)
 from flightstack.sitl.px4_estimate import Px4Estimate
 from flightstack.sitl.px4_record import flight_record, truth_trajectory
 from flightstack.sitl.result import SitlResult, analyse
@@ -228,7 +236,7 @@ def run_px4_sitl(scenario_name: str, seed: int, *, planner: str, planner_options
     start_w = np.array([scenario.start_enu_m[0], scenario.start_enu_m[1], 0.0])
     endpoint = f"tcp/127.0.0.1:{zenoh_port or free_port(socket.SOCK_STREAM)}"
     cpu0, load0 = cpu_times(), machine_info()
-    px4 = Px4Sih(sitl, log_dir=work / "px4", nice=nice)
+    px4 = Px4Sih(sitl, log_dir=work / "px4", nice=max(-20, nice - AUTOPILOT_PRIORITY_BOOST))  # its own processor
     say(f"sitl[{vehicle}]: starting PX4 SIH from {sitl} ({scenario.name} seed {seed}, perception frame "
         f"{perception_frame}, run folder {work})")
     problems: list[str] = []
