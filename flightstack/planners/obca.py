@@ -1,25 +1,28 @@
 """OBCA baseline (Zhang, Liniger, Borrelli 2020): signed-distance dual constraints in one NLP, solved by IPOPT.
 
-For every robot part i (body frame ``G_i x <= h_i``, placed at the pose ``(R(s_t), p_t)``), selected obstacle j
-(world frame ``A_j y <= b_j``) and predicted step t = 1..T the NLP carries dual variables ``lam_ijt >= 0``
-(obstacle faces) and ``mu_ijt >= 0`` (part faces) with::
+The original is XiaojingGeorgeZhang/OBCA (Julia/JuMP + IPOPT, commit bc9d799, cited as ``file:line``). For every
+robot part i (body frame ``G_i x <= h_i``, placed at the pose ``(R(s_t), p_t)``), selected obstacle j (world frame
+``A_j y <= b_j``, its exact faces) and predicted step t = 1..T the NLP carries dual variables ``lam_ijt >= 0``
+(obstacle faces), ``mu_ijt >= 0`` (part faces) and a slack ``s_ijt >= 0`` with::
 
-    (A_j p_t - b_j)^T lam - h_i^T mu >= d_min,     G_i^T mu + R_t^T A_j^T lam = 0,     ||A_j^T lam||_2^2 <= 1,
+    (A_j p_t - b_j)^T lam - h_i^T mu + s >= d_min,     G_i^T mu + R_t^T A_j^T lam = 0,     ||A_j^T lam||_2^2 = 1,
 
-which certifies ``dist(part_i(s_t), obstacle_j) >= d_min`` (Zhang et al., Prop. 1; our robot keeps its polytope
-parts, where OBCA's public quadrotor example uses a ball). States, inputs and all duals are the variables of one
-NLP with the same tracking cost, RK4 model and box bounds as the proposed planner
-(:class:`~flightstack.solvers.state_qp.StateInputQP`, :mod:`flightstack.models.quadrotor_casadi`).
+penalised by ``slack_linear * s + slack_quadratic * s^2`` (``formulation="signed_distance"``, the original's
+minimum-penetration form, AutonomousParking/ParkingSignedDist.jl:92,198,206); ``formulation="distance"`` is its
+hard form (``<= 1``, no slack; ParkingDist.jl:200,208), which certifies ``dist(part_i(s_t), obstacle_j) >=
+d_min`` (Zhang et al., Prop. 1). Our robot keeps its polytope parts (the original's quadcopter is a ball).
+``margin="swept"`` (our addition, :mod:`~flightstack.planners.obca_nlp`) makes the certificate hold between the
+samples. States, inputs, duals and slacks are the variables of one NLP with the tracking cost, RK4 model and box
+bounds of the proposed planner (:class:`~flightstack.solvers.state_qp.StateInputQP`,
+:mod:`flightstack.models.quadrotor_casadi`).
 
-Structure and speed: the casadi problem (``nlpsol`` with a parameter vector: ``s0``, the reference and the
-obstacle data) is built once per obstacle-count bucket (``obstacle_buckets``, obstacles padded with a far-away
-dummy box whose constraints are slack) and face count ``obstacle_faces`` (obstacles padded by repeating a face),
-then re-solved with new parameters. Warm start: the previous solution shifted by the elapsed steps, duals remapped
-by obstacle key; new obstacles get a separating-face guess. IPOPT is capped by ``max_iter`` and ``max_wall_time_s``;
-the optimizer returns when IPOPT returns (no deadline of its own, as in the paper: the lockstep loop charges the
-compute time). :class:`OBCAPlanner` is :class:`OBCAOptimizer` under the one supervisor
-(:class:`~flightstack.planners.supervisor.SupervisedPlanner`: obstacle selection, reference governor, exact
-acceptance check and fallback chain; ``supervision="bare"`` sends the IPOPT plan as the original OBCA does).
+One NLP per face-count signature (obstacles sorted by face count), built on first use and re-solved with new
+parameters. Warm start: the previous solution and IPOPT's multipliers shifted by the elapsed steps and remapped by
+obstacle key (``warm_start_init_point``), new obstacles get a separating-face guess. With ``budget_s`` IPOPT stops
+at the deadline (an iteration callback) and its last iterate is the candidate the supervisor checks.
+:class:`OBCAPlanner` is :class:`OBCAOptimizer` under the one supervisor
+(:class:`~flightstack.planners.supervisor.SupervisedPlanner`; ``supervision="bare"`` sends the IPOPT plan as the
+original OBCA does).
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from flightstack.planners.base import PlanStatus
 from flightstack.planners.baseline_setup import planner_setup
 from flightstack.planners.config_fields import config_from_dict
 from flightstack.planners.moving import note_snapshots
+from flightstack.planners.obca_nlp import OBCANLP, ORIGINAL_IPOPT, NLPSpec, build_nlp, remap
 from flightstack.planners.safety import shifted_inputs
 from flightstack.planners.supervisor import Candidate, Problem, SupervisedPlanner, SupervisorConfig
 
@@ -50,49 +54,95 @@ __all__ = ["OBCAConfig", "OBCAOptimizer", "OBCAPlanner", "obca_certificate_resid
 
 _DEFAULT_QS = (4.0, 4.0, 4.0, 0.5, 0.5, 0.5, 0.1, 0.1, 0.5)  # = ScaleADMMConfig defaults (same cost)
 _DEFAULT_QU = (0.5, 0.5, 0.2, 0.05)
+_SRC = "XiaojingGeorgeZhang/OBCA@bc9d799 AutonomousParking/ParkingSignedDist.jl"
 _OK_STATUSES = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
-_ITER_STATUSES = {"Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded"}
+_CAP_STATUSES = {
+    "Maximum_Iterations_Exceeded": PlanStatus.MAX_ITERATIONS,
+    "Maximum_WallTime_Exceeded": PlanStatus.DEADLINE,
+    "Maximum_CpuTime_Exceeded": PlanStatus.DEADLINE,
+    "User_Requested_Stop": PlanStatus.DEADLINE,
+}
 
 
 @dataclass(frozen=True)
 class OBCAConfig(SupervisorConfig):
     """Settings of :class:`OBCAPlanner`: the supervisor's (:class:`~flightstack.planners.supervisor.SupervisorConfig`,
-    the same defaults as the proposed planner's, so every method flies the same safety net and reference) and the
-    optimizer's below (same horizon, step and cost as the proposed planner by default)."""
+    the same defaults as the proposed planner's but ``max_obstacles``) and the optimizer's below (same horizon, step
+    and cost as the proposed planner; the OBCA-specific defaults cite the original, docs/baselines/obca.md)."""
 
+    max_obstacles: int = param(
+        8,
+        lo=0,
+        doc="nearest K obstacles in the NLP (the original passes all of its 3-5: "
+        "AutonomousParking/main.jl:99,151, QuadcopterNavigation/"
+        "mainQuadcopter.jl:38-44); 8 covers the horizon's reach here",
+    )
     horizon: int = param(16, lo=1, doc="prediction horizon T (steps)")
     dt_s: float = param(0.1, lo=0.0, lo_open=True, unit="s", doc="prediction step")
     Q_s: tuple[float, ...] = param(_DEFAULT_QS, lo=0.0, doc="state tracking weights (9)")
     Q_u: tuple[float, ...] = param(_DEFAULT_QU, lo=0.0, doc="input weights from hover (4)")
     Q_terminal: tuple[float, ...] | None = param(None, lo=0.0, doc="terminal state weights (9); None = Q_s")
-    d_min_m: float = param(0.05, lo=0.0, unit="m", doc="required signed distance per part and obstacle")
-    obstacle_buckets: tuple[int, ...] = param((1, 2, 4, 6, 8, 12, 16, 24, 32), lo=1,
-                                              doc="obstacle counts an NLP is built for (increasing)")
-    obstacle_faces: int = param(8, lo=4, doc="obstacles padded to this many faces (more: next multiple of 4)")
+    d_min_m: float = param(0.05, lo=0.0, unit="m", doc=f"required (signed) distance per part and obstacle ({_SRC}:33)")
+    formulation: str = param(
+        "signed_distance",
+        choices=("signed_distance", "distance"),
+        doc=f"signed_distance: ||A^T lam|| = 1 and a penalised slack ({_SRC}:198,206); distance:"
+        " ||A^T lam|| <= 1, hard (ParkingDist.jl:200,208)",
+    )
+    slack_linear: float = param(1e2, lo=0.0, doc=f"linear slack penalty ({_SRC}:92)")
+    slack_quadratic: float = param(1e4, lo=0.0, doc=f"quadratic slack penalty ({_SRC}:92)")
+    margin: str = param(
+        "samples",
+        choices=("samples", "swept"),
+        doc="samples: d_min at the samples (the original); swept (ours): one hyperplane per step "
+        "separates both ends, so d_min holds along the step's linear sweep",
+    )
+    nlp_faces: int | None = param(
+        8,
+        lo=4,
+        doc="face slots per obstacle in an NLP; an obstacle's unused slots have "
+        "their duals fixed at 0 (IPOPT removes fixed variables), so one NLP "
+        "per obstacle count; None = one per exact face-count signature",
+    )
     state_bounds: bool = param(True, doc="hard speed/tilt bounds of the model")
-    max_iter: int = param(150, lo=1, doc="IPOPT iteration cap")
-    max_wall_time_s: float = param(5.0, lo=0.0, lo_open=True, unit="s", doc="IPOPT wall-time cap")
-    tol: float = param(1e-4, lo=0.0, lo_open=True, doc="IPOPT tolerance")
-    acceptable_tol: float = param(1e-2, lo=0.0, lo_open=True, doc="IPOPT acceptable tolerance")
-    max_constraint_violation: float = param(1e-3, lo=0.0, lo_open=True,
-                                            doc="a capped (not converged) iterate is used if it is this feasible")
-    warm_start: bool = param(True, doc="warm-start from the previous solution (shifted, duals remapped)")
-    linear_solver: str = param("mumps", doc="IPOPT linear solver")
+    max_iter: int = param(200, lo=1, doc=f"IPOPT iteration cap ({_SRC}:42)")
+    tol: float = param(1e-5, lo=0.0, lo_open=True, doc=f"IPOPT tolerance ({_SRC}:42)")
+    acceptable_tol: float = param(
+        1e-2, lo=0.0, lo_open=True, doc="IPOPT acceptable tolerance (ours; the original keeps IPOPT's 1e-6)"
+    )
+    mu_strategy: str = param(
+        "monotone", choices=("monotone", "adaptive"), doc="IPOPT barrier strategy (the original keeps IPOPT's monotone)"
+    )
+    max_wall_time_s: float = param(5.0, lo=0.0, lo_open=True, unit="s", doc="IPOPT wall-time cap (a safety cap)")
+    budget_s: float | None = param(
+        None,
+        lo=0.0,
+        lo_open=True,
+        unit="s",
+        doc="compute budget per plan() call: IPOPT stops at it and its last iterate is "
+        "checked; None = none (the original has none)",
+    )
+    warm_start: bool = param(True, doc="warm-start from the previous solution (shifted, duals remapped by key)")
+    warm_start_multipliers: bool = param(
+        True, doc="also IPOPT's multipliers (warm_start_init_point; ours, the original solves once)"
+    )
+    warm_mu_init: float = param(1e-4, lo=0.0, lo_open=True, doc="IPOPT mu_init of a multiplier warm start")
+    warm_bound_push: float = param(
+        1e-6, lo=0.0, lo_open=True, doc="IPOPT warm_start_bound_push and warm_start_mult_bound_push"
+    )
+    jit: bool = param(
+        False,
+        doc="casadi code generation of the NLP functions (compiled per NLP; measured not to "
+        "pay, docs/baselines/obca.md)",
+    )
+    linear_solver: str = param("mumps", doc="IPOPT linear solver (the original's Ipopt.jl default, MUMPS)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
-
-        def bad(name: str, expect: str) -> None:
-            raise ParamError(f"OBCAConfig.{name}: {getattr(self, name)!r}, expected {expect}")
-
-        if not self.obstacle_buckets or list(self.obstacle_buckets) != sorted(set(self.obstacle_buckets)):
-            bad("obstacle_buckets", "increasing positive ints")
-        if self.obstacle_buckets[-1] < self.max_obstacles:
-            bad("obstacle_buckets", f"a last bucket >= max_obstacles ({self.max_obstacles})")
         for name, n in (("Q_s", 9), ("Q_u", 4), ("Q_terminal", 9)):
             v = getattr(self, name)
             if v is not None and len(v) != n:
-                bad(name, f"{n} finite weights >= 0")
+                raise ParamError(f"OBCAConfig.{name}: {v!r}, expected {n} finite weights >= 0")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> OBCAConfig:
@@ -104,43 +154,27 @@ class OBCAConfig(SupervisorConfig):
 
 
 @dataclass
-class _Solver:
-    """One built NLP (an obstacle-count bucket): the casadi solver, variable layout and bounds."""
-
-    M: int
-    F: int
-    solver: Any
-    n_x: int
-    lbx: np.ndarray
-    ubx: np.ndarray
-    lbg: np.ndarray
-    ubg: np.ndarray
-    lam_off: int  # offset of the lam block, layout (N, M, T, F)
-    mu_offs: list[int]  # per part, layout (M, T, nr_i)
-    build_s: float
-
-
-@dataclass
 class _Warm:
     t0_s: float
-    states: np.ndarray  # (T+1, 9)
     inputs: np.ndarray  # (T, 4)
-    keys: tuple[str, ...]
-    lam: np.ndarray  # (N, M, T, F)
-    mu: list[np.ndarray]  # per part (M, T, nr_i)
+    keys: tuple[str, ...]  # the NLP's obstacle order
+    nlp: OBCANLP
+    x: np.ndarray
+    lam_x: np.ndarray | None
+    lam_g: np.ndarray | None
 
 
-def _dummy_obstacle(F: int, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A 1 m box 100 m above ``center``, padded to F faces (its constraints are slack)."""
-    box = Polytope.box((0.5, 0.5, 0.5), center + np.array([0.0, 0.0, 100.0]))
-    return _pad_faces(np.asarray(box.A), np.asarray(box.b), F)
+def _padded(ob: Polytope, F: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(A (F x 3) row-major, b (F))`` of ``ob`` with its last face repeated up to F slots (their duals are fixed
+    at 0, so the repeats never enter a constraint)."""
+    A, b = np.asarray(ob.A), np.asarray(ob.b)
+    k = F - A.shape[0]
+    return np.concatenate([A, np.repeat(A[-1:], k, 0)]).reshape(-1), np.concatenate([b, np.repeat(b[-1:], k)])
 
 
-def _pad_faces(A: np.ndarray, b: np.ndarray, F: int) -> tuple[np.ndarray, np.ndarray]:
-    k = A.shape[0]
-    if k >= F:
-        return A[:F].copy(), b[:F].copy()
-    return np.concatenate([A, np.repeat(A[-1:], F - k, 0)]), np.concatenate([b, np.repeat(b[-1:], F - k)])
+def _ends(T: int, swept: bool) -> list[np.ndarray]:
+    """The pose indices (0 = the measured state) that constraint slot t = 0..T-1 certifies, per end."""
+    return [np.arange(0, T), np.arange(1, T + 1)] if swept else [np.arange(1, T + 1)]
 
 
 def obca_certificate_residuals(
@@ -148,35 +182,47 @@ def obca_certificate_residuals(
     obstacles: list[Polytope],
     model: QuadrotorModel,
     states: np.ndarray,
-    lam: np.ndarray,
-    mu: list[np.ndarray],
+    lam: list[np.ndarray],
+    mu: list[list[np.ndarray]],
     d_min_m: float,
+    slack: list[np.ndarray] | None = None,
+    swept: bool = False,
 ) -> dict[str, np.ndarray]:
-    """OBCA's constraints evaluated independently (numpy) at ``states (T+1, 9)`` for steps 1..T.
+    """OBCA's constraints evaluated independently (numpy) at ``states (T+1, 9)`` (row 0 the measured state).
 
-    ``lam (N, M, T, F)`` (obstacle faces padded by repeating the last face), ``mu`` list over parts of
-    ``(M, T, nr_i)``. Returns ``dist_lb (N, M, T)`` = ``(A p - b)^T lam - h^T mu`` (a lower bound on the distance
-    when the other residuals vanish), ``eq_res (N, M, T)`` = ``||G^T mu + R^T A^T lam||_inf``, ``norm (N, M, T)`` =
-    ``||A^T lam||_2``, ``min_dual`` = the most negative dual entry.
+    Per obstacle j: ``lam[j] (T, N, F_j)``, ``mu[j][i] (T, E, n_i)``, ``slack[j] (T, N)`` or None; slot t certifies
+    pose t+1 (E = 1) or, ``swept``, poses t and t+1 (E = 2). Returns ``dist_lb (T, N, M, E)`` = ``(A p - b)^T lam -
+    h^T mu`` (a lower bound on the distance when the other residuals vanish and ``norm <= 1``), ``eq_res (T, N, M,
+    E)`` = ``||G^T mu + R^T A^T lam||_inf``, ``norm (T, N, M)`` = ``||A^T lam||_2``, ``min_dual`` = the most
+    negative dual entry, ``max_slack``.
     """
     S = np.asarray(states, float)
     with torch.no_grad():
-        Rm = model.rotation(torch.as_tensor(S[1:])).numpy()
-    N, M, T, F = lam.shape
-    out = {k: np.zeros((N, M, T)) for k in ("dist_lb", "eq_res", "norm")}
-    min_dual = math.inf
+        Rm = model.rotation(torch.as_tensor(S)).numpy()
+    T, N, M = S.shape[0] - 1, len(parts), len(obstacles)
+    ends = _ends(T, swept)
+    E = len(ends)
+    out = {"dist_lb": np.zeros((T, N, M, E)), "eq_res": np.zeros((T, N, M, E)), "norm": np.zeros((T, N, M))}
+    min_dual, max_slack = math.inf, 0.0
     for j, ob in enumerate(obstacles):
-        A, b = _pad_faces(np.asarray(ob.A), np.asarray(ob.b), F)
+        A, b = np.asarray(ob.A), np.asarray(ob.b)
         for i, part in enumerate(parts):
             G, h = np.asarray(part.A), np.asarray(part.b)
-            for t in range(T):
-                la, m_ = lam[i, j, t], mu[i][j, t]
-                p = S[t + 1, 0:3]
-                out["dist_lb"][i, j, t] = (A @ p - b) @ la - h @ m_
-                out["eq_res"][i, j, t] = np.max(np.abs(G.T @ m_ + Rm[t].T @ (A.T @ la)))
-                out["norm"][i, j, t] = np.linalg.norm(A.T @ la)
-                min_dual = min(min_dual, float(la.min()), float(m_.min()))
+            la = lam[j][:, i]  # (T, F)
+            a = la @ A  # (T, 3) = A^T lam per slot
+            out["norm"][:, i, j] = np.linalg.norm(a, axis=1)
+            min_dual = min(min_dual, float(la.min()))
+            for e, idx in enumerate(ends):
+                m_ = mu[j][i][:, e]  # (T, n_i)
+                min_dual = min(min_dual, float(m_.min()))
+                gap = S[idx, 0:3] @ A.T - b  # (T, F)
+                out["dist_lb"][:, i, j, e] = np.sum(gap * la, 1) - m_ @ h
+                rta = np.einsum("tlk,tl->tk", Rm[idx], a)  # R^T a
+                out["eq_res"][:, i, j, e] = np.max(np.abs(m_ @ G + rta), 1)
+            if slack is not None:
+                max_slack = max(max_slack, float(slack[j][:, i].max()))
     out["min_dual"] = np.array(min_dual)
+    out["max_slack"] = np.array(max_slack)
     return out
 
 
@@ -205,27 +251,33 @@ class OBCAOptimizer:
         self.parts = setup.parts
         self.parts_pack = setup.parts_pack
         self.Q_s, self.Q_u, self.Q_terminal, self.u_hover = setup.Q_s, setup.Q_u, setup.Q_terminal, setup.u_hover
-        self._solvers: dict[tuple[int, int], _Solver] = {}
-        self._warm: _Warm | None = None
+        self._nlps: dict[NLPSpec, OBCANLP] = {}
+        self._stop_at = math.inf  # the IPOPT callback's deadline (time.perf_counter seconds)
         self.last_solution: dict[str, Any] | None = None
 
     def reset(self) -> None:
         """Forget the last solution (built NLPs are kept)."""
-        self._warm = None
         self.last_solution = None
 
-    def bucket(self, m: int) -> int:
-        """The obstacle-count bucket used for ``m`` selected obstacles."""
-        for b in self.config.obstacle_buckets:
-            if b >= m:
-                return b
-        return self.config.obstacle_buckets[-1]
+    def spec(self, faces: tuple[int, ...], warm: bool = False) -> NLPSpec:
+        """The NLP structure for obstacles with these face counts and a multiplier warm start or not: per obstacle
+        (sorted) ``max(nlp_faces, faces)`` dual slots, or its exact face count when ``nlp_faces`` is None."""
+        cfg = self.config
+        signed = cfg.formulation == "signed_distance"
+        slots = tuple(sorted(f if cfg.nlp_faces is None else max(f, cfg.nlp_faces) for f in faces))
+        return NLPSpec(slots, cfg.margin == "swept", signed, signed, bool(warm))
 
-    def prepare(self, obstacle_counts: tuple[int, ...] | None = None) -> float:
-        """Build the NLPs of the given buckets now (default: all); returns the build time (s)."""
+    def prepare(self, signatures: list[tuple[int, ...]] | None = None) -> float:
+        """Build the NLPs (cold and, with ``warm_start_multipliers``, warm) of the given face-count signatures now
+        (default with ``nlp_faces``: 0..max_obstacles obstacles of at most ``nlp_faces`` faces; else only the
+        obstacle-free one); others are built on first use. Returns the build time (s)."""
         t0 = time.perf_counter()
-        for m in obstacle_counts or self.config.obstacle_buckets:
-            self._solver(self.bucket(m), self.config.obstacle_faces)
+        cfg = self.config
+        if signatures is None:
+            signatures = [()] if cfg.nlp_faces is None else [(cfg.nlp_faces,) * m for m in range(cfg.max_obstacles + 1)]
+        for faces in signatures:
+            for warm in {False, bool(self.config.warm_start_multipliers)}:
+                self._nlp(self.spec(faces, warm))
         return time.perf_counter() - t0
 
     def solve(self, problem: Problem, warm: _Warm | None) -> Candidate:
@@ -233,216 +285,209 @@ class OBCAOptimizer:
 
         Moving obstacles are NOT modelled over the horizon: each is planned around where it is at the state time
         (a snapshot; logged once at INFO)."""
-        cfg = self.config
-        self._warm = warm
+        cfg, T = self.config, self.horizon
         s0 = problem.s0
-        chosen, keys = problem.scene.obstacles, problem.scene.keys
-        if any(mv is not None for mv in problem.scene.movers):
+        scene = problem.scene
+        if any(mv is not None for mv in scene.movers):
             note_snapshots(self.name)
-        s_ref = problem.s_ref
-        m = len(chosen)
-        F = max([cfg.obstacle_faces] + [int(math.ceil(o.n_faces / 4) * 4) for o in chosen])
-        info: dict[str, Any] = {}
-        Mb = 0 if m == 0 else self.bucket(m)
-        is_new = (Mb, F) not in self._solvers
-        sol_obj = self._solver(Mb, F)
-        build_s = sol_obj.build_s if is_new else 0.0
-        info["bucket"] = Mb
-        # parameters
-        A_all = np.zeros((Mb, F, 3))
-        b_all = np.zeros((Mb, F))
-        for j in range(Mb):
-            if j < m:
-                A_all[j], b_all[j] = _pad_faces(np.asarray(chosen[j].A), np.asarray(chosen[j].b), F)
-            else:
-                A_all[j], b_all[j] = _dummy_obstacle(F, s0[0:3])
-        p = np.concatenate([s0, s_ref[1:].T.reshape(-1, order="F"), A_all.reshape(-1), b_all.reshape(-1)])
-        x0 = self._initial_guess(s0, problem.t_s, sol_obj, A_all, b_all, keys)
+        order = sorted(range(scene.M), key=lambda j: (scene.obstacles[j].n_faces, j))
+        chosen = [scene.obstacles[j] for j in order]
+        keys = tuple(scene.keys[j] for j in order)
+        w = warm if cfg.warm_start else None
+        k = 0 if w is None else int(round((problem.t_s - w.t0_s) / self.dt_s))
+        if w is not None and not 0 <= k < T:
+            w = None
+        use_mult = bool(cfg.warm_start_multipliers and w is not None and w.lam_x is not None)
+        spec = self.spec(tuple(o.n_faces for o in chosen), use_mult)
+        is_new = spec not in self._nlps
+        nlp = self._nlp(spec)
+        build_s = nlp.build_s if is_new else 0.0
+        p = np.concatenate(
+            [s0, problem.s_ref[1:].reshape(-1)]
+            + [np.concatenate(_padded(o, F)) for o, F in zip(chosen, spec.faces, strict=True)]
+        )
+        x0, lam_x0, lam_g0 = self._initial_guess(s0, nlp, chosen, keys, w, k, use_mult)
+        lbx, ubx = nlp.lbx, nlp.ubx
+        if any(o.n_faces < F for o, F in zip(chosen, spec.faces, strict=True)):  # unused face slots: duals = 0
+            ubx = ubx.copy()
+            for o, ox in zip(chosen, nlp.obs_x, strict=True):
+                ubx[ox["lam"][:, :, o.n_faces :]] = 0.0
+        if problem.z_min_m is not None:  # the floor: a lower bound on the height per step
+            lbx = lbx.copy()
+            zi = nlp.x_idx["S"][:, 2]
+            lbx[zi] = np.maximum(lbx[zi], problem.z_min_m)
+        self._stop_at = (problem.deadline_s - problem.check_time_s() - 0.002) if cfg.budget_s is not None else math.inf
+        args: dict[str, Any] = {"x0": x0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": nlp.lbg, "ubg": nlp.ubg}
+        if use_mult:
+            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
         t_solve0 = time.perf_counter()
+        lam_x = lam_g = None
         try:
-            lbx = sol_obj.lbx
-            if problem.z_min_m is not None:  # the floor: a lower bound on the height per step (S is 9 x T)
-                lbx = lbx.copy()
-                lbx[2 : 9 * self.horizon : 9] = np.maximum(lbx[2 : 9 * self.horizon : 9], problem.z_min_m)
-            res = sol_obj.solver(x0=x0, p=p, lbx=lbx, ubx=sol_obj.ubx, lbg=sol_obj.lbg, ubg=sol_obj.ubg)
-            stats = sol_obj.solver.stats()
+            res = nlp.solver(**args)
+            stats = nlp.solver.stats()
             x = np.asarray(res["x"], dtype=float).reshape(-1)
             g = np.asarray(res["g"], dtype=float).reshape(-1)
+            lam_x = np.asarray(res["lam_x"], dtype=float).reshape(-1)
+            lam_g = np.asarray(res["lam_g"], dtype=float).reshape(-1)
             ipopt_status = str(stats.get("return_status", "unknown"))
             iters = int(stats.get("iter_count", -1))
         except RuntimeError as exc:  # casadi raises on evaluation errors (NaN etc.)
-            x = x0
-            g = np.full(sol_obj.lbg.shape, np.nan)
-            ipopt_status = f"error: {exc}"
-            iters = -1
+            x, g, ipopt_status, iters = x0, np.full(nlp.n_g, np.nan), f"error: {exc}", -1
         solve_s = time.perf_counter() - t_solve0
-        viol = float(np.max(np.concatenate([[0.0], sol_obj.lbg - g, g - sol_obj.ubg]))) if g.size else 0.0
-        if not np.isfinite(viol):
-            viol = math.inf
-        S, U, lam, mu = self._unpack(x, sol_obj, s0)
-        finite = bool(np.all(np.isfinite(S)) and np.all(np.isfinite(U)))
+        viol = float(np.max(np.concatenate([[0.0], nlp.lbg - g, g - nlp.ubg]))) if g.size else 0.0
+        viol = viol if np.isfinite(viol) else math.inf
+        U = x[nlp.x_idx["U"]]
+        finite = bool(np.all(np.isfinite(x)))
         if ipopt_status in _OK_STATUSES and finite:
             status = PlanStatus.CONVERGED
-        elif ipopt_status in _ITER_STATUSES and finite and viol <= cfg.max_constraint_violation:
-            status = PlanStatus.MAX_ITERATIONS
+        elif ipopt_status in _CAP_STATUSES and finite:  # anytime: the last iterate, for the supervisor's check
+            status = _CAP_STATUSES[ipopt_status]
         else:
             status = PlanStatus.FAILED
-        message = f"IPOPT {ipopt_status} after {iters} iterations (max violation {viol:.2e})"
+        slacks = [x[ox[f"sl{i}"]] for ox in nlp.obs_x for i in range(len(self.parts))] if spec.soft else []
+        max_slack = float(max((float(s.max()) for s in slacks), default=0.0))
+        message = f"IPOPT {ipopt_status} after {iters} iterations (max violation {viol:.2e}, max slack {max_slack:.1e})"
         with torch.no_grad():
             states = self.model.rollout(torch.as_tensor(s0), torch.as_tensor(U)).numpy()
         if status != PlanStatus.FAILED:
-            warm = _Warm(problem.t_s, S, U, tuple(keys), lam[:, :m].copy(), [q[:m].copy() for q in mu])
-        self.last_solution = {"states": S, "inputs": U, "lam": lam[:, :m], "mu": [q[:m] for q in mu],
-                              "obstacles": chosen, "ipopt_status": ipopt_status, "violation": viol}
-        info.update({"ipopt_status": ipopt_status, "n_variables": sol_obj.n_x})
+            ok = lam_x is not None and np.all(np.isfinite(lam_x)) and np.all(np.isfinite(lam_g))
+            warm = _Warm(problem.t_s, U.copy(), keys, nlp, x, lam_x if ok else None, lam_g if ok else None)
+        S = np.vstack([s0[None], x[nlp.x_idx["S"]]])
+        E, N = (2 if spec.swept else 1), len(self.parts)
+        self.last_solution = {
+            "states": S,
+            "inputs": U,
+            "obstacles": chosen,
+            "keys": keys,
+            "swept": spec.swept,
+            "lam": [x[ox["lam"][:, :, : o.n_faces]] for o, ox in zip(chosen, nlp.obs_x, strict=True)],
+            "mu": [[np.stack([x[ox[f"mu{i}_{e}"]] for e in range(E)], 1) for i in range(N)] for ox in nlp.obs_x],
+            "slack": [np.stack([x[ox[f"sl{i}"]] for i in range(N)], 1) for ox in nlp.obs_x] if spec.soft else None,
+            "ipopt_status": ipopt_status,
+            "violation": viol,
+            "multipliers_warm": use_mult,
+        }
+        info = {
+            "ipopt_status": ipopt_status,
+            "n_variables": nlp.n_x,
+            "faces": spec.faces,
+            "multipliers_warm": use_mult,
+            "max_slack": max_slack,
+        }
         return Candidate(
-            states=states, inputs=U, status=status, iterations=iters,
-            failure=message if status == PlanStatus.FAILED else "", label="OBCA plan", summary=f"({message})",
-            message=message, residuals={"max_constraint_violation": viol},
-            timings_s={"build": build_s, "solve": solve_s}, info=info, warm=warm,
+            states=states,
+            inputs=U,
+            status=status,
+            iterations=iters,
+            failure=message if status == PlanStatus.FAILED else "",
+            label="OBCA plan",
+            summary=f"({message})",
+            message=message,
+            residuals={"max_constraint_violation": viol, "max_slack": max_slack},
+            timings_s={"build": build_s, "solve": solve_s},
+            info=info,
+            warm=warm,
         )
 
-    # ------------------------------------------------------------------ NLP
-    def _solver(self, M: int, F: int) -> _Solver:
-        key = (M, F)
-        if key in self._solvers:
-            return self._solvers[key]
-        import casadi as ca
-
-        from flightstack.models.quadrotor_casadi import casadi_functions
-
-        t0 = time.perf_counter()
+    # ------------------------------------------------------------------ NLP and warm start
+    def _nlp(self, spec: NLPSpec) -> OBCANLP:
+        hit = self._nlps.get(spec)
+        if hit is not None:
+            return hit
         cfg = self.config
-        T, N = self.horizon, len(self.parts)
-        fns = casadi_functions(self.model)
-        step, rot = fns["step"], fns["rotation"]
-        nrs = [p.n_faces for p in self.parts]
-        S = ca.SX.sym("S", 9, T)
-        U = ca.SX.sym("U", 4, T)
-        lam = ca.SX.sym("lam", N * M * T * F)
-        mu_syms = [ca.SX.sym(f"mu{i}", M * T * nrs[i]) for i in range(N)]
-        s0 = ca.SX.sym("s0", 9)
-        sref = ca.SX.sym("sref", 9, T)
-        Ap = ca.SX.sym("A", M * F * 3)
-        bp = ca.SX.sym("b", M * F)
-        cost = 0
-        g: list[Any] = []
-        lbg: list[np.ndarray] = []
-        ubg: list[np.ndarray] = []
-        prev = s0
-        sq = np.sqrt
-        for t in range(T):
-            g.append(S[:, t] - step(prev, U[:, t]))
-            lbg.append(np.zeros(9))
-            ubg.append(np.zeros(9))
-            W = self.Q_terminal if t == T - 1 else self.Q_s
-            cost += ca.sumsqr(ca.DM(sq(W)) * (S[:, t] - sref[:, t]))
-            cost += ca.sumsqr(ca.DM(sq(self.Q_u)) * (U[:, t] - ca.DM(self.u_hover)))
-            prev = S[:, t]
-        # obstacle data as SX matrices (row-major (M, F, 3) in the parameter vector)
-        A_j = [ca.reshape(Ap[j * F * 3 : (j + 1) * F * 3], 3, F).T for j in range(M)]
-        b_j = [bp[j * F : (j + 1) * F] for j in range(M)]
-        for t in range(T):
-            s_t = S[:, t]
-            R_t = rot(s_t)
-            p_t = s_t[0:3]
-            for j in range(M):
-                gap = A_j[j] @ p_t - b_j[j]  # (F,)
-                for i, part in enumerate(self.parts):
-                    o = ((i * M + j) * T + t) * F
-                    la = lam[o : o + F]
-                    om = (j * T + t) * nrs[i]
-                    mu = mu_syms[i][om : om + nrs[i]]
-                    a = A_j[j].T @ la  # (3,)
-                    G_i = ca.DM(np.asarray(part.A))
-                    h_i = ca.DM(np.asarray(part.b))
-                    g.append(ca.dot(gap, la) - ca.dot(h_i, mu))
-                    lbg.append(np.array([cfg.d_min_m]))
-                    ubg.append(np.array([np.inf]))
-                    g.append(G_i.T @ mu + R_t.T @ a)
-                    lbg.append(np.zeros(3))
-                    ubg.append(np.zeros(3))
-                    g.append(ca.sumsqr(a))
-                    lbg.append(np.array([-np.inf]))
-                    ubg.append(np.array([1.0]))
-        X = ca.vertcat(ca.reshape(S, -1, 1), ca.reshape(U, -1, 1), lam, *mu_syms)
-        P = ca.vertcat(s0, ca.reshape(sref, -1, 1), Ap, bp)
-        n_mu = [M * T * n for n in nrs]
-        n_x = 9 * T + 4 * T + N * M * T * F + sum(n_mu)
-        s_min, s_max = self.model.state_bounds()
-        u_min, u_max = self.model.input_bounds()
-        if not cfg.state_bounds:
-            s_min, s_max = np.full(9, -np.inf), np.full(9, np.inf)
-        lbx = np.concatenate([np.tile(s_min, T), np.tile(u_min, T), np.zeros(n_x - 13 * T)])
-        ubx = np.concatenate([np.tile(s_max, T), np.tile(u_max, T), np.full(n_x - 13 * T, np.inf)])
-        opts = {
-            "print_time": False,
-            "ipopt": {
-                "print_level": 0,
-                "sb": "yes",
-                "max_iter": int(cfg.max_iter),
-                "max_wall_time": float(cfg.max_wall_time_s),
-                "tol": float(cfg.tol),
-                "acceptable_tol": float(cfg.acceptable_tol),
-                "acceptable_iter": 5,
-                "linear_solver": cfg.linear_solver,
-                "mu_strategy": "adaptive",
-            },
+        ipopt = {
+            **ORIGINAL_IPOPT,
+            "max_iter": int(cfg.max_iter),
+            "tol": float(cfg.tol),
+            "acceptable_tol": float(cfg.acceptable_tol),
+            "max_wall_time": float(cfg.max_wall_time_s),
+            "mu_strategy": cfg.mu_strategy,
+            "linear_solver": cfg.linear_solver,
         }
-        solver = ca.nlpsol(f"obca_M{M}_F{F}", "ipopt", {"x": X, "p": P, "f": cost, "g": ca.vertcat(*g)}, opts)
-        offs = [13 * T + N * M * T * F]
-        for n in n_mu[:-1]:
-            offs.append(offs[-1] + n)
-        built = _Solver(M=M, F=F, solver=solver, n_x=n_x, lbx=lbx, ubx=ubx, lbg=np.concatenate(lbg),
-                        ubg=np.concatenate(ubg), lam_off=13 * T, mu_offs=offs, build_s=time.perf_counter() - t0)
-        self._solvers[key] = built
-        logger.info("obca: built NLP M=%d F=%d (%d variables, %d constraints) in %.2f s", M, F, n_x,
-                    built.lbg.size, built.build_s)
+        if spec.warm:
+            ipopt.update(
+                {
+                    "warm_start_init_point": "yes",
+                    "mu_init": float(cfg.warm_mu_init),
+                    "warm_start_bound_push": float(cfg.warm_bound_push),
+                    "warm_start_mult_bound_push": float(cfg.warm_bound_push),
+                }
+            )
+        stop = (lambda: time.perf_counter() >= self._stop_at) if cfg.budget_s is not None else None
+        built = build_nlp(
+            spec,
+            self.model,
+            self.parts,
+            (self.Q_s, self.Q_u, self.Q_terminal, self.u_hover),
+            self.horizon,
+            cfg.d_min_m,
+            (cfg.slack_linear, cfg.slack_quadratic),
+            cfg.state_bounds,
+            ipopt,
+            stop,
+            cfg.jit,
+        )
+        self._nlps[spec] = built
         return built
 
-    def _unpack(self, x: np.ndarray, so: _Solver, s0: np.ndarray):
-        T, N, M, F = self.horizon, len(self.parts), so.M, so.F
-        S = np.empty((T + 1, 9))
-        S[0] = s0
-        S[1:] = x[: 9 * T].reshape(T, 9)
-        U = x[9 * T : 13 * T].reshape(T, 4)
-        lam = x[so.lam_off : so.lam_off + N * M * T * F].reshape(N, M, T, F)
-        mu = [x[o : o + M * T * p.n_faces].reshape(M, T, p.n_faces)
-              for o, p in zip(so.mu_offs, self.parts, strict=True)]
-        return S, U, lam, mu
-
-    def _initial_guess(self, s0, t_s, so: _Solver, A_all, b_all, keys) -> np.ndarray:
-        T, N, M, F = self.horizon, len(self.parts), so.M, so.F
-        w = self._warm if self.config.warm_start else None
-        k = 0 if w is None else int(round((t_s - w.t0_s) / self.dt_s))
-        if w is not None and 0 <= k < T:
-            U = shifted_inputs(w.inputs, k)
-        else:
-            U = np.tile(self.u_hover, (T, 1))
-            w = None
+    def _initial_guess(
+        self,
+        s0: np.ndarray,
+        nlp: OBCANLP,
+        chosen: list[Polytope],
+        keys: tuple[str, ...],
+        w: _Warm | None,
+        k: int,
+        use_mult: bool,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Primal guess (inputs shifted and rolled out, known obstacles' duals shifted, new ones a face guess) and,
+        with ``use_mult``, IPOPT's multipliers shifted the same way (zero for new constraints)."""
+        T = self.horizon
+        U = shifted_inputs(w.inputs, k) if w is not None else np.tile(self.u_hover, (T, 1))
         with torch.no_grad():
             S = self.model.rollout(torch.as_tensor(s0), torch.as_tensor(U)).numpy()
-        R = self.model.rotation(torch.as_tensor(S[1:])).numpy()  # (T, 3, 3)
-        lam = np.zeros((N, M, T, F))
-        mu = [np.zeros((M, T, p.n_faces)) for p in self.parts]
+            R = self.model.rotation(torch.as_tensor(S)).numpy()  # (T+1, 3, 3)
+        x0 = np.zeros(nlp.n_x)
+        x0[nlp.x_idx["S"]] = S[1:]
+        x0[nlp.x_idx["U"]] = U
+        lam_x0, lam_g0 = np.zeros(nlp.n_x), np.zeros(nlp.n_g)
+        if use_mult:
+            remap(nlp.x_idx, w.nlp.x_idx, w.lam_x, lam_x0, k)
+            remap(nlp.g_idx, w.nlp.g_idx, w.lam_g, lam_g0, k)
         old = {key: jj for jj, key in enumerate(w.keys)} if w is not None else {}
-        idx = np.minimum(np.arange(T) + k, T - 1)
-        for j in range(M):
-            key = keys[j] if j < len(keys) else None
-            if key is not None and key in old and w.lam.shape[3] == F:
-                jj = old[key]
-                lam[:, j] = w.lam[:, jj][:, idx]
-                for i in range(N):
-                    mu[i][j] = w.mu[i][jj][idx]
+        for j, ob in enumerate(chosen):
+            jj = old.get(keys[j])
+            if jj is not None and w.nlp.spec.faces[jj] == nlp.spec.faces[j]:
+                remap(nlp.obs_x[j], w.nlp.obs_x[jj], w.x, x0, k)
+                if use_mult:
+                    remap(nlp.obs_x[j], w.nlp.obs_x[jj], w.lam_x, lam_x0, k)
+                    remap(nlp.obs_g[j], w.nlp.obs_g[jj], w.lam_g, lam_g0, k)
                 continue
-            for t in range(T):
-                for i, part in enumerate(self.parts):
-                    rho = S[t + 1, 0:3] + R[t] @ np.asarray(part.center)
-                    kk = int(np.argmax(A_all[j] @ rho - b_all[j]))
-                    lam[i, j, t, kk] = 1.0
-                    v = -R[t].T @ A_all[j, kk]
-                    mu[i][j, t], _ = nnls(np.asarray(part.A).T, v)
-        return np.concatenate([S[1:].reshape(-1), U.reshape(-1), lam.reshape(-1)] + [q.reshape(-1) for q in mu])
+            self._face_guess(x0, nlp.obs_x[j], ob, S, R, nlp.spec)
+        return x0, lam_x0, lam_g0
+
+    def _face_guess(
+        self, x0: np.ndarray, ox: dict[str, np.ndarray], ob: Polytope, S: np.ndarray, R: np.ndarray, spec: NLPSpec
+    ) -> None:
+        """Duals of a new obstacle: per slot and part the face most separating the part's centre (at every end),
+        ``lam = e_k`` (``||A^T lam|| = 1``), ``mu`` by NNLS of ``G^T mu = -R^T a``, the slack that makes the guess
+        meet ``d_min``."""
+        A, b = np.asarray(ob.A), np.asarray(ob.b)
+        ends = _ends(self.horizon, spec.swept)
+        for i, part in enumerate(self.parts):
+            G, h, c = np.asarray(part.A), np.asarray(part.b), np.asarray(part.center)
+            centres = [S[e, 0:3] + R[e] @ c for e in ends]  # (T, 3) per end
+            gaps = np.min([ctr @ A.T - b for ctr in centres], 0)  # (T, F)
+            kk = np.argmax(gaps, 1)
+            x0[ox["lam"][np.arange(self.horizon), i, kk]] = 1.0
+            low = np.full(self.horizon, np.inf)
+            for e, idx in enumerate(ends):
+                for t in range(self.horizon):
+                    m_, _ = nnls(G.T, -R[idx[t]].T @ A[kk[t]])
+                    x0[ox[f"mu{i}_{e}"][t]] = m_
+                    low[t] = min(low[t], float(A[kk[t]] @ S[idx[t], 0:3] - b[kk[t]] - h @ m_))
+            if spec.soft:
+                x0[ox[f"sl{i}"]] = np.maximum(0.0, self.config.d_min_m - low)
 
 
 class OBCAPlanner(SupervisedPlanner):
