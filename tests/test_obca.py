@@ -88,7 +88,7 @@ def test_obca_solution_satisfies_its_constraints(formulation):
     u_min, u_max = planner.model.input_bounds()
     assert np.all(u_min - 1e-7 <= U) and np.all(u_max + 1e-7 >= U)
     res = obca_certificate_residuals(
-        planner.parts, sol["obstacles"], planner.model, S, sol["lam"], sol["mu"], 0.1, sol["slack"]
+        planner.parts, sol["obstacles"], planner.model, S, sol["lam"], sol["mu"], 0.1, sol["slack"], sol["swept"]
     )
     assert float(res["min_dual"]) >= -1e-7
     assert res["eq_res"].max() < 1e-5
@@ -110,7 +110,7 @@ def test_obca_solution_satisfies_its_constraints(formulation):
             prob.solve(solver=cp.CLARABEL)
             dist = float(np.sqrt(max(prob.value, 0.0)))
             assert dist >= 0.1 - 1e-4, (i, t, dist)
-            assert res["dist_lb"][t, i, 0, 0] <= dist + 1e-4  # weak duality
+            assert res["dist_lb"][t, i, 0, -1] <= dist + 1e-4  # weak duality (slot t's last end is pose t+1)
     # and the exact scale test on the NLP's own states: clear
     assert min(min_scale(p, R[t], S[t + 1, 0:3], wall) for p in planner.parts for t in range(planner.horizon)) > 1.0
     # the plan it sends (inputs rolled out from the state) is the NLP's trajectory
@@ -136,9 +136,9 @@ def test_obca_slack_softens_an_unavoidable_violation():
     slack = sol["slack"][0]  # (T, N)
     assert slack.max() > 1e-3
     res = obca_certificate_residuals(
-        soft.parts, sol["obstacles"], soft.model, sol["states"], sol["lam"], sol["mu"], 0.3, sol["slack"]
+        soft.parts, sol["obstacles"], soft.model, sol["states"], sol["lam"], sol["mu"], 0.3, sol["slack"], sol["swept"]
     )
-    assert np.min(res["dist_lb"][..., 0, 0] + slack) >= 0.3 - 1e-5
+    assert np.min(res["dist_lb"][:, :, 0, :] + slack[..., None]) >= 0.3 - 1e-5
     d = _distances(soft, sol["states"], sol["obstacles"][0])[:, 0]
     assert np.all(d >= 0.3 - slack.max(1) - 1e-4), (d, slack.max(1))
 
@@ -177,8 +177,9 @@ def test_obca_exact_faces_match_padded_slots():
     assert len(faces) == 4 and min(faces) < 8
     assert pe.info["faces"] == tuple(sorted(faces)) and pp.info["faces"] == (8,) * 4
     T, N = exact.horizon, len(exact.parts)
-    n_parts_faces = sum(p.n_faces for p in exact.parts)
-    assert pe.info["n_variables"] == 13 * T + sum(T * (N * (F + 1) + n_parts_faces) for F in faces)
+    E = 2 if exact.last_solution["swept"] else 1  # mu per end of a slot
+    n_mu = E * sum(p.n_faces for p in exact.parts)
+    assert pe.info["n_variables"] == 13 * T + sum(T * (N * (F + 1) + n_mu) for F in faces)
     assert np.max(np.abs(pe.states - pp.states)) < 1e-4
     for la_e, la_p in zip(exact.last_solution["lam"], padded.last_solution["lam"], strict=True):
         assert la_e.shape == la_p.shape and np.max(np.abs(la_e - la_p)) < 1e-3

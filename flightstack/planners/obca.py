@@ -11,15 +11,16 @@ penalised by ``slack_linear * s + slack_quadratic * s^2`` (``formulation="signed
 minimum-penetration form, AutonomousParking/ParkingSignedDist.jl:92,198,206); ``formulation="distance"`` is its
 hard form (``<= 1``, no slack; ParkingDist.jl:200,208), which certifies ``dist(part_i(s_t), obstacle_j) >=
 d_min`` (Zhang et al., Prop. 1). Our robot keeps its polytope parts (the original's quadcopter is a ball).
-``margin="swept"`` (our addition, :mod:`~flightstack.planners.obca_nlp`) makes the certificate hold between the
-samples. States, inputs, duals and slacks are the variables of one NLP with the tracking cost, RK4 model and box
-bounds of the proposed planner (:class:`~flightstack.solvers.state_qp.StateInputQP`,
-:mod:`flightstack.models.quadrotor_casadi`).
+``margin="swept"`` (our addition and the default, :mod:`~flightstack.planners.obca_nlp`) makes the certificate
+hold between the samples; ``margin="samples"`` is the original's. States, inputs, duals and slacks are the
+variables of one NLP with the tracking cost, RK4 model and box bounds of the proposed planner
+(:class:`~flightstack.solvers.state_qp.StateInputQP`, :mod:`flightstack.models.quadrotor_casadi`).
 
-One NLP per face-count signature (obstacles sorted by face count), built on first use and re-solved with new
-parameters. Warm start: the previous solution and IPOPT's multipliers shifted by the elapsed steps and remapped by
-obstacle key (``warm_start_init_point``), new obstacles get a separating-face guess. With ``budget_s`` IPOPT stops
-at the deadline (an iteration callback) and its last iterate is the candidate the supervisor checks.
+One NLP per obstacle count (``nlp_faces`` dual slots per obstacle, the unused ones fixed at 0) or per exact
+face-count signature (``nlp_faces=None``), built by :meth:`OBCAOptimizer.prepare` or on first use and re-solved
+with new parameters. Warm start: the previous solution and IPOPT's multipliers shifted by the elapsed steps and
+remapped by obstacle key (``warm_start_init_point``), new obstacles get a separating-face guess. With ``budget_s``
+IPOPT stops at the deadline (an iteration callback) and its last iterate is the candidate the supervisor checks.
 :class:`OBCAPlanner` is :class:`OBCAOptimizer` under the one supervisor
 (:class:`~flightstack.planners.supervisor.SupervisedPlanner`; ``supervision="bare"`` sends the IPOPT plan as the
 original OBCA does).
@@ -92,10 +93,11 @@ class OBCAConfig(SupervisorConfig):
     slack_linear: float = param(1e2, lo=0.0, doc=f"linear slack penalty ({_SRC}:92)")
     slack_quadratic: float = param(1e4, lo=0.0, doc=f"quadratic slack penalty ({_SRC}:92)")
     margin: str = param(
-        "samples",
+        "swept",
         choices=("samples", "swept"),
-        doc="samples: d_min at the samples (the original); swept (ours): one hyperplane per step "
-        "separates both ends, so d_min holds along the step's linear sweep",
+        doc="swept (ours, the default: samples mode clips corners, docs/baselines/obca.md): one hyperplane per "
+        "step separates both ends, so d_min holds along the step's linear sweep; samples: at the samples only "
+        "(the original, ParkingSignedDist.jl:190-208)",
     )
     nlp_faces: int | None = param(
         8,
