@@ -72,7 +72,7 @@ def _planner(method: str, options: dict[str, Any], threads_per_trial: int | None
         opts.setdefault("threads", int(threads_per_trial))
     planner = make_planner(METHODS.get(method, method), **opts)
     prep = getattr(planner, "prepare", None)
-    if callable(prep):  # OBCA: build every obstacle-count NLP before the first flight (not charged)
+    if callable(prep):  # OBCA: build the NLPs for 0..K obstacles before the first flight (not charged)
         t0 = time.perf_counter()
         prep()
         logger.info("bench: %s prepared in %.1f s", method, time.perf_counter() - t0)
