@@ -745,3 +745,20 @@ def test_failsafe_during_takeoff_resumes_the_takeoff_and_starts_the_clock_there(
     assert climb and climb[0] >= 0.5 - 1e-9 and climb == sorted(climb)  # on from 0.5 m, not back down to 0.3 m
     d = s.step(pos_enu_m=(0.0, 0.0, 0.95))
     assert d.phase == Phase.TRACK and d.mission_start == "zero" and d.clock_running
+
+
+def test_stale_obstacles_during_a_planner_hold_take_over_the_reason():
+    """In FAILSAFE (planner), obstacle data going stale becomes the fault (plans on stale data cannot clear it);
+    it recovers only once the data is fresh again."""
+    s = Sim(cfg(planner={"max_fallback_plans": 3}, failsafe={"recover_after_s": 1.0}))
+    s.fly_to_track()
+    s.set(speed_mps=0.1)
+    s.step(3, plan_ok=False)
+    assert s.sm.fault == Fault.PLANNER
+    d = s.step(obstacles_ok=False)
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.STALE_OBSTACLES, s.sm.transitions[-1]
+    assert "during planner" in s.sm.transitions[-1][3]
+    d = s.step(15, plan_ok=True)  # good plans on stale data: still holding
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.STALE_OBSTACLES
+    d = s.step(12, obstacles_ok=True)
+    assert d.phase == Phase.TRACK

@@ -532,6 +532,10 @@ class MissionStateMachine(PlannerBraking):
         elif self.fault in (Fault.PLANNER, Fault.STALE_OBSTACLES) and not obs.telemetry_ok:
             self._enter_failsafe(d, obs, Fault.TELEMETRY_TIMEOUT, f"position telemetry timed out (during "
                                  f"{self.fault.value})")
+        elif self.fault == Fault.PLANNER and not obs.obstacles_ok and self._brake_yaw_rad is None:
+            # plans made on stale data cannot clear the planner fault: the stale data is the reason now (its
+            # recovery needs fresh obstacles); while braking, the braking goes on among the last plan's obstacles
+            self._enter_failsafe(d, obs, Fault.STALE_OBSTACLES, "obstacle data is stale (during planner)")
         if self.phase != Phase.FAILSAFE:
             return
         if (self._brake_yaw_rad is not None and self.fault in (Fault.STALE_OBSTACLES, Fault.PLANNER)
