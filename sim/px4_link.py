@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import math
 import socket
-import struct
 import threading
 import time
 from collections import defaultdict
@@ -24,6 +23,8 @@ from types import TracebackType
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
+
+from flightstack.link.events import EventFrame
 
 logger = logging.getLogger(__name__)
 
@@ -72,9 +73,9 @@ class EventMessage:
 
     @classmethod
     def from_payload(cls, t_mono: float, payload: bytes) -> EventMessage:
-        p = bytes(payload).ljust(53, b"\0")  # MAVLink 2 trims trailing zero bytes
-        eid, t_ms, seq, dcomp, dsys, levels = struct.unpack_from("<IIHBBB", p)
-        return cls(t_mono, eid, t_ms, seq, dcomp, dsys, levels, p[13:53])
+        f = EventFrame.from_payload(payload)  # the onboard link's decoding (zero-padded, as MAVLink 2 trims)
+        return cls(t_mono, f.id, f.event_time_boot_ms, f.sequence, f.destination_component, f.destination_system,
+                   f.log_levels, f.arguments)
 
     def as_dict(self) -> dict[str, Any]:
         return {"t_mono": self.t_mono, "id": self.id, "id_hex": f"0x{self.id:08x}",
