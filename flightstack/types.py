@@ -72,6 +72,8 @@ class VehicleState:
     pos_enu_m: np.ndarray  # (3,)
     vel_enu_mps: np.ndarray  # (3,)
     rpy_rad: np.ndarray  # (3,) roll, pitch, yaw (ZYX Euler)
+    # (3,) the estimate's position standard deviations (m, ENU axes) where the autopilot reports them; None: unknown
+    pos_sigma_enu_m: np.ndarray | None = None
 
     def as_vector(self) -> np.ndarray:
         """The 9-entry model state ``(p, v, roll, pitch, yaw)``."""

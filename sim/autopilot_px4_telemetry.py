@@ -97,8 +97,8 @@ class Px4Telemetry:
             w = frames.flu_to_frd(st.omega_flu_radps)
             nan21 = [math.nan] + [0.0] * 20
             self._send("odometry", int(t * 1e6), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
-                       *map(float, p), [float(c) for c in q], *map(float, v), *map(float, w), nan21, nan21,
-                       0, 0, 100)
+                       *map(float, p), [float(c) for c in q], *map(float, v), *map(float, w),
+                       pose_covariance_px4() if self.estimator is not None else nan21, nan21, 0, 0, 100)
         elif name == "GLOBAL_POSITION_INT":
             rel = st.pos_enu_m - self._home_estimate_enu_m()
             lat = self.cfg.home_lat_deg + math.degrees(rel[1] / EARTH_RADIUS_M)
@@ -159,3 +159,20 @@ class Px4Telemetry:
             s.next_s = max(s.next_s + 1.0 / s.rate_hz, t)
             if not frozen:
                 self._send_stream(name)
+
+
+# PX4 SIH's EKF2 position standard deviations, as its ODOMETRY reports them (pose_covariance 0, 6, 11: the
+# estimator's position variances; src/modules/mavlink/streams/ODOMETRY.hpp:118-120). Measured on real PX4 SIH
+# flights from its logs (vehicle_local_position eph / epv, p50 0.29 / 0.29 m, p95 0.30 / 0.31 m:
+# tools/results/clearance_fit.json); the reported deviation is below the true error's (2 sigma covered 97 % of the
+# horizontal and 74 % of the vertical error there).
+PX4_SIH_POS_SIGMA_NED_M = (0.29, 0.29, 0.29)
+
+
+def pose_covariance_px4(sigma_ned_m: tuple[float, float, float] = PX4_SIH_POS_SIGMA_NED_M) -> list[float]:
+    """ODOMETRY.pose_covariance as PX4 fills it: position variances at 0, 6, 11, NaN elsewhere (the attitude
+    variances are left unknown here)."""
+    cov = [math.nan] * 21
+    cov[0], cov[6], cov[11] = (float(s) ** 2 for s in sigma_ned_m)
+    return cov
+

@@ -175,6 +175,9 @@ def fly(
     compute_scale = _positive("compute_scale", compute_scale, allow_zero=True)
     planner_period_s = _positive("planner_period_s", planner_period_s)
     max_time_s = scenario.time_limit_s if max_time_s is None else _positive("max_time_s", max_time_s)
+    set_latency = getattr(planner, "set_latency_scale", None)
+    if callable(set_latency):  # the clearance budget's latency part: the plan's latency is the scaled compute time
+        set_latency(compute_scale)
     if plant is None:
         plant = _default_plant(scenario)
     rate_hz = float(getattr(plant, "rate_hz", 0.0) or 1.0 / float(plant.dt_s))

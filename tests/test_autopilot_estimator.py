@@ -84,7 +84,8 @@ def _free_udp_port() -> int:
 
 
 def _fly_stepped(model: str, seconds: float) -> tuple[MockAutopilot, list]:
-    """The mock stepped on its own clock: armed in OFFBOARD at a 1.5 m hold setpoint; LOCAL_POSITION_NED received."""
+    """The mock stepped on its own clock: armed in OFFBOARD at a 1.5 m hold setpoint; LOCAL_POSITION_NED and
+    ODOMETRY received."""
     p_client, p_ap = _free_udp_port(), _free_udp_port()
     rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{p_client}")
     ap = MockAutopilot(AutopilotConfig(listen_port=p_ap, send_port=p_client, estimate_error=model, seed=5))
@@ -107,9 +108,9 @@ def _fly_stepped(model: str, seconds: float) -> tuple[MockAutopilot, list]:
                 feed(sp)
             ap._tick()
             if k % 20 == 0:
-                while (m := rx.recv_match(type="LOCAL_POSITION_NED", blocking=False)) is not None:
+                while (m := rx.recv_match(type=["LOCAL_POSITION_NED", "ODOMETRY"], blocking=False)) is not None:
                     got.append(m)
-        while (m := rx.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.2)) is not None:
+        while (m := rx.recv_match(type=["LOCAL_POSITION_NED", "ODOMETRY"], blocking=True, timeout=0.2)) is not None:
             got.append(m)
     finally:
         ap.conn.close()
@@ -121,6 +122,16 @@ def _fly_stepped(model: str, seconds: float) -> tuple[MockAutopilot, list]:
 @pytest.mark.parametrize("model", ["none", "px4"])
 def test_mock_reports_truth_plus_model_error_and_keeps_truth(model):
     ap, got = _fly_stepped(model, 6.0)
+    odo = [m for m in got if m.get_type() == "ODOMETRY"]
+    got = [m for m in got if m.get_type() == "LOCAL_POSITION_NED"]
+    # ODOMETRY's position variances as PX4 SIH reports them (its layout: 0, 6, 11) with the estimator error model;
+    # the first entry NaN (unknown) for the exact truth
+    assert odo
+    cov = np.array([[m.pose_covariance[i] for i in (0, 6, 11)] for m in odo])
+    if model == "none":
+        assert np.all(np.isnan(cov[:, 0]))
+    else:
+        np.testing.assert_allclose(cov, 0.29 ** 2, rtol=1e-5)
     rec = ap.record()
     truth_ned = np.column_stack([rec["pos_enu"][:, 1], rec["pos_enu"][:, 0], -rec["pos_enu"][:, 2]])
     assert ap.mode.name == "OFFBOARD" and ap.armed and len(got) > 100

@@ -185,7 +185,10 @@ def test_every_planner_records_its_clearances_and_floor(name) -> None:
     try:
         plan = p.plan(_state((0.0, 0.0, 1.0)), _ref((0, 0, 1.0), (0, 1.0, 1.0), 2.0), [])
         info = plan.info
-        assert info["clearance_m"] == 0.05 and info["floor_m"] == pytest.approx(-0.1)
+        # the budget's fixed part plus its speed terms (rounded up to 1 cm)
+        assert info["clearance_m"] == max(info["clearance_h_m"], info["clearance_v_m"]) >= 0.05
+        assert info["clearance_m"] <= 0.05 + 0.01 + info["clearance_tracking_m"] + info["clearance_latency_m"]
+        assert info["floor_m"] == pytest.approx(-0.1)
         assert info["ground_z_m"] == -0.3
         want = p.config.obstacle_inflation_m if name == "proposed" else p.config.d_min_m
         assert info["optimizer_clearance_m"] == want

@@ -308,9 +308,10 @@ WALL = [Polytope.box((1.5, 0.15, 1.0), (-0.6, 5.0, 1.0), name="wall")]  # sim.wo
 
 def _plans_in_front_of_wall(escape: bool, n: int = 3) -> tuple[ScaleADMMPlanner, list]:
     """Hovering 0.55 m in front of the wall while the reference is already behind it (a blocked vehicle: the
-    same measured state every tick)."""
+    same measured state every tick). The ADMM's inflation is 0.1 m: with the 0.05 m default it finds its own way
+    around this wall, and the escape test needs a local minimum."""
     ref = _straight((0, 0, 1), (0, 10, 1), 5.0)
-    cfg = ScaleADMMConfig(budget_s=10.0, escape=escape, escape_after=3)
+    cfg = ScaleADMMConfig(budget_s=10.0, escape=escape, escape_after=3, obstacle_inflation_m=0.1)
     pl = ScaleADMMPlanner(cfg)
     plans = []
     for k in range(n):

@@ -117,6 +117,7 @@ class VehicleTelemetry:
     vel_enu_mps: np.ndarray = field(default_factory=_nan3)
     quat_wxyz: np.ndarray = field(default_factory=lambda: np.array([math.nan] * 4))
     omega_flu_radps: np.ndarray = field(default_factory=_nan3)
+    pos_sigma_enu_m: np.ndarray = field(default_factory=_nan3)  # from ODOMETRY's covariance; NaN = not reported
     armed: bool = False
     mode: pf.FlightMode = pf.FlightMode.UNKNOWN
     custom_mode: int = 0
@@ -519,7 +520,7 @@ class Commander:
                 self._pos_time = self._att_time = now
                 tel = replace(tel, stamp_s=now, t_boot_s=typed.t_usec * 1e-6, pos_enu_m=typed.pos_enu_m,
                               vel_enu_mps=typed.vel_enu_mps, quat_wxyz=typed.quat_wxyz,
-                              omega_flu_radps=typed.omega_flu_radps)
+                              omega_flu_radps=typed.omega_flu_radps, pos_sigma_enu_m=typed.pos_sigma_enu_m)
             elif isinstance(typed, msgs.ExtendedSysState):
                 tel = replace(tel, landed_state=typed.landed_state)
             elif isinstance(typed, msgs.HomePosition):

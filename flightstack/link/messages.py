@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -77,6 +77,8 @@ class Odometry:
     quat_wxyz: np.ndarray
     omega_flu_radps: np.ndarray
     reset_counter: int
+    # (3,) position standard deviations (m, ENU axes) from pose_covariance's diagonal; NaN = not reported
+    pos_sigma_enu_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
 
 @dataclass(frozen=True)
@@ -226,7 +228,22 @@ def _odometry(m: Any) -> Odometry:
     if child == mavlink.MAV_FRAME_BODY_FRD:
         v = frames.quat_to_rotation_matrix(q_ned) @ v  # body FRD -> world NED
     return Odometry(int(m.time_usec), frames.ned_to_enu(p), frames.ned_to_enu(v),
-                    frames.quat_ned_frd_to_enu_flu(q_ned), frames.frd_to_flu(w), int(m.reset_counter))
+                    frames.quat_ned_frd_to_enu_flu(q_ned), frames.frd_to_flu(w), int(m.reset_counter),
+                    _pose_sigma_enu(m.pose_covariance))
+
+
+def _pose_sigma_enu(cov: Any) -> np.ndarray:
+    """Position standard deviations (ENU axes, m) from ODOMETRY.pose_covariance (the upper triangle of the 6x6 pose
+    covariance, row-major: x, y, z variances at 0, 6, 11; PX4 fills those from its estimator, NaN the rest:
+    src/modules/mavlink/streams/ODOMETRY.hpp). Unknown (NaN first entry, as the message defines it), negative or
+    non-finite variances read as NaN: the position itself is kept."""
+    c = list(cov) if cov is not None else []
+    if len(c) < 12 or not math.isfinite(float(c[0])):
+        return np.full(3, np.nan)
+    var_ned = np.array([float(c[0]), float(c[6]), float(c[11])])
+    ok = np.isfinite(var_ned) & (var_ned >= 0.0) & (var_ned <= MAX_POS_M ** 2)
+    sigma = np.where(ok, np.sqrt(np.where(ok, var_ned, 0.0)), np.nan)
+    return sigma[[1, 0, 2]]  # N, E, D -> E, N, U (standard deviations: no sign)
 
 
 def _extended_sys_state(m: Any) -> ExtendedSysState:

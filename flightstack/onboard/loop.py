@@ -56,13 +56,13 @@ __all__ = ["SUMMARY_SCHEMA", "BusPublishers", "CommandWorker", "OnboardProcess",
 
 
 def make_planner_from_config(name: str, options: dict[str, Any]) -> Any:
-    """The configured planner: ``flightstack.planners.registry.make_planner(name, **options)``."""
-    return make_planner(name, **options)
+    """``registry.make_planner(name, **options)``; the clearance budget's latency = the measured compute time."""
+    planner = make_planner(name, **options)
+    getattr(planner, "set_latency_scale", lambda _s: None)(1.0)
+    return planner
 
 
-def rpy_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
-    """ZYX Euler angles (roll, pitch, yaw) of a body FLU -> world ENU quaternion (w, x, y, z), shape ``(3,)``."""
-    return euler_zyx_from_quat(q)
+rpy_from_quat_wxyz = euler_zyx_from_quat  # ZYX (roll, pitch, yaw) of a body FLU -> world ENU quaternion (w, x, y, z)
 
 
 class OnboardProcess:
@@ -393,9 +393,10 @@ class OnboardProcess:
         if not (np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz))):
             return
         t_state = self.clock.at(tel.stamp_s if math.isfinite(tel.stamp_s) else time.monotonic())
+        sig = getattr(tel, "pos_sigma_enu_m", None)  # ODOMETRY's (non-finite: the planner's configured ones)
         state = VehicleState(t_s=t_state, pos_enu_m=np.array(tel.pos_enu_m, float),
                              vel_enu_mps=np.nan_to_num(np.array(tel.vel_enu_mps, float)),
-                             rpy_rad=rpy_from_quat_wxyz(tel.quat_wxyz))
+                             rpy_rad=rpy_from_quat_wxyz(tel.quat_wxyz), pos_sigma_enu_m=sig)
         # bus (wall) time of the state: other vehicles' plans are placed on our planner time axis by it
         wall_state = time.time() - (time.monotonic() - tel.stamp_s) if math.isfinite(tel.stamp_s) else time.time()
         frozen = freeze_obstacles and self.plan is not None

@@ -16,7 +16,10 @@ Pace: when plans come late (the optimizer stopped at its compute deadline), the 
 proportion: ``pace = max(min_pace, 1 - pace_gain * late)``, ``late`` a running mean (time constant ``pace_tau_s``) of
 the share of late plans; ``tau`` advances at ``pace`` times the real-time rate and the window the planner tracks is
 the reference flown at ``pace`` (positions sampled at ``pace * dt``, velocities times ``pace``). Slow compute makes
-the vehicle slower, so each plan's latency costs less distance.
+the vehicle slower, so each plan's latency costs less distance. A plan rejected under the clearance budget
+(:mod:`~flightstack.planners.clearance`: the faster the plan, the larger its clearance) slows the reference too
+(``note_clearance``): by ``slow_factor`` per rejected plan, not below ``slow_min_pace``, recovering with
+``pace_tau_s`` while plans are accepted; the pace is the lower of the two.
 
 ``lead_s = None`` switches it off (``tau = t``: the paper's time-indexed tracking; no pace).
 """
@@ -50,19 +53,22 @@ class ReferenceGovernor:
     """
 
     def __init__(self, lead_s: float | None = 0.5, search_back_s: float = 2.0, step_s: float = 0.05,
-                 pace_gain: float = 0.0, min_pace: float = 0.5, pace_tau_s: float = 1.0) -> None:
+                 pace_gain: float = 0.0, min_pace: float = 0.5, pace_tau_s: float = 1.0,
+                 slow_factor: float = 1.0, slow_min_pace: float = 1.0) -> None:
         check_optional_nonnegative("ReferenceGovernor.lead_s", lead_s)
         for name, v in (("search_back_s", search_back_s), ("step_s", step_s), ("pace_tau_s", pace_tau_s)):
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ReferenceGovernor.{name}: {v!r}, expected a finite number > 0")
         if isinstance(pace_gain, bool) or not (isinstance(pace_gain, int | float) and 0.0 <= pace_gain < math.inf):
             raise ValueError(f"ReferenceGovernor.pace_gain: {pace_gain!r}, expected a finite number >= 0")
-        if isinstance(min_pace, bool) or not (isinstance(min_pace, int | float) and 0.0 < min_pace <= 1.0):
-            raise ValueError(f"ReferenceGovernor.min_pace: {min_pace!r}, expected a number in (0, 1]")
+        for name, v in (("min_pace", min_pace), ("slow_factor", slow_factor), ("slow_min_pace", slow_min_pace)):
+            if isinstance(v, bool) or not (isinstance(v, int | float) and 0.0 < v <= 1.0):
+                raise ValueError(f"ReferenceGovernor.{name}: {v!r}, expected a number in (0, 1]")
         self.lead_s = None if lead_s is None else float(lead_s)
         self.search_back_s = float(search_back_s)
         self.step_s = float(step_s)
         self.pace_gain, self.min_pace, self.pace_tau_s = float(pace_gain), float(min_pace), float(pace_tau_s)
+        self.slow_factor, self.slow_min_pace = float(slow_factor), float(slow_min_pace)
         self.reset()
 
     def reset(self) -> None:
@@ -73,13 +79,26 @@ class ReferenceGovernor:
         self._ref_id: int | None = None
         self._late = 0.0
         self._late_t: float | None = None
+        self._slow = 1.0
+        self._slow_t: float | None = None
 
     @property
     def pace(self) -> float:
         """The rate at which the reference is flown now (1 = its own speed; lower while plans come late)."""
         if self.lead_s is None:
             return 1.0
-        return max(self.min_pace, 1.0 - self.pace_gain * self._late)
+        return min(max(self.min_pace, 1.0 - self.pace_gain * self._late), self._slow)
+
+    def note_clearance(self, t_s: float, rejected: bool) -> None:
+        """Record whether the plan computed at ``t_s`` was rejected under the clearance budget: a rejected plan
+        slows the reference by ``slow_factor`` (not below ``slow_min_pace``); accepted ones let it recover."""
+        t_s = float(t_s)
+        if rejected:
+            self._slow = max(self.slow_min_pace, self._slow * self.slow_factor)
+        else:
+            dt = 0.1 if self._slow_t is None or t_s <= self._slow_t else t_s - self._slow_t
+            self._slow += (1.0 - self._slow) * (1.0 - math.exp(-dt / self.pace_tau_s))
+        self._slow_t = t_s
 
     def note_plan(self, t_s: float, late: bool) -> None:
         """Record whether the plan computed at time ``t_s`` came late (its optimizer stopped at the deadline)."""

@@ -387,6 +387,8 @@ class SafetyReport:
         floor_margin_m: the smallest height of the lowest body point above the floor over steps ``1..T``
             (:class:`~flightstack.planners.floor.Floor`; inf: no floor tested; negative: below it).
         floor_steps: (T+1,) that margin per step, or None (no floor tested).
+        clearance_waived: the supervisor checked against the true obstacles because the vehicle was already inside
+            its clearance (:meth:`~flightstack.planners.supervisor.SupervisedPlanner.check`).
     """
 
     safe: bool
@@ -397,6 +399,7 @@ class SafetyReport:
     message: str
     floor_margin_m: float = math.inf
     floor_steps: np.ndarray | None = None
+    clearance_waived: bool = False
 
     def first_unsafe_step(self, threshold: float) -> int:
         """The first predicted step (``1..T``) with alpha* below ``threshold`` or below the floor; ``T+1`` when

@@ -40,6 +40,7 @@ from flightstack.planners.base import (
     VehicleState,
     obstacle_snapshot,
 )
+from flightstack.planners.clearance import NO_CLEARANCE, Clearance, ClearanceBudget, grow_polytope
 from flightstack.planners.config_fields import validate_fields
 from flightstack.planners.contingency import CommittedTrajectory
 from flightstack.planners.fallback import FallbackChain
@@ -78,7 +79,24 @@ class SupervisorConfig:
     safety_margin: float = param(0.0, lo=0.0, doc="a plan is accepted when alpha* >= 1 + safety_margin")
     safety_exact_lp: bool = param(True, doc="re-solve the deciding triples of the check with the exact LP")
     safety_lp_band: float = param(0.02, lo=0.0, doc="triples within this of the threshold get the exact LP")
-    safety_inflation_m: float = param(0.0, lo=0.0, unit="m", doc="the check tests the obstacles grown by this")
+    safety_inflation_m: float = param(0.0, lo=0.0, unit="m",
+                                      doc="the clearance budget's fixed part: obstacles grown by at least this")
+    clearance_tracking_a_m: float = param(0.0, lo=0.0, unit="m",
+                                          doc="tracking-error bound a + b |v| + c |acc| (tools/fit_clearance.py): a")
+    clearance_tracking_b_s: float = param(0.002, lo=0.0, unit="s", doc="... b, per m/s of planned speed")
+    clearance_tracking_c_s2: float = param(0.005, lo=0.0, unit="s^2", doc="... c, per m/s^2 of planned acceleration")
+    clearance_estimate_k: float = param(2.0, lo=0.0, doc="the estimate's part: this many position standard "
+                                        "deviations (the autopilot's, else the configured ones)")
+    clearance_estimate_sigma_h_m: float = param(0.0, lo=0.0, unit="m",
+                                                doc="horizontal position standard deviation when the state has none")
+    clearance_estimate_sigma_v_m: float = param(0.0, lo=0.0, unit="m",
+                                                doc="vertical position standard deviation when the state has none")
+    clearance_latency_gain: float = param(0.2, lo=0.0, doc="the latency part: this x expected plan latency x speed")
+    clearance_min_pace: float = param(0.4, lo=0.0, lo_open=True, hi=1.0,
+                                      doc="a plan rejected under the clearance slows the reference, not below this")
+    clearance_slow_factor: float = param(0.8, lo=0.0, lo_open=True, hi=1.0,
+                                         doc="... by this factor per rejected plan (recovering with "
+                                             "reference_pace_tau_s while plans are accepted)")
     safety_substeps: int = param(2, lo=1, doc="poses checked per step (interpolated between samples; 1 = samples)")
     ground_z_m: float | None = param(0.0, unit="m",
                                      doc="the ground's height in the planner's frame (onboard: the takeoff "
@@ -113,18 +131,31 @@ class SupervisorConfig:
 
 @dataclass
 class Scene:
-    """The selected obstacles of one call: ``obstacles`` (as they are at ``t0_s``), their ``keys``, ``movers``
-    (per obstacle its motion, None = static), ``pack`` (padded arrays; with moving obstacles ``pack.trans (T, M, 3)``
-    holds their translations at the predicted steps t = 1..T) and ``check_pack`` (the obstacles the exact check
-    tests when they are grown by ``safety_inflation_m``, else None)."""
+    """The selected obstacles of one call: ``obstacles`` (as they are at ``t0_s``, grown by the call's
+    ``clearance``: what the optimizer plans around and the exact check tests), their ``keys``, ``movers`` (per
+    obstacle its motion, None = static), ``pack`` (padded arrays of ``obstacles``; with moving obstacles ``pack.trans
+    (T, M, 3)`` holds their translations at the predicted steps t = 1..T), ``true_obstacles`` (not grown) and
+    ``faces`` (the padding)."""
 
     obstacles: list[Polytope]
     keys: tuple[str, ...]
     movers: tuple[MovingObstacle | None, ...]
     t0_s: float
     pack: ObstaclePack
-    check_pack: ObstaclePack | None = None
     selection: ObstacleSelection | None = None
+    clearance: Clearance = NO_CLEARANCE
+    true_obstacles: list[Polytope] | None = None
+    faces: int = 6
+    _true_pack: ObstaclePack | None = None
+
+    @property
+    def true_pack(self) -> ObstaclePack:
+        """The obstacles not grown (static arrays), built on first use."""
+        if self.true_obstacles is None:
+            return self.pack
+        if self._true_pack is None:
+            self._true_pack = ObstaclePack.from_obstacles(self.true_obstacles, self.faces)
+        return self._true_pack
 
     @property
     def M(self) -> int:
@@ -146,16 +177,17 @@ class Scene:
 def make_scene(chosen: list[Polytope], movers: list[MovingObstacle | None] | None, t0_s: float, dt_s: float,
                horizon: int, obstacle_faces: int, keys: tuple[str, ...] | None = None,
                selection: ObstacleSelection | None = None,
-               grow: Callable[[Polytope], Polytope] | None = None) -> Scene:
+               grow: Callable[[Polytope], Polytope] | None = None, clearance: Clearance = NO_CLEARANCE) -> Scene:
     """A :class:`Scene` of the obstacles ``chosen`` (as they are at ``t0_s``; ``movers[j]`` obstacle j's motion,
     None = static) padded to ``obstacle_faces``; with moving obstacles the pack holds their translations at the
-    ``horizon`` predicted steps of ``dt_s``; ``grow(obstacle)``: the obstacles the exact check tests instead."""
-    pack = ObstaclePack.from_obstacles(chosen, obstacle_faces)
-    check_pack = None
-    if grow is not None and chosen:
-        check_pack = ObstaclePack.from_obstacles([grow(o) for o in chosen], obstacle_faces)
-    scene = Scene(list(chosen), tuple(keys) if keys is not None else tuple(o.name for o in chosen),
-                  tuple(movers) if movers is not None else (), float(t0_s), pack, check_pack, selection)
+    ``horizon`` predicted steps of ``dt_s``; ``grow(obstacle)``: the obstacle grown by ``clearance`` (what the
+    optimizer and the check see)."""
+    grown = [grow(o) for o in chosen] if grow is not None else list(chosen)
+    pack = ObstaclePack.from_obstacles(grown, obstacle_faces)
+    scene = Scene(grown, tuple(keys) if keys is not None else tuple(o.name for o in chosen),
+                  tuple(movers) if movers is not None else (), float(t0_s), pack, selection,
+                  clearance if grow is not None else NO_CLEARANCE, list(chosen) if grow is not None else None,
+                  obstacle_faces)
     tr = scene.translations(t0_s + dt_s * np.arange(1, horizon + 1))
     if tr is not None:
         scene.pack = pack.with_translations(tr)
@@ -239,7 +271,17 @@ class SupervisedPlanner:
         self._rebuild = rebuild
         sc = self.supervisor_config
         self.governor = ReferenceGovernor(sc.reference_lead_s, pace_gain=sc.reference_pace_gain,
-                                          min_pace=sc.reference_min_pace, pace_tau_s=sc.reference_pace_tau_s)
+                                          min_pace=sc.reference_min_pace, pace_tau_s=sc.reference_pace_tau_s,
+                                          slow_factor=sc.clearance_slow_factor, slow_min_pace=sc.clearance_min_pace)
+        self.budget = ClearanceBudget(sc.safety_inflation_m, sc.clearance_tracking_a_m, sc.clearance_tracking_b_s,
+                                      sc.clearance_tracking_c_s2, sc.clearance_estimate_k,
+                                      sc.clearance_estimate_sigma_h_m, sc.clearance_estimate_sigma_v_m,
+                                      sc.clearance_latency_gain)
+        # expected plan latency = this x the measured call time: 0 (deterministic) until set (onboard: 1, lockstep:
+        # the compute_scale)
+        self.latency_scale = 0.0
+        self._call_s: float | None = None
+        self.last_clearance: Clearance = NO_CLEARANCE
         self.parts_pack = getattr(optimizer, "parts_pack", None) or PartsPack.from_parts(list(optimizer.parts))
         self.floor = self._make_floor(sc)
         self.fallback = FallbackChain(optimizer.model, optimizer.horizon, optimizer.dt_s, sc, self._timed_check)
@@ -247,7 +289,7 @@ class SupervisedPlanner:
         self._warm: Any = None
         self._last_plan: Plan | None = None
         self._committed: CommittedTrajectory | None = None
-        self._grown_cache: dict[int, tuple[Polytope, float, Polytope]] = {}
+        self._grown_cache: dict[tuple[int, float, float], tuple[Polytope, Polytope]] = {}
         self._check_s: float | None = None
         self._check_total_s = 0.0
 
@@ -276,6 +318,8 @@ class SupervisedPlanner:
         self.fallback.reset()
         self.governor.reset()
         self.last_safety = None
+        self._call_s = None
+        self.last_clearance = NO_CLEARANCE
         self.optimizer.reset()
 
     def with_config(self, **changes: Any) -> SupervisedPlanner:
@@ -294,8 +338,10 @@ class SupervisedPlanner:
         s0 = np.asarray(state.as_vector(), dtype=float)
         if s0.shape != (STATE_DIM,) or not np.all(np.isfinite(s0)):
             raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
-        scene = self.scene(obstacles, s0, state.t_s)
         s_ref = self._reference(reference, state.t_s, s0)
+        clearance = self.clearance_for(s0, s_ref, state, obstacles)
+        self.last_clearance = clearance
+        scene = self.scene(obstacles, s0, state.t_s, clearance)
         self._check_total_s = 0.0
         budget = getattr(opt.config, "budget_s", None)
         deadline = t_start + (float(budget) if budget is not None else math.inf)
@@ -308,6 +354,7 @@ class SupervisedPlanner:
         self.governor.note_plan(state.t_s, cand.status == PlanStatus.DEADLINE)  # late plans slow the reference
         states, inputs, status, report = cand.states, cand.inputs, cand.status, cand.report
         full: tuple[np.ndarray, np.ndarray] | None = None
+        rejected = False  # the optimizer's plan was unsafe under the clearance
         message = ""
         if self.bare:
             if report is None and (scene.M or self.floor is not None):
@@ -321,7 +368,10 @@ class SupervisedPlanner:
                 if report is None:
                     report = self._timed_check(states, scene)
                 if not report.safe:
-                    message = f"{cand.label} unsafe {cand.summary}: {report.message}"
+                    under = "" if clearance.zero else (
+                        f" under clearance {clearance.horizontal_m:.2f}/{clearance.vertical_m:.2f} m (h/v)")
+                    message = f"{cand.label} unsafe {cand.summary}{under}: {report.message}"
+                    rejected = True
             if message:
                 states, inputs, status, report, fb_msg, full = self.fallback.choose(
                     s0, state.t_s, scene, self._last_plan, self._committed)
@@ -331,11 +381,16 @@ class SupervisedPlanner:
                 message = f"{cand.message}; {report.message}{cand.note}"
                 full = (states, inputs)
             self._warm = cand.warm
+            if clearance.speed_mps > 0 and not clearance.zero:  # the faster, the larger the clearance: slow down
+                self.governor.note_clearance(state.t_s, rejected)
             if full is not None:  # else (the previous plan's remainder was sent) the committed one stays
                 self._committed = CommittedTrajectory(state.t_s, opt.dt_s, full[0], full[1])
         self.last_safety = report
         t_safety = self._check_total_s  # every exact check of the call (the optimizer's, the fallback's)
         total = time.perf_counter() - t_start
+        # expected call time: up at once, down slowly
+        self._call_s = total if self._call_s is None else (
+            0.5 * (self._call_s + total) if total > self._call_s else 0.9 * self._call_s + 0.1 * total)
         tm = dict(cand.timings_s)
         solver_s = sum(v for k, v in tm.items() if k in ("dual", "state", "multiplier"))
         tm.update({"safety": t_safety, "setup": t_setup,
@@ -354,7 +409,7 @@ class SupervisedPlanner:
         info["reference_pace"] = self.governor.pace
         info["supervision"] = sc.supervision
         info["plan_source"] = "fallback" if "; fallback: " in message else "optimizer"  # what the vehicle flies
-        info.update(self._clearance_info(report))
+        info.update(self._clearance_info(report, clearance))
         plan = Plan(
             t0_s=state.t_s, dt_s=opt.dt_s, states=states, inputs=inputs, status=status,
             iterations=cand.iterations, residuals=dict(cand.residuals), timings_s=tm, n_lcps=cand.n_lcps,
@@ -394,13 +449,13 @@ class SupervisedPlanner:
         self.floor = self._make_floor(self.supervisor_config)
         self.fallback.config = self.supervisor_config
 
-    def _clearance_info(self, report: SafetyReport | None) -> dict[str, Any]:
-        """What the plan was accepted with: ``clearance_m`` (the exact check's obstacle growth,
-        ``safety_inflation_m``), ``optimizer_clearance_m`` (the optimizer's own obstacle inflation or minimum
-        distance), ``floor_m`` (the floor's height: ground + clearance; None = no floor), ``ground_z_m`` and
-        ``floor_margin_m`` (the lowest body point's smallest height above the floor along the plan; None = no
-        floor)."""
-        sc = self.supervisor_config
+    def _clearance_info(self, report: SafetyReport | None, clearance: Clearance) -> dict[str, Any]:
+        """What the plan was accepted with: ``clearance_m`` (the larger of the horizontal and vertical clearance
+        the exact check tested; 0 where the vehicle was already inside it and the plan was checked against the true
+        obstacles), the budget's terms (:meth:`~flightstack.planners.clearance.Clearance.info`),
+        ``optimizer_clearance_m`` (the optimizer's own obstacle inflation or minimum distance, on top), ``floor_m``
+        (the floor's height: ground + clearance; None = no floor), ``ground_z_m`` and ``floor_margin_m`` (the lowest
+        body point's smallest height above the floor along the plan; None = no floor)."""
         cfg = self.optimizer.config
         own = getattr(cfg, "obstacle_inflation_m", None)
         if own is None:
@@ -409,71 +464,117 @@ class SupervisedPlanner:
         margin = None
         if fl is not None and report is not None and report.floor_steps is not None:
             margin = float(report.floor_margin_m)
-        return {"clearance_m": float(sc.safety_inflation_m), "optimizer_clearance_m": float(own),
-                "floor_m": None if fl is None else fl.level_m, "ground_z_m": None if fl is None else fl.ground_z_m,
-                "floor_margin_m": margin}
+        tested = 0.0 if report is not None and report.clearance_waived else max(clearance.horizontal_m,
+                                                                                 clearance.vertical_m)
+        out: dict[str, Any] = {"clearance_m": tested, "optimizer_clearance_m": float(own),
+                               "floor_m": None if fl is None else fl.level_m,
+                               "ground_z_m": None if fl is None else fl.ground_z_m, "floor_margin_m": margin}
+        out.update(clearance.info())
+        return out
+
+    def set_latency_scale(self, scale: float) -> None:
+        """The plan's expected latency is ``scale`` x the measured call time (the lockstep simulation's
+        compute_scale; onboard 1). Raises ``ValueError`` for a negative or non-finite scale."""
+        if isinstance(scale, bool) or not (isinstance(scale, int | float) and 0.0 <= scale < math.inf):
+            raise ValueError(f"latency_scale: {scale!r}, expected a finite number >= 0")
+        self.latency_scale = float(scale)
+
+    def clearance_for(self, s0: np.ndarray, s_ref: np.ndarray, state: VehicleState,
+                      obstacles: list[Polytope | MovingObstacle] | None = None) -> Clearance:
+        """The clearance budget of a plan from ``s0 (9,)`` along ``s_ref (T+1, 9)``
+        (:meth:`~flightstack.planners.clearance.ClearanceBudget.for_plan`; latency ``latency_scale`` x the expected
+        call time, the state's ``pos_sigma_enu_m``, the fastest moving obstacle)."""
+        mover = 0.0
+        for o in obstacles or ():
+            if isinstance(o, MovingObstacle) and not o.is_static:
+                d = o.translation_at(state.t_s + self.dt_s) - o.translation_at(state.t_s)
+                mover = max(mover, float(np.linalg.norm(d)) / self.dt_s)
+        prev = self._last_plan
+        return self.budget.for_plan(s0, s_ref, None if prev is None else prev.states, self.dt_s,
+                                    self.latency_scale * (self._call_s or 0.0), state.pos_sigma_enu_m, mover)
 
     # ------------------------------------------------------------------ obstacles and the exact check
-    def scene(self, obstacles: list[Polytope | MovingObstacle], s0: np.ndarray, t_s: float) -> Scene:
-        """Select and pack the obstacles of a call at the state ``s0 (9,)`` and time ``t_s``: moving obstacles are
-        selected (and named) by where they are at ``t_s``; the optimizer and the check see them where they are at
-        every predicted step."""
+    def scene(self, obstacles: list[Polytope | MovingObstacle], s0: np.ndarray, t_s: float,
+              clearance: Clearance = NO_CLEARANCE) -> Scene:
+        """Select and pack the obstacles of a call at the state ``s0 (9,)`` and time ``t_s``, grown by
+        ``clearance``: moving obstacles are selected (and named) by where they are at ``t_s``; the optimizer and the
+        check see them where they are at every predicted step."""
         sc = self.supervisor_config
         snaps = [obstacle_snapshot(o, t_s) for o in obstacles]
         sel = select_obstacles(snaps, s0[0:3], sc.sensing_box_m, sc.max_obstacles)
         chosen = [snaps[j] for j in sel.indices]
         movers = [o if isinstance(o, MovingObstacle) and not o.is_static else None for o in obstacles]
-        return self.scene_of(chosen, [movers[j] for j in sel.indices], t_s, sel.keys, sel)
+        return self.scene_of(chosen, [movers[j] for j in sel.indices], t_s, sel.keys, sel, clearance)
 
     def scene_of(self, chosen: list[Polytope], movers: list[MovingObstacle | None] | None = None, t0_s: float = 0.0,
-                 keys: tuple[str, ...] | None = None, selection: ObstacleSelection | None = None) -> Scene:
+                 keys: tuple[str, ...] | None = None, selection: ObstacleSelection | None = None,
+                 clearance: Clearance = NO_CLEARANCE) -> Scene:
         """A :class:`Scene` of the obstacles ``chosen`` (as they are at ``t0_s``; ``movers[j]`` obstacle j's motion,
-        None = static)."""
+        None = static), grown by ``clearance``."""
         sc = self.supervisor_config
-        grow = (lambda o: self._grown(o, sc.safety_inflation_m)) if sc.safety_inflation_m > 0 else None
-        return make_scene(chosen, movers, t0_s, self.dt_s, self.horizon, sc.obstacle_faces, keys, selection, grow)
+        h, v = clearance.horizontal_m, clearance.vertical_m
+        grow = None if clearance.zero else (lambda o: self._grown(o, h, v))
+        return make_scene(chosen, movers, t0_s, self.dt_s, self.horizon, sc.obstacle_faces, keys, selection, grow,
+                          clearance)
 
     def _reference(self, reference: Reference, t0_s: float, s0: np.ndarray) -> np.ndarray:
         """The reference window ``(T+1, 9)`` from the governed reference time, yaw unwrapped near ``s0``'s."""
         return reference_window(reference, t0_s, self.dt_s, self.horizon + 1, float(s0[YAW]), self.governor,
                                 s0[0:3])
 
-    def _grown(self, obstacle: Polytope, delta_m: float) -> Polytope:
-        """``obstacle`` with every face pushed out by ``delta_m`` (cached per obstacle object)."""
-        key = id(obstacle)
+    def _grown(self, obstacle: Polytope, horizontal_m: float, vertical_m: float) -> Polytope:
+        """``obstacle`` grown by the clearance ellipsoid (cached per obstacle object and clearance)."""
+        key = (id(obstacle), horizontal_m, vertical_m)
         hit = self._grown_cache.get(key)
-        if hit is not None and hit[0] is obstacle and hit[1] == delta_m:
-            return hit[2]
-        grown = Polytope(obstacle.A, obstacle.b + delta_m, name=obstacle.name)
+        if hit is not None and hit[0] is obstacle:
+            return hit[1]
+        grown = grow_polytope(obstacle, horizontal_m, vertical_m)
         if len(self._grown_cache) > 4096:
             self._grown_cache.clear()
-        self._grown_cache[key] = (obstacle, delta_m, grown)
+        self._grown_cache[key] = (obstacle, grown)
         return grown
 
     def check(self, states: np.ndarray, scene: Scene, t_offset_steps: int = 0) -> SafetyReport:
-        """The exact safety check of ``states`` (the first one ``t_offset_steps`` steps after the state time); an
-        error inside it counts as unsafe (reported, never raised)."""
+        """The exact safety check of ``states`` (the first one ``t_offset_steps`` steps after the state time) against
+        the scene's obstacles grown by its clearance; where the first pose (the vehicle now) is already inside the
+        clearance, a plan that fails it is checked against the true obstacles instead (``clearance_waived``: the
+        vehicle may move on, never closer than the old acceptance rule allows). An error inside it counts as unsafe
+        (reported, never raised)."""
         sc = self.supervisor_config
         try:
-            n_t, sub = states.shape[0], sc.safety_substeps
-            # moving obstacles: where they are at every checked pose (samples and sub-steps, as check_trajectory
-            # interpolates the poses)
-            tr = scene.translations(scene.t0_s + self.dt_s * (t_offset_steps + np.arange((n_t - 1) * sub + 1) / sub))
-            pack = (scene.check_pack or scene.pack).with_translations(None)
-            rep = check_trajectory(
-                self.parts_pack, pack, self.model, states, sc.safety_margin,
-                lp_band=sc.safety_lp_band, exact_lp=sc.safety_exact_lp, substeps=sub, translations=tr,
-            )
-            if self.floor is None or not np.all(np.isfinite(states)):
-                return rep
-            fl = self.floor.check(states, self.dt_s, sub)
-            msg = rep.message if fl.safe else f"{fl.message}; {rep.message}"
-            return replace(rep, safe=rep.safe and fl.safe, message=msg, floor_margin_m=fl.margin_m,
-                           floor_steps=fl.margin_steps)
+            rep = self._check_against(states, scene, scene.pack, t_offset_steps)
+            if not rep.safe and not scene.clearance.zero and rep.alpha_steps.shape[0] and \
+                    rep.alpha_steps[0] < 1.0 + sc.safety_margin and np.all(np.isfinite(states)):
+                true = self._check_against(states, scene, scene.true_pack, t_offset_steps)
+                if true.safe:
+                    c = scene.clearance
+                    return replace(true, clearance_waived=True, message=(
+                        f"clearance {c.horizontal_m:.2f}/{c.vertical_m:.2f} m (h/v) not met where the vehicle is now:"
+                        f" checked against the true obstacles; {true.message}"))
+            return rep
         except (ValueError, RuntimeError, FloatingPointError) as exc:
             logger.exception("%s: safety check failed", self.name)
             n = states.shape[0]
             return SafetyReport(False, -math.inf, np.full(n, -math.inf), 0, None, f"safety check failed: {exc}")
+
+    def _check_against(self, states: np.ndarray, scene: Scene, pack: ObstaclePack, t_offset_steps: int) -> SafetyReport:
+        """:func:`check_trajectory` of ``states`` against ``pack`` (moving obstacles where they are at every checked
+        pose) and the floor."""
+        sc = self.supervisor_config
+        n_t, sub = states.shape[0], sc.safety_substeps
+        # moving obstacles: where they are at every checked pose (samples and sub-steps, as check_trajectory
+        # interpolates the poses)
+        tr = scene.translations(scene.t0_s + self.dt_s * (t_offset_steps + np.arange((n_t - 1) * sub + 1) / sub))
+        rep = check_trajectory(
+            self.parts_pack, pack.with_translations(None), self.model, states, sc.safety_margin,
+            lp_band=sc.safety_lp_band, exact_lp=sc.safety_exact_lp, substeps=sub, translations=tr,
+        )
+        if self.floor is None or not np.all(np.isfinite(states)):
+            return rep
+        fl = self.floor.check(states, self.dt_s, sub)
+        msg = rep.message if fl.safe else f"{fl.message}; {rep.message}"
+        return replace(rep, safe=rep.safe and fl.safe, message=msg, floor_margin_m=fl.margin_m,
+                       floor_steps=fl.margin_steps)
 
     def check_time_s(self) -> float:
         """Expected duration of one exact safety check (running mean of the measured ones)."""

@@ -1,0 +1,116 @@
+"""The clearance budget (issue 18): how far a plan must stay from the obstacles because the vehicle is not where the
+plan is.
+
+Per plan, horizontally and vertically (metres):
+
+    clearance = base + tracking + estimate + latency
+    tracking  = a + b |v| + c |acc|          (a tracking-error bound, fitted by tools/fit_clearance.py)
+    estimate  = k sigma                      (the autopilot's position standard deviation, per axis; configured
+                                              where it sends none)
+    latency   = gain * expected latency * (|v| + the fastest moving obstacle's speed)
+
+``|v|`` is the speed the plan is asked to fly (the larger of the measured speed and the governed reference's),
+``|acc|`` the previous plan's largest acceleration. Obstacles are grown by the clearance ellipsoid (horizontal
+semi-axis ``h``, vertical ``v``): face ``i`` moves out by its support ``sqrt(h^2 (n_x^2 + n_y^2) + v^2 n_z^2)``,
+which contains the Minkowski sum of the obstacle and that ellipsoid. The optimizer plans around the grown
+obstacles and the exact check tests them, so an accepted plan keeps the clearance at every checked pose.
+
+Values are rounded UP to ``resolution_m`` so that the grown shapes (their vertices) can be cached.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightstack.geometry import Polytope
+
+__all__ = ["Clearance", "ClearanceBudget", "grow_polytope"]
+
+
+@dataclass(frozen=True)
+class Clearance:
+    """One plan's clearance: ``horizontal_m`` / ``vertical_m`` (rounded up) and the terms they came from."""
+
+    horizontal_m: float
+    vertical_m: float
+    tracking_m: float = 0.0
+    estimate_h_m: float = 0.0
+    estimate_v_m: float = 0.0
+    latency_m: float = 0.0
+    speed_mps: float = 0.0
+
+    @property
+    def zero(self) -> bool:
+        return self.horizontal_m <= 0.0 and self.vertical_m <= 0.0
+
+    def info(self) -> dict[str, float]:
+        """The plan record's fields."""
+        return {"clearance_h_m": self.horizontal_m, "clearance_v_m": self.vertical_m,
+                "clearance_tracking_m": round(self.tracking_m, 4),
+                "clearance_estimate_h_m": round(self.estimate_h_m, 4),
+                "clearance_estimate_v_m": round(self.estimate_v_m, 4),
+                "clearance_latency_m": round(self.latency_m, 4), "clearance_speed_mps": round(self.speed_mps, 3)}
+
+
+NO_CLEARANCE = Clearance(0.0, 0.0)
+
+
+def _up(x: float, res: float) -> float:
+    return 0.0 if x <= 0.0 else round(math.ceil(x / res - 1e-9) * res, 6)
+
+
+@dataclass(frozen=True)
+class ClearanceBudget:
+    """The budget's coefficients (module docstring). ``base_m``: a fixed part (the old ``safety_inflation_m``)."""
+
+    base_m: float = 0.0
+    tracking_a_m: float = 0.0
+    tracking_b_s: float = 0.0
+    tracking_c_s2: float = 0.0
+    estimate_k: float = 2.0
+    estimate_sigma_h_m: float = 0.0
+    estimate_sigma_v_m: float = 0.0
+    latency_gain: float = 0.0
+    resolution_m: float = 0.01
+
+    def of(self, speed_mps: float, accel_mps2: float = 0.0, latency_s: float = 0.0,
+           sigma_enu_m: np.ndarray | None = None, mover_speed_mps: float = 0.0) -> Clearance:
+        """The clearance for a plan at ``speed_mps`` with ``accel_mps2``, expected ``latency_s``, the estimate's
+        standard deviations ``sigma_enu_m (3,)`` (None or non-finite: the configured ones) and the fastest moving
+        obstacle's ``mover_speed_mps`` (it moves during the latency too)."""
+        v, acc, lat, mv = (max(0.0, float(x)) if math.isfinite(x) else 0.0
+                           for x in (speed_mps, accel_mps2, latency_s, mover_speed_mps))
+        sh, sv = self.estimate_sigma_h_m, self.estimate_sigma_v_m
+        if sigma_enu_m is not None:
+            s = np.asarray(sigma_enu_m, dtype=float).reshape(-1)
+            if s.shape == (3,) and np.all(np.isfinite(s)) and np.all(s >= 0):
+                sh, sv = float(max(s[0], s[1])), float(s[2])
+        track = self.tracking_a_m + self.tracking_b_s * v + self.tracking_c_s2 * acc
+        lat_m = self.latency_gain * lat * (v + mv)
+        eh, ev = self.estimate_k * sh, self.estimate_k * sv
+        res = self.resolution_m
+        return Clearance(_up(self.base_m + track + lat_m + eh, res), _up(self.base_m + track + lat_m + ev, res),
+                         track, eh, ev, lat_m, v)
+
+
+    def for_plan(self, s0: np.ndarray, s_ref: np.ndarray, prev_states: np.ndarray | None, dt_s: float,
+                 latency_s: float, sigma_enu_m: np.ndarray | None, mover_speed_mps: float = 0.0) -> Clearance:
+        """The clearance of a plan from ``s0 (9,)`` along the reference window ``s_ref (T+1, 9)``: speed the larger
+        of the measured and the reference's, acceleration the largest of the previous plan's ``prev_states (K, 9)``
+        (steps of ``dt_s``; None: 0)."""
+        speed = max(float(np.linalg.norm(s0[3:6])), float(np.max(np.linalg.norm(s_ref[:, 3:6], axis=1))))
+        acc = 0.0
+        if prev_states is not None and prev_states.shape[0] > 1:
+            acc = float(np.max(np.linalg.norm(np.diff(prev_states[:, 3:6], axis=0), axis=1))) / dt_s
+        return self.of(speed, acc, latency_s, sigma_enu_m, mover_speed_mps)
+
+
+def grow_polytope(obstacle: Polytope, horizontal_m: float, vertical_m: float) -> Polytope:
+    """``obstacle`` with face ``i`` pushed out by ``sqrt(h^2 (n_x^2 + n_y^2) + v^2 n_z^2)`` (unit normals ``n``): it
+    contains the Minkowski sum of the obstacle and the ellipsoid of semi-axes (h, h, v)."""
+    A = np.asarray(obstacle.A)
+    grow = np.sqrt(horizontal_m ** 2 * (A[:, 0] ** 2 + A[:, 1] ** 2) + vertical_m ** 2 * A[:, 2] ** 2)
+    return Polytope._trusted(np.array(A), np.asarray(obstacle.b) + grow, np.asarray(obstacle.center), obstacle.name)
