@@ -31,7 +31,7 @@ import traceback
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -40,6 +40,7 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "METHODS",
     "BenchError",
+    "TrialRunner",
     "load_results",
     "run_benchmark",
     "run_trial",
@@ -142,8 +143,26 @@ def run_trial(
     return rec
 
 
-def _run_trial_kw(kw: dict[str, Any]) -> dict[str, Any]:
+def run_trial_kw(kw: dict[str, Any]) -> dict[str, Any]:
+    """:func:`run_trial` with its keyword arguments as one dict (the unit a worker process or Ray task runs)."""
     return run_trial(**kw)
+
+
+def died_record(kw: dict[str, Any], exc: BaseException) -> dict[str, Any]:
+    """The error record of a trial (``kw``: its :func:`run_trial` arguments) whose worker died."""
+    return {"seed": kw["seed"], "method": kw["method"], "scenario": kw["scenario"], "outcome": "error",
+            "success": False, "collision": False, "reached_goal": False, "timeout": False,
+            "error": f"worker died: {type(exc).__name__}: {exc}"}
+
+
+class TrialRunner(Protocol):
+    """Runs trials somewhere other than this machine's process pool (:class:`sim.bench_ray.RayRunner`)."""
+
+    threads_per_trial: int
+
+    def record(self) -> dict[str, Any]: ...
+
+    def run(self, jobs: Sequence[dict[str, Any]], finish: Callable[[dict[str, Any]], None]) -> None: ...
 
 
 # ------------------------------------------------------------------------------------------ results
@@ -208,11 +227,13 @@ def run_benchmark(
     progress: bool = True,
     on_record: Callable[[dict[str, Any]], None] | None = None,
     cpu_hog: int = 0,
+    runner: TrialRunner | None = None,
 ) -> list[dict[str, Any]]:
     """Run the trials not yet in ``out_dir/results.jsonl`` and return all records (old + new).
 
     ``cpu_hog`` N > 0: N real busy processes (:class:`sim.cpu_hog.CpuHog`) spin for the whole run; their pids, held
-    time and CPU seconds go into ``run.json`` under ``cpu_hog``.
+    time and CPU seconds go into ``run.json`` under ``cpu_hog``. ``runner``: run the trials there instead of in
+    ``workers`` local processes (e.g. :class:`sim.bench_ray.RayRunner`; ``workers`` is then not used).
 
     Raises:
         BenchError: unknown method, bad compute_scale / workers / cpu_hog, or an existing results file without
@@ -251,13 +272,13 @@ def run_benchmark(
         path.write_text("".join(json.dumps(r) + "\n" for r in kept))
     todo = [(s, m) for s in seeds for m in methods if (s, m) not in done]
     ncpu = os.cpu_count() or 1
-    if workers > 1 and compute_scale > 0:
+    if runner is None and workers > 1 and compute_scale > 0:
         msg = (f"bench: {workers} parallel workers on {ncpu} CPU cores: trials share the CPU, which inflates the "
                "measured compute latency" + (" (strongly on this small machine)" if ncpu <= 4 else ""))
         logger.warning(msg)
         if progress:
             sys.stderr.write(msg + "\n")
-    threads = max(1, ncpu // workers) if workers > 1 else None
+    threads = runner.threads_per_trial if runner else max(1, ncpu // workers) if workers > 1 else None
     opts = planner_options or {}
     prev_run = out / "run.json"
     if resume and prev_run.exists():
@@ -266,9 +287,10 @@ def run_benchmark(
             raise BenchError(f"planner_options: {opts!r}, but the run in {out} used {before!r}; resume with the "
                              "same options or use a new folder")
     cfg = {"schema": "flightstack.bench_run/1", "scenario": scenario, "methods": methods, "seeds": seeds,
-           "compute_scale": compute_scale, "max_time_s": max_time_s, "workers": workers,
+           "compute_scale": compute_scale, "max_time_s": max_time_s, "workers": None if runner else workers,
            "threads_per_trial": threads, "planner_options": opts, "save_trajectories": save_trajectories,
-           "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "cpu_hog": None}
+           "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "cpu_hog": None,
+           "runner": runner.record() if runner else {"kind": "local"}}
     hog = CpuHog(cpu_hog) if cpu_hog else None
     if hog is not None:
         cfg["cpu_hog"] = hog.start().record()
@@ -301,23 +323,23 @@ def run_benchmark(
             bar.update(1)
 
     try:
-        if workers == 1:
+        if runner is not None:
+            runner.run([kwargs(s, m) for s, m in todo], finish)
+        elif workers == 1:
             for s, m in todo:
                 finish(run_trial(**kwargs(s, m)))
         else:
             with ProcessPoolExecutor(max_workers=workers) as ex:
-                pending = {ex.submit(_run_trial_kw, kwargs(s, m)): (s, m) for s, m in todo}
+                pending = {ex.submit(run_trial_kw, kwargs(s, m)): kwargs(s, m) for s, m in todo}
                 while pending:
                     fin, _ = wait(pending, return_when=FIRST_COMPLETED)
                     for f in fin:
-                        s, m = pending.pop(f)
+                        kw = pending.pop(f)
                         try:
                             finish(f.result())
                         except Exception as exc:  # a worker died (killed, out of memory)
-                            logger.error("bench: worker for %s seed %d died: %s", m, s, exc)
-                            finish({"seed": s, "method": m, "scenario": scenario, "outcome": "error",
-                                    "success": False, "collision": False, "reached_goal": False, "timeout": False,
-                                    "error": f"worker died: {type(exc).__name__}: {exc}"})
+                            logger.error("bench: worker for %s seed %d died: %s", kw["method"], kw["seed"], exc)
+                            finish(died_record(kw, exc))
     finally:
         if bar is not None:
             bar.close()
@@ -443,6 +465,14 @@ def recheck_saved(out_dir: str | Path, records: Sequence[dict[str, Any]]) -> dic
     return {"checked": checked, "agree": agree, "disagree": disagree}
 
 
+def _where(run: dict[str, Any]) -> str:
+    """Where a run's trials ran, for ``table.md``: the local workers or the Ray cluster."""
+    r = run.get("runner") or {}
+    if r.get("kind") == "ray":
+        return f"Ray at {r.get('address')} ({r.get('num_cpus_per_task')} CPU per trial)"
+    return f"workers {run.get('workers', '?')}"
+
+
 def write_outputs(out_dir: str | Path, methods: Sequence[str] | None = None, note: str = "",
                   recheck: bool = True) -> dict[str, Any]:
     """Write ``summary.json`` and ``table.md`` from ``results.jsonl`` (with ``recheck``, saved trajectories are
@@ -463,8 +493,7 @@ def write_outputs(out_dir: str | Path, methods: Sequence[str] | None = None, not
     rc_line = (f"Collision truth re-checked from the saved trajectories: {rc['agree']} of {rc['checked']} trials "
                "agree.\n\n") if rc else ""
     head = (f"Scenario `{run.get('scenario', '?')}`, compute_scale {run.get('compute_scale', '?')}, "
-            f"{len(summary['common_seeds'])} seeds run by every method (only those are counted), workers "
-            f"{run.get('workers', '?')}, "
+            f"{len(summary['common_seeds'])} seeds run by every method (only those are counted), {_where(run)}, "
             f"machine: {summary['machine'].get('cpu_model') or '?'} ({summary['machine'].get('cpu_count')} cores).\n\n")
     (out / "table.md").write_text(head + rc_line + table_markdown(summary) + ("\n" + note + "\n" if note else ""))
     return summary

@@ -3,12 +3,15 @@
 Example::
 
     flightstack bench paper --trials 100 --methods proposed,obca,rda --compute-scale 1 --out runs/paper \\
-        [--workers W] [--resume] [--save-trajectories] [--cpu-hog N] [--planner-option rda.penalties=paper]
+        [--workers W] [--resume] [--save-trajectories] [--cpu-hog N] [--planner-option rda.penalties=paper] \
+        [--ray ADDRESS [--threads-per-trial T]]
 
 Seeds ``--first-seed .. --first-seed + trials - 1``, the same for every method. Per-trial JSON lines are appended
 to ``OUT/results.jsonl`` as trials finish (``--resume`` skips the (seed, method) pairs already there), then
 ``summary.json``, ``table.md`` and the plots (:mod:`sim.bench_plots`) are written. Exit code 0 when every trial
-ran (whatever its outcome), 1 when some trial errored, 2 on invalid arguments.
+ran (whatever its outcome), 1 when some trial errored, 2 on invalid arguments. ``--ray ADDRESS`` runs the trials as
+Ray tasks (:mod:`sim.bench_ray`; ``local`` starts a Ray instance on 127.0.0.1 for the run): same records, same
+``--resume``; needs ``pip install 'flightstack[ray]'``.
 """
 
 from __future__ import annotations
@@ -35,6 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="parallel trial processes (default: one per CPU core, each with one torch/RDA thread; "
                         "parallel workers share the machine and inflate the measured latency)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the trials as Ray tasks: 'local' (a Ray instance on 127.0.0.1 for this run, dashboard "
+                        "off; --workers W sets its CPUs to W x --threads-per-trial), 'auto' or HOST:PORT of a running "
+                        "cluster (needs the extra: pip install 'flightstack[ray]')")
+    p.add_argument("--threads-per-trial", type=int, default=None, metavar="T",
+                   help="with --ray: CPUs per Ray task (num_cpus) and the trial's torch/RDA threads (default 1)")
     p.add_argument("--resume", action="store_true", help="continue a run in DIR (skip finished trials)")
     p.add_argument("--save-trajectories", action="store_true",
                    help="save each flight (flight.json, trajectory.npz, world.json) under DIR/trials/")
@@ -85,6 +94,26 @@ def _method_options(items: list[str], methods: list[str]) -> dict[str, dict[str,
     return out
 
 
+def _ray_runner(args: argparse.Namespace) -> Any:
+    """The :class:`sim.bench_ray.RayRunner` for ``--ray`` (None without it; BenchError on a bad combination or a
+    missing Ray)."""
+    from sim.bench import BenchError
+
+    if args.ray is None:
+        if args.threads_per_trial is not None:
+            raise BenchError(f"--threads-per-trial: {args.threads_per_trial} is for --ray only (the local pool gives "
+                             "each of its W workers cores // W threads)")
+        return None
+    from sim.bench_ray import LOCAL, RayRunner
+
+    if args.workers is not None and args.ray != LOCAL:
+        raise BenchError(f"--workers: {args.workers} is not used with --ray {args.ray} (the cluster's CPUs and "
+                         "--threads-per-trial decide how many trials run at once)")
+    threads = args.threads_per_trial if args.threads_per_trial is not None else 1
+    cpus = args.workers * threads if args.workers is not None else None
+    return RayRunner(args.ray, threads_per_trial=threads, num_cpus=cpus)
+
+
 def _plot(out: Path) -> None:
     from sim.bench_plots import make_plots
 
@@ -121,18 +150,22 @@ def run(args: argparse.Namespace) -> int:
     if workers < 1:
         return _error(f"--workers: {workers}, expected >= 1")
     try:
+        runner = _ray_runner(args)
         options = _method_options(args.planner_option, methods)
-    except ValueError as exc:
+    except (BenchError, ValueError) as exc:
         return _error(str(exc))
     seeds = range(args.first_seed, args.first_seed + args.trials)
+    where = (f"Ray at {args.ray}, {runner.threads_per_trial} CPU(s) per trial" if runner else
+             f"{workers} worker(s) on {ncpu} cores (latency is measured: one trial per worker process, one trial "
+             "per core by default)")
     sys.stderr.write(f"flightstack bench paper: {len(methods)} methods x {args.trials} seeds, compute_scale "
-                     f"{args.compute_scale:g}, {workers} worker(s) on {ncpu} cores (latency is measured: one trial "
-                     "per worker process, one trial per core by default)\n")
+                     f"{args.compute_scale:g}, {where}\n")
     try:
         recs = run_benchmark(out, methods=methods, seeds=seeds, scenario=args.scenario,
                              compute_scale=args.compute_scale, max_time_s=args.max_time, workers=workers,
                              resume=args.resume, save_trajectories=args.save_trajectories,
-                             progress=not args.no_progress, cpu_hog=args.cpu_hog, planner_options=options)
+                             progress=not args.no_progress, cpu_hog=args.cpu_hog, planner_options=options,
+                             runner=runner)
     except BenchError as exc:
         return _error(str(exc))
     summary = write_outputs(out, methods, args.note)
