@@ -13,16 +13,19 @@ run, bound to 127.0.0.1 with the dashboard off, and shut down at the end. Each t
 (``pip install 'flightstack[ray]'``); it is imported only here, and only when a run starts.
 
 Loopback: on Linux ``ray.init`` replaces a node address of 127.0.0.1 by the machine's outward address (and its
-gRPC servers then listen on every interface). For ``"local"`` this module sets Ray's single-machine switch
+gRPC servers then listen on every interface; a driver joining ``127.0.0.1:PORT`` dials the outward address and
+hangs). For ``"local"`` and a loopback ``HOST:PORT`` this module sets Ray's single-machine switch
 ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` (the default on macOS and Windows: the node address is 127.0.0.1 and every
-server binds to it) for the instance's lifetime, and refuses to run if the node address is not 127.0.0.1.
+server binds to it) for the run, and refuses to run if the node address is not 127.0.0.1.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import logging
 import os
+import socket
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from types import ModuleType
@@ -39,6 +42,7 @@ LOCAL = "local"
 INSTALL_HINT = "pip install 'flightstack[ray]'"
 _POLL_S = 1.0  # ray.wait timeout: the loop stays responsive to Ctrl-C
 LOOPBACK = "127.0.0.1"
+_CONNECT_TIMEOUT_S = 5.0
 _LOCAL_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 
 
@@ -72,6 +76,7 @@ class RayRunner:
             raise BenchError(f"--ray: {self.address!r}, expected 'local', 'auto' or HOST:PORT of a Ray cluster")
         if not (isinstance(self.threads_per_trial, int) and self.threads_per_trial >= 1):
             raise BenchError(f"--threads-per-trial: {self.threads_per_trial!r}, expected an int >= 1")
+        _host_port(self.address)  # a malformed HOST:PORT fails here
         if self.num_cpus is not None:
             if self.address != LOCAL:
                 raise BenchError(
@@ -101,31 +106,47 @@ class RayRunner:
         if ray.is_initialized():
             logger.info("bench: Ray already initialised in this process; using it")
             return False
-        if self.address != LOCAL:
+        if self.address == LOCAL:
+            ray.init(
+                address="local",  # always a new instance, never one that RAY_ADDRESS or /tmp/ray points at
+                num_cpus=self.local_cpus(),
+                include_dashboard=False,
+                _node_ip_address=LOOPBACK,
+                log_to_driver=False,
+                configure_logging=False,
+            )
+        else:
+            hp = _host_port(self.address)
+            if hp is not None:  # ray.init retries an address that does not answer for minutes
+                try:
+                    socket.create_connection(hp, timeout=_CONNECT_TIMEOUT_S).close()
+                except OSError as exc:
+                    raise BenchError(
+                        f"--ray: nothing answers at {self.address} ({exc}); expected a running Ray cluster's head "
+                        "(ray start --head) or 'local'"
+                    ) from None
             ray.init(address=self.address, log_to_driver=False, configure_logging=False)
-            return True
-        ray.init(
-            num_cpus=self.local_cpus(),
-            include_dashboard=False,
-            _node_ip_address=LOOPBACK,
-            log_to_driver=False,
-            configure_logging=False,
-        )
         ip = ray.util.get_node_ip_address()
-        if ip != LOOPBACK:
+        if self.loopback and ip != LOOPBACK:
             ray.shutdown()
             raise BenchError(
-                f"--ray local: the Ray node address is {ip}, expected {LOOPBACK} (loopback only); "
+                f"--ray {self.address}: the Ray node address is {ip}, expected {LOOPBACK} (loopback only); "
                 "this Ray version ignores RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0"
             )
         return True
+
+    @property
+    def loopback(self) -> bool:
+        """True for ``local`` and for a cluster address on a loopback host: everything stays on 127.0.0.1."""
+        hp = _host_port(self.address)
+        return self.address == LOCAL or (hp is not None and _is_loopback_host(hp[0]))
 
     def run(self, jobs: Sequence[dict[str, Any]], finish: Callable[[dict[str, Any]], None]) -> None:
         """Run :func:`sim.bench.run_trial` with each of ``jobs`` (its keyword arguments) as a Ray task and call
         ``finish`` with each record as it arrives (a task that dies becomes an ``outcome = "error"`` record)."""
         if not jobs:
             return
-        with _local_env(self.address == LOCAL):
+        with _local_env(self.loopback):
             self._run(import_ray(), jobs, finish)
 
     def _run(self, ray: ModuleType, jobs: Sequence[dict[str, Any]], finish: Callable[[dict[str, Any]], None]) -> None:
@@ -165,18 +186,34 @@ class RayRunner:
                         rec = died_record(kw, exc)
                     finish(rec)
         finally:
-            for ref in pending:  # interrupted: stop what is still queued or running
-                try:
-                    ray.cancel(ref, force=True)
-                except Exception as exc:  # already finished or the cluster is gone
-                    logger.debug("bench: cancel failed: %s", exc)
-            if started:
+            if pending:  # interrupted: the driver's exit ends its job's tasks (ray.cancel(force=True) here crashed
+                logger.warning("bench: %d Ray trials not finished; they end with this driver", len(pending))
+            if started:  # Ray 2.61 at a SIGTERM, leaving the agents of a local instance running)
                 ray.shutdown()
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` of a ``HOST:PORT`` address; None for ``local``, ``auto`` and ``scheme://`` addresses."""
+    if address in (LOCAL, "auto") or "://" in address:
+        return None
+    host, sep, port = address.rpartition(":")
+    if not (sep and host and port.isdigit() and 0 < int(port) < 65536):
+        raise BenchError(f"--ray: {address!r}, expected 'local', 'auto' or HOST:PORT of a Ray cluster's head")
+    return host.strip("[]"), int(port)
+
+
+def _is_loopback_host(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name
+        return False
 
 
 @contextlib.contextmanager
 def _local_env(local: bool) -> Iterator[None]:
-    """For a local instance: Ray's single-machine mode (node address 127.0.0.1) and no usage statistics, in this
+    """For a loopback run: Ray's single-machine mode (node address 127.0.0.1) and no usage statistics, in this
     process and the Ray processes it starts; restored afterwards."""
     if not local:
         yield

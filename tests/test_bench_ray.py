@@ -10,6 +10,7 @@ import json
 import math
 import os
 import shlex
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -100,8 +101,10 @@ def _is_loopback(addr: str) -> bool:
 
 @needs_ray
 @pytest.mark.timeout(150)
-def test_ray_records_equal_the_local_pool_and_resume(tmp_path):
+def test_ray_records_equal_the_local_pool_and_resume(tmp_path, monkeypatch):
     import ray
+
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")  # `local` starts its own instance, whatever this points at
 
     from sim.bench_ray import RayRunner
 
@@ -178,6 +181,22 @@ def test_ray_cli_option_errors(tmp_path, capsys):
 
         RayRunner("local", threads_per_trial=0)
     assert not (tmp_path / "r").exists()
+
+
+def test_ray_address_checks():
+    from sim.bench_ray import RayRunner
+
+    with pytest.raises(BenchError, match="HOST:PORT"):
+        RayRunner("10.0.0.1")  # no port
+    if not HAVE_RAY:
+        return
+    assert RayRunner("local").loopback and RayRunner("127.0.0.1:6379").loopback and RayRunner("[::1]:1").loopback
+    assert not RayRunner("auto").loopback and not RayRunner("10.0.0.1:6379").loopback
+    with socket.socket() as s:  # a port nothing listens on: refused at once, not retried for minutes
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(BenchError, match="nothing answers"):
+        RayRunner(f"127.0.0.1:{port}").run([{"seed": 0, "method": "proposed"}], lambda rec: None)
 
 
 def test_nothing_imports_ray_until_a_ray_run():
