@@ -322,15 +322,16 @@ def run_benchmark(
             bar.set_postfix_str(f"{rec['method']} seed {rec['seed']}: {rec.get('outcome')}")
             bar.update(1)
 
+    jobs = [kwargs(s, m) for s, m in todo]
     try:
         if runner is not None:
-            runner.run([kwargs(s, m) for s, m in todo], finish)
+            runner.run(jobs, finish)
         elif workers == 1:
-            for s, m in todo:
-                finish(run_trial(**kwargs(s, m)))
+            for kw in jobs:
+                finish(run_trial(**kw))
         else:
             with ProcessPoolExecutor(max_workers=workers) as ex:
-                pending = {ex.submit(run_trial_kw, kwargs(s, m)): kwargs(s, m) for s, m in todo}
+                pending = {ex.submit(run_trial_kw, kw): kw for kw in jobs}
                 while pending:
                     fin, _ = wait(pending, return_when=FIRST_COMPLETED)
                     for f in fin:

@@ -186,9 +186,11 @@ class RayRunner:
                         rec = died_record(kw, exc)
                     finish(rec)
         finally:
-            if pending:  # interrupted: the driver's exit ends its job's tasks (ray.cancel(force=True) here crashed
+            # Interrupted (Ctrl-C, SIGTERM): the driver's exit ends its job's tasks. No ray.cancel(force=True) here:
+            # with Ray 2.61 it aborted the driver at a SIGTERM and left a local instance's agents running.
+            if pending:
                 logger.warning("bench: %d Ray trials not finished; they end with this driver", len(pending))
-            if started:  # Ray 2.61 at a SIGTERM, leaving the agents of a local instance running)
+            if started:
                 ray.shutdown()
 
 

@@ -3,7 +3,7 @@
 Example::
 
     flightstack bench paper --trials 100 --methods proposed,obca,rda --compute-scale 1 --out runs/paper \\
-        [--workers W] [--resume] [--save-trajectories] [--cpu-hog N] [--planner-option rda.penalties=paper] \
+        [--workers W] [--resume] [--save-trajectories] [--cpu-hog N] [--planner-option rda.penalties=paper] \\
         [--ray ADDRESS [--threads-per-trial T]]
 
 Seeds ``--first-seed .. --first-seed + trials - 1``, the same for every method. Per-trial JSON lines are appended
