@@ -64,10 +64,12 @@ def diagnose(run_dir: Path) -> dict:
 
 
 def _commit() -> str:
-    """The code the run flew: the short commit, ``-dirty`` with uncommitted changes."""
+    """The code the run flew: the short commit, ``-dirty`` with uncommitted changes outside tools/results/ (where
+    these runs append their own records)."""
     git = ["git", "-C", str(REPO)]
     head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True)
+    dirty = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no", "--", ".", ":!tools/results"],
+                           capture_output=True, text=True)
     return head + ("-dirty" if dirty.stdout.strip() else "")
 
 
