@@ -48,7 +48,7 @@ class ScaleADMMConfig(SupervisorConfig):
     eps_dual: float = param(1e-2, lo=0.0, doc="dual stopping criterion (paper; sum over the triples)")
     budget_s: float = param(0.080, lo=0.0, lo_open=True, unit="s", doc="compute deadline per plan() call")
     alpha_margin: float = param(0.1, lo=0.0, doc="the ADMM targets alpha* >= 1 + alpha_margin")
-    obstacle_inflation_m: float = param(0.05, lo=0.0, unit="m",
+    obstacle_inflation_m: float = param(0.1, lo=0.0, unit="m",
                                         doc="the ADMM plans around the obstacles grown by this on top of the "
                                             "supervisor's clearance budget (its slack, so that its plans pass the "
                                             "check against the grown obstacles); 0 = the paper")

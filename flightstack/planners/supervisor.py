@@ -82,16 +82,20 @@ class SupervisorConfig:
     safety_inflation_m: float = param(0.0, lo=0.0, unit="m",
                                       doc="the clearance budget's fixed part: obstacles grown by at least this")
     clearance_tracking_a_m: float = param(0.0, lo=0.0, unit="m",
-                                          doc="tracking-error bound a + b |v| + c |acc| (tools/fit_clearance.py): a")
-    clearance_tracking_b_s: float = param(0.002, lo=0.0, unit="s", doc="... b, per m/s of planned speed")
-    clearance_tracking_c_s2: float = param(0.005, lo=0.0, unit="s^2", doc="... c, per m/s^2 of planned acceleration")
+                                          doc="tracking-error bound a + b |v| + c |acc| (tools/fit_clearance.py): a "
+                                              "(default 0: off, see docs/decisions/clearance-budget.md)")
+    clearance_tracking_b_s: float = param(0.0, lo=0.0, unit="s", doc="... b, per m/s of planned speed (the rotorpy "
+                                          "plant's fit: 0.002)")
+    clearance_tracking_c_s2: float = param(0.0, lo=0.0, unit="s^2", doc="... c, per m/s^2 of planned acceleration "
+                                           "(the plant's fit: 0.005)")
     clearance_estimate_k: float = param(2.0, lo=0.0, doc="the estimate's part: this many position standard "
                                         "deviations (the autopilot's, else the configured ones)")
     clearance_estimate_sigma_h_m: float = param(0.0, lo=0.0, unit="m",
                                                 doc="horizontal position standard deviation when the state has none")
     clearance_estimate_sigma_v_m: float = param(0.0, lo=0.0, unit="m",
                                                 doc="vertical position standard deviation when the state has none")
-    clearance_latency_gain: float = param(0.2, lo=0.0, doc="the latency part: this x expected plan latency x speed")
+    clearance_latency_gain: float = param(0.0, lo=0.0, doc="the latency part: this x expected plan latency x speed "
+                                          "(the plant's fit: 0.2)")
     clearance_min_pace: float = param(0.4, lo=0.0, lo_open=True, hi=1.0,
                                       doc="a plan rejected under the clearance slows the reference, not below this")
     clearance_slow_factor: float = param(0.8, lo=0.0, lo_open=True, hi=1.0,
