@@ -80,6 +80,7 @@ def one(kind: str, i: int, tmp: Path) -> dict:
         cmd += ["--scenario", "wall", "--save", str(tmp / f"wall{i}"), "--fault", "cpu-hog@0:1"]
     else:
         cmd += ["--fleet", "crossing", "--save", str(tmp / f"fleet{i}")]
+    cmd += os.environ.get("MEASURE_SITL_ARGS", "").split()  # e.g. planner options of an A/B run (recorded in cmd)
     load0, (tot0, idle0), t0 = os.getloadavg(), _cpu_times(), time.monotonic()
     hog = CpuHog(1) if kind == "fleet" else None
     if hog:
