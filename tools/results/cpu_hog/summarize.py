@@ -57,12 +57,21 @@ def _skips(r: dict) -> int:
                if isinstance(d, dict))
 
 
+def _options(cmd: str) -> str:
+    """The planner options an A/B run passed (``--planner-option K=V`` in its command), or ""."""
+    words = cmd.split()
+    opts = [words[i + 1] for i, w in enumerate(words[:-1]) if w == "--planner-option"]
+    return f" with {', '.join(opts)}" if opts else ""
+
+
 def _by_code(runs: list[dict]) -> list[tuple[str, list[dict]]]:
-    """The runs grouped by the code they flew (``commit``; the first runs recorded none), in order of first run."""
+    """The runs grouped by the code they flew (``commit``; the first runs recorded none) and the planner options
+    they passed, in order of first run."""
     groups: dict[str, list[dict]] = {}
     for r in runs:
         c = r.get("commit")
-        groups.setdefault(f"code {c}" if c else "code before 5386322 (2026-12-21 09:06-09:35 UTC)", []).append(r)
+        key = (f"code {c}" if c else "code before 5386322 (2026-12-21 09:06-09:35 UTC)") + _options(r.get("cmd", ""))
+        groups.setdefault(key, []).append(r)
     return list(groups.items())
 
 
