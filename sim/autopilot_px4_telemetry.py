@@ -98,7 +98,7 @@ class Px4Telemetry:
             nan21 = [math.nan] + [0.0] * 20
             self._send("odometry", int(t * 1e6), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
                        *map(float, p), [float(c) for c in q], *map(float, v), *map(float, w),
-                       pose_covariance_px4() if self.estimator is not None else nan21, nan21, 0, 0, 100)
+                       _PX4_POSE_COV if self.estimator is not None else nan21, nan21, 0, 0, 100)
         elif name == "GLOBAL_POSITION_INT":
             rel = st.pos_enu_m - self._home_estimate_enu_m()
             lat = self.cfg.home_lat_deg + math.degrees(rel[1] / EARTH_RADIUS_M)
@@ -176,3 +176,5 @@ def pose_covariance_px4(sigma_ned_m: tuple[float, float, float] = PX4_SIH_POS_SI
     cov[0], cov[6], cov[11] = (float(s) ** 2 for s in sigma_ned_m)
     return cov
 
+
+_PX4_POSE_COV = pose_covariance_px4()  # built once: sent with every ODOMETRY (30 Hz)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -76,6 +77,14 @@ class ClearanceBudget:
     latency_gain: float = 0.0
     resolution_m: float = 0.01
 
+    @classmethod
+    def from_config(cls, config: Any) -> ClearanceBudget:
+        """The budget of a :class:`~flightstack.planners.supervisor.SupervisorConfig` (``safety_inflation_m`` and
+        the ``clearance_*`` fields)."""
+        return cls(config.safety_inflation_m, config.clearance_tracking_a_m, config.clearance_tracking_b_s,
+                   config.clearance_tracking_c_s2, config.clearance_estimate_k, config.clearance_estimate_sigma_h_m,
+                   config.clearance_estimate_sigma_v_m, config.clearance_latency_gain)
+
     def of(self, speed_mps: float, accel_mps2: float = 0.0, latency_s: float = 0.0,
            sigma_enu_m: np.ndarray | None = None, mover_speed_mps: float = 0.0) -> Clearance:
         """The clearance for a plan at ``speed_mps`` with ``accel_mps2``, expected ``latency_s``, the estimate's
@@ -94,7 +103,6 @@ class ClearanceBudget:
         res = self.resolution_m
         return Clearance(_up(self.base_m + track + lat_m + eh, res), _up(self.base_m + track + lat_m + ev, res),
                          track, eh, ev, lat_m, v)
-
 
     def for_plan(self, s0: np.ndarray, s_ref: np.ndarray, prev_states: np.ndarray | None, dt_s: float,
                  latency_s: float, sigma_enu_m: np.ndarray | None, mover_speed_mps: float = 0.0) -> Clearance:

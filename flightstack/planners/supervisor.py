@@ -277,15 +277,11 @@ class SupervisedPlanner:
         self.governor = ReferenceGovernor(sc.reference_lead_s, pace_gain=sc.reference_pace_gain,
                                           min_pace=sc.reference_min_pace, pace_tau_s=sc.reference_pace_tau_s,
                                           slow_factor=sc.clearance_slow_factor, slow_min_pace=sc.clearance_min_pace)
-        self.budget = ClearanceBudget(sc.safety_inflation_m, sc.clearance_tracking_a_m, sc.clearance_tracking_b_s,
-                                      sc.clearance_tracking_c_s2, sc.clearance_estimate_k,
-                                      sc.clearance_estimate_sigma_h_m, sc.clearance_estimate_sigma_v_m,
-                                      sc.clearance_latency_gain)
+        self.budget = ClearanceBudget.from_config(sc)
         # expected plan latency = this x the measured call time: 0 (deterministic) until set (onboard: 1, lockstep:
         # the compute_scale)
         self.latency_scale = 0.0
         self._call_s: float | None = None
-        self.last_clearance: Clearance = NO_CLEARANCE
         self.parts_pack = getattr(optimizer, "parts_pack", None) or PartsPack.from_parts(list(optimizer.parts))
         self.floor = self._make_floor(sc)
         self.fallback = FallbackChain(optimizer.model, optimizer.horizon, optimizer.dt_s, sc, self._timed_check)
@@ -323,7 +319,6 @@ class SupervisedPlanner:
         self.governor.reset()
         self.last_safety = None
         self._call_s = None
-        self.last_clearance = NO_CLEARANCE
         self.optimizer.reset()
 
     def with_config(self, **changes: Any) -> SupervisedPlanner:
@@ -344,7 +339,6 @@ class SupervisedPlanner:
             raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
         s_ref = self._reference(reference, state.t_s, s0)
         clearance = self.clearance_for(s0, s_ref, state, obstacles)
-        self.last_clearance = clearance
         scene = self.scene(obstacles, s0, state.t_s, clearance)
         self._check_total_s = 0.0
         budget = getattr(opt.config, "budget_s", None)
