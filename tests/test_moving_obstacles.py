@@ -197,15 +197,17 @@ def test_closed_loop_with_a_crossing_obstacle_and_warm_start_by_id() -> None:
     flown step is clear of the moving obstacle."""
     pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0))
     s = START
+    hits = 0
     for k in range(12):
         plan = pl.plan(s, REF, [CROSSER, Polytope.box((0.3, 0.3, 0.3), (4.0, -2.0, 1.5), name="static")])
         assert not plan.status.is_fallback, f"step {k}: {plan.message}"
+        hits += plan.info["lemke_warm_hits"] if k else 0
         nxt = plan.states[1]
         a = _true_alpha(pl, CROSSER, plan.states[:2], s.t_s)
         assert a.min() >= 1.0, f"step {k}: alpha* {a.min():.3f}"
         s = VehicleState(s.t_s + pl.dt_s, nxt[0:3], nxt[3:6], nxt[6:9])
         assert set(pl.last_iterate.keys) == {"crosser", "static"}
-    assert plan.info["lemke_warm_hits"] > 0  # the mover's duals and bases followed it by id
+    assert hits > 0  # after the first plan, the mover's duals and bases followed it by id
 
 
 def test_static_obstacles_plan_exactly_as_polytopes() -> None:

@@ -19,6 +19,9 @@ from flightstack.planners.registry import make_planner
 from flightstack.types import Reference
 from sim.world import make_scenario, spline_reference
 
+# the supervisor's speed-dependent clearance off: these tests measure OBCA's own margin and warm start
+NO_BUDGET = {"clearance_tracking_b_s": 0.0, "clearance_tracking_c_s2": 0.0, "clearance_latency_gain": 0.0}
+
 
 def plan_min_scale(planner, plan, obstacles) -> float:
     """Exact alpha* (scipy HiGHS LP per triple) over the predicted steps 1..T against every obstacle."""
@@ -153,7 +156,7 @@ def test_obca_swept_margin_holds_between_samples():
     state = VehicleState((6 - 1.6) / 3.0, s[:3], s[3:6], s[6:9])
     gaps = {}
     for margin in ("samples", "swept"):
-        p = OBCAPlanner({"margin": margin, "supervision": "bare"})
+        p = OBCAPlanner({"margin": margin, "supervision": "bare", **NO_BUDGET})
         plan = p.plan(state, ref, [pole])
         assert plan.status == PlanStatus.CONVERGED, plan.message
         gaps[margin] = _distances(p, p.last_solution["states"], pole, per_step=8)
@@ -193,7 +196,7 @@ def test_obca_multiplier_warm_start_shifts_the_solution():
     s = VehicleState(2.6, np.array([0.0, 2.8, 1.0]), np.array([0.0, 1.0, 0.0]), np.zeros(3))
     iters, states = {}, {}
     for mult in (True, False):
-        p = OBCAPlanner({"warm_start_multipliers": mult})
+        p = OBCAPlanner({"warm_start_multipliers": mult, **NO_BUDGET})
         first = p.plan(s, sc.reference, sc.obstacles)
         assert first.status == PlanStatus.CONVERGED and not first.info["multipliers_warm"]
         if mult:

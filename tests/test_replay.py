@@ -3,7 +3,9 @@
 The fixtures were recorded with tests/data/replay/record.py before the planner was restructured (base commit
 fdb4fce), with a compute budget so large that only the iteration cap and the convergence criteria stop the ADMM
 (deterministic: two recordings agree exactly). Every recorded planner event is replayed in order (warm-up call,
-``reset()``, each ``plan()``), so the warm starts are those of the recording.
+``reset()``, each ``plan()``), so the warm starts are those of the recording. The recordings predate the clearance
+budget's speed-dependent parts (issue 18), so they replay with those parts off (``BEFORE_BUDGET``): with them
+off the planner must give the recorded plans bit for bit; what the budget changes is tested in test_clearance.py.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from flightstack.types import Reference, VehicleState
 
 DATA = Path(__file__).parent / "data" / "replay"
 TOL = 1e-9
+# the clearance budget's tracking and latency parts, off as when the fixtures were recorded
+BEFORE_BUDGET = {"clearance_tracking_b_s": 0.0, "clearance_tracking_c_s2": 0.0, "clearance_latency_gain": 0.0}
 
 
 def _load(case: str):
@@ -45,7 +49,7 @@ def replay(case: str):
     ref = Reference(t_s=d["ref_t_s"], pos_enu_m=d["ref_pos_enu_m"], vel_enu_mps=d["ref_vel_enu_mps"],
                     yaw_rad=d["ref_yaw_rad"])
     obs = _obstacles(d, meta)
-    planner = make_planner(meta["planner"], **meta["config"])
+    planner = make_planner(meta["planner"], **{**meta["config"], **BEFORE_BUDGET})
     plans, n = [], 0
     for kind in d["event_kind"]:
         if kind == 1:
@@ -93,7 +97,8 @@ def test_lockstep_paper_seed3_flies_the_recorded_trajectory():
 
     torch.set_num_threads(1)
     d, meta = _load("paper3")
-    res = fly(make_scenario(meta["scenario"], meta["seed"]), make_planner(meta["planner"], **meta["config"]),
+    planner = make_planner(meta["planner"], **{**meta["config"], **BEFORE_BUDGET})
+    res = fly(make_scenario(meta["scenario"], meta["seed"]), planner,
               compute_scale=meta["compute_scale"])
     assert res.outcome == meta["outcome"] and res.nav_time_s == meta["nav_time_s"]
     assert res.t_s.shape[0] == meta["n_samples"]

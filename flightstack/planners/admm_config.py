@@ -49,9 +49,12 @@ class ScaleADMMConfig(SupervisorConfig):
     budget_s: float = param(0.080, lo=0.0, lo_open=True, unit="s", doc="compute deadline per plan() call")
     alpha_margin: float = param(0.1, lo=0.0, doc="the ADMM targets alpha* >= 1 + alpha_margin")
     obstacle_inflation_m: float = param(0.1, lo=0.0, unit="m",
-                                        doc="the ADMM plans around the obstacles grown by this on top of the "
-                                            "supervisor's clearance budget (its slack, so that its plans pass the "
-                                            "check against the grown obstacles); 0 = the paper")
+                                        doc="the ADMM plans at least this far from the true obstacles ...; 0 = the "
+                                            "paper")
+    obstacle_slack_m: float = param(0.05, lo=0.0, unit="m",
+                                    doc="... and at least this beyond the supervisor's clearance budget (its slack, "
+                                        "so that its plans pass the check against the grown obstacles); per face the "
+                                        "obstacle grows by max(obstacle_inflation_m, clearance + this)")
     active_alpha: float | None = param(0.05, doc="active set: only triples with alpha* < 1 + alpha_margin + this "
                                                  "enter the ADMM; None = every triple (paper)")
     active_hysteresis: bool = param(True, doc="a triple stays in the active set once it entered")
@@ -118,7 +121,8 @@ class ScaleADMMConfig(SupervisorConfig):
         obstacles (no clearance budget beyond its fixed part, 0 by default), the paper's cost (no input-rate term),
         no local-minimum escape, the safety check at the plan's samples only, the time-indexed reference, and the
         prediction model's own default time constant and drag. ``changes`` override fields."""
-        base: dict[str, Any] = {"active_alpha": None, "obstacle_inflation_m": 0.0, "R_du": None, "escape": False,
+        base: dict[str, Any] = {"active_alpha": None, "obstacle_inflation_m": 0.0, "obstacle_slack_m": 0.0,
+                                "R_du": None, "escape": False,
                                 "clearance_tracking_b_s": 0.0, "clearance_tracking_c_s2": 0.0,
                                 "clearance_latency_gain": 0.0,
                                 "safety_substeps": 1, "reference_lead_s": None,

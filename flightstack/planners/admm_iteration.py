@@ -84,6 +84,7 @@ class ADMMGeometry:
     C: torch.Tensor  # (M, no, 3)
     d: torch.Tensor  # (T, M, no): offsets at the predicted steps t = 1..T (static obstacles: broadcast view)
     scene: Scene  # the selected obstacles; scene.pack.trans (T, M, 3) their translations at t = 1..T
+    inflation_m: float = 0.0  # the largest offset the ADMM adds to the scene's obstacles (on top of the clearance)
 
     @property
     def obs_pack(self) -> ObstaclePack:
@@ -227,8 +228,8 @@ class ADMMIteration:
             st = it.states.detach().cpu().numpy()
             R = self._pose(it, geom, it.states[1:])[0].detach().cpu().numpy()
             p = st[1:, 0:3]
-            # alpha* of the true obstacles; inflating by delta lowers a part's alpha* by about delta / its inradius
-            thr = 1.0 + cfg.alpha_margin + cfg.active_alpha + cfg.obstacle_inflation_m / self._r_part_min
+            # alpha* of the scene's obstacles; inflating by delta lowers a part's alpha* by about delta / its inradius
+            thr = 1.0 + cfg.alpha_margin + cfg.active_alpha + geom.inflation_m / self._r_part_min
             alpha = scale_lower_bound(self.parts_pack, geom.obs_pack, R, p, need_below=thr)
             cand = np.argwhere(alpha < thr)
             if cand.shape[0]:

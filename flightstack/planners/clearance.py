@@ -7,10 +7,13 @@ Per plan, horizontally and vertically (metres):
     tracking  = a + b |v| + c |acc|          (a tracking-error bound, fitted by tools/fit_clearance.py)
     estimate  = k sigma                      (the autopilot's position standard deviation, per axis; configured
                                               where it sends none)
-    latency   = gain * expected latency * (|v| + the fastest moving obstacle's speed)
+    latency   = min(gain * expected latency * (|v0| + the fastest moving obstacle's speed), latency_max)
 
-``|v|`` is the speed the plan is asked to fly (the larger of the measured speed and the governed reference's),
-``|acc|`` the previous plan's largest acceleration. Obstacles are grown by the clearance ellipsoid (horizontal
+``|v|`` is the speed the vehicle flies while the plan is computed and taken over (the larger of the measured speed
+and the previous plan's fastest), ``|v0|`` the measured speed (a vehicle blocked in front of an obstacle pays for
+the speed it has, not for the reference's), ``|acc|`` the previous plan's largest acceleration. The latency part
+is capped: on a loaded machine a slow call must not grow the clearance without bound (a larger clearance rejects
+more plans, which costs more checks and slows the next call). Obstacles are grown by the clearance ellipsoid (horizontal
 semi-axis ``h``, vertical ``v``): face ``i`` moves out by its support ``sqrt(h^2 (n_x^2 + n_y^2) + v^2 n_z^2)``,
 which contains the Minkowski sum of the obstacle and that ellipsoid. The optimizer plans around the grown
 obstacles and the exact check tests them, so an accepted plan keeps the clearance at every checked pose.
@@ -75,6 +78,7 @@ class ClearanceBudget:
     estimate_sigma_h_m: float = 0.0
     estimate_sigma_v_m: float = 0.0
     latency_gain: float = 0.0
+    latency_max_m: float = math.inf
     resolution_m: float = 0.01
 
     @classmethod
@@ -83,37 +87,43 @@ class ClearanceBudget:
         the ``clearance_*`` fields)."""
         return cls(config.safety_inflation_m, config.clearance_tracking_a_m, config.clearance_tracking_b_s,
                    config.clearance_tracking_c_s2, config.clearance_estimate_k, config.clearance_estimate_sigma_h_m,
-                   config.clearance_estimate_sigma_v_m, config.clearance_latency_gain)
+                   config.clearance_estimate_sigma_v_m, config.clearance_latency_gain,
+                   config.clearance_latency_max_m)
 
     def of(self, speed_mps: float, accel_mps2: float = 0.0, latency_s: float = 0.0,
-           sigma_enu_m: np.ndarray | None = None, mover_speed_mps: float = 0.0) -> Clearance:
+           sigma_enu_m: np.ndarray | None = None, mover_speed_mps: float = 0.0,
+           latency_speed_mps: float | None = None) -> Clearance:
         """The clearance for a plan at ``speed_mps`` with ``accel_mps2``, expected ``latency_s``, the estimate's
         standard deviations ``sigma_enu_m (3,)`` (None or non-finite: the configured ones) and the fastest moving
-        obstacle's ``mover_speed_mps`` (it moves during the latency too)."""
+        obstacle's ``mover_speed_mps`` (it moves during the latency too); ``latency_speed_mps``: the vehicle's speed
+        during the latency (None: ``speed_mps``)."""
         v, acc, lat, mv = (max(0.0, float(x)) if math.isfinite(x) else 0.0
                            for x in (speed_mps, accel_mps2, latency_s, mover_speed_mps))
+        lv = v if latency_speed_mps is None or not math.isfinite(latency_speed_mps) else max(0.0, latency_speed_mps)
         sh, sv = self.estimate_sigma_h_m, self.estimate_sigma_v_m
         if sigma_enu_m is not None:
             s = np.asarray(sigma_enu_m, dtype=float).reshape(-1)
             if s.shape == (3,) and np.all(np.isfinite(s)) and np.all(s >= 0):
                 sh, sv = float(max(s[0], s[1])), float(s[2])
         track = self.tracking_a_m + self.tracking_b_s * v + self.tracking_c_s2 * acc
-        lat_m = self.latency_gain * lat * (v + mv)
+        lat_m = min(self.latency_gain * lat * (lv + mv), self.latency_max_m)
         eh, ev = self.estimate_k * sh, self.estimate_k * sv
         res = self.resolution_m
         return Clearance(_up(self.base_m + track + lat_m + eh, res), _up(self.base_m + track + lat_m + ev, res),
                          track, eh, ev, lat_m, v)
 
-    def for_plan(self, s0: np.ndarray, s_ref: np.ndarray, prev_states: np.ndarray | None, dt_s: float,
-                 latency_s: float, sigma_enu_m: np.ndarray | None, mover_speed_mps: float = 0.0) -> Clearance:
-        """The clearance of a plan from ``s0 (9,)`` along the reference window ``s_ref (T+1, 9)``: speed the larger
-        of the measured and the reference's, acceleration the largest of the previous plan's ``prev_states (K, 9)``
-        (steps of ``dt_s``; None: 0)."""
-        speed = max(float(np.linalg.norm(s0[3:6])), float(np.max(np.linalg.norm(s_ref[:, 3:6], axis=1))))
-        acc = 0.0
+    def for_plan(self, s0: np.ndarray, prev_states: np.ndarray | None, dt_s: float, latency_s: float,
+                 sigma_enu_m: np.ndarray | None, mover_speed_mps: float = 0.0) -> Clearance:
+        """The clearance of a plan from ``s0 (9,)``: speed the larger of the measured one and the fastest of the
+        previous plan's ``prev_states (K, 9)`` (what the vehicle flies until this plan takes over; steps of ``dt_s``;
+        None: the measured speed alone), acceleration the largest of the previous plan's (None: 0), latency speed the
+        measured one."""
+        v0 = float(np.linalg.norm(s0[3:6]))
+        speed, acc = v0, 0.0
         if prev_states is not None and prev_states.shape[0] > 1:
+            speed = max(v0, float(np.max(np.linalg.norm(prev_states[:, 3:6], axis=1))))
             acc = float(np.max(np.linalg.norm(np.diff(prev_states[:, 3:6], axis=0), axis=1))) / dt_s
-        return self.of(speed, acc, latency_s, sigma_enu_m, mover_speed_mps)
+        return self.of(speed, acc, latency_s, sigma_enu_m, mover_speed_mps, latency_speed_mps=v0)
 
 
 def grow_polytope(obstacle: Polytope, horizontal_m: float, vertical_m: float) -> Polytope:

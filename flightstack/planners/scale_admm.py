@@ -228,18 +228,22 @@ class ScaleADMMOptimizer(ADMMIteration, WarmStart, LocalMinimumEscape):
         return tracking_cost(states, inputs, s_ref, q.Q_s, q.Q_u, q.Q_terminal, q.u_hover)
 
     def geometry_of(self, scene: Scene) -> ADMMGeometry:
-        """The ADMM's tensors of ``scene``: obstacles grown by ``obstacle_inflation_m`` (unit normals: offsets in
-        metres), per predicted step t = 1..T ``d_j(t) = d_j + C_j tau_j(t)`` for moving obstacles."""
+        """The ADMM's tensors of ``scene``: per face, its obstacles (grown by the clearance ``c_f``) grown further by
+        ``max(obstacle_inflation_m - c_f, obstacle_slack_m)`` (unit normals: offsets in metres), per predicted step
+        t = 1..T ``d_j(t) = d_j + C_j tau_j(t)`` for moving obstacles."""
         tk = {"dtype": self.dtype, "device": self.device}
         T = self.horizon
-        pack = scene.pack
+        pack, cfg, cl = scene.pack, self.config, scene.clearance
         C = torch.as_tensor(pack.C, **tk)
-        d = torch.as_tensor(pack.d + self.config.obstacle_inflation_m, **tk)
+        grown = np.sqrt(cl.horizontal_m ** 2 * (pack.C[..., 0] ** 2 + pack.C[..., 1] ** 2)
+                        + cl.vertical_m ** 2 * pack.C[..., 2] ** 2)  # (M, F): what the clearance grew each face by
+        extra = np.maximum(cfg.obstacle_inflation_m - grown, cfg.obstacle_slack_m)
+        d = torch.as_tensor(pack.d + extra, **tk)
         if pack.trans is None:
             d_t = d[None].expand(T, -1, -1)
         else:
             d_t = d[None] + torch.einsum("mfa,tma->tmf", C, torch.as_tensor(pack.trans, **tk))
-        return ADMMGeometry(self._A, self._b, self._c, C, d_t, scene)
+        return ADMMGeometry(self._A, self._b, self._c, C, d_t, scene, float(extra.max()) if extra.size else 0.0)
 
     def _geometry(self, chosen: list[Polytope], movers: list[MovingObstacle | None] | None = None,
                   t0_s: float = 0.0) -> ADMMGeometry:

@@ -22,9 +22,10 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields, replace
-from typing import Any, Protocol
+from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 
@@ -46,10 +47,14 @@ from flightstack.planners.contingency import CommittedTrajectory
 from flightstack.planners.fallback import FallbackChain
 from flightstack.planners.floor import Floor
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, ObstacleSelection, select_obstacles
+from flightstack.planners.problem import Candidate, Optimizer, Problem, Scene, make_scene
 from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, reference_window
 from flightstack.planners.safety import ObstaclePack, PartsPack, SafetyReport, check_trajectory
 
 logger = logging.getLogger(__name__)
+
+_CALL_WINDOW = 15  # plan() calls whose median is the expected call time
+_GROWN_CACHE_SIZE = 4096
 
 __all__ = ["Candidate", "Optimizer", "Problem", "Scene", "SupervisedPlanner", "SupervisorConfig", "make_scene"]
 
@@ -83,19 +88,22 @@ class SupervisorConfig:
                                       doc="the clearance budget's fixed part: obstacles grown by at least this")
     clearance_tracking_a_m: float = param(0.0, lo=0.0, unit="m",
                                           doc="tracking-error bound a + b |v| + c |acc| (tools/fit_clearance.py): a "
-                                              "(default 0: off, see docs/decisions/clearance-budget.md)")
-    clearance_tracking_b_s: float = param(0.0, lo=0.0, unit="s", doc="... b, per m/s of planned speed (the rotorpy "
-                                          "plant's fit: 0.002)")
-    clearance_tracking_c_s2: float = param(0.0, lo=0.0, unit="s^2", doc="... c, per m/s^2 of planned acceleration "
-                                           "(the plant's fit: 0.005)")
+                                              "(the rotorpy plant's fit: 0; set it from your autopilot's logs)")
+    clearance_tracking_b_s: float = param(0.002, lo=0.0, unit="s", doc="... b, per m/s of speed (the rotorpy "
+                                          "plant's fit)")
+    clearance_tracking_c_s2: float = param(0.005, lo=0.0, unit="s^2", doc="... c, per m/s^2 of planned acceleration "
+                                           "(the plant's fit)")
     clearance_estimate_k: float = param(2.0, lo=0.0, doc="the estimate's part: this many position standard "
                                         "deviations (the autopilot's, else the configured ones)")
     clearance_estimate_sigma_h_m: float = param(0.0, lo=0.0, unit="m",
                                                 doc="horizontal position standard deviation when the state has none")
     clearance_estimate_sigma_v_m: float = param(0.0, lo=0.0, unit="m",
                                                 doc="vertical position standard deviation when the state has none")
-    clearance_latency_gain: float = param(0.0, lo=0.0, doc="the latency part: this x expected plan latency x speed "
-                                          "(the plant's fit: 0.2)")
+    clearance_latency_gain: float = param(0.2, lo=0.0, doc="the latency part: this x expected plan latency (the "
+                                          "median of the recent call times) x the vehicle's speed (the plant's fit)")
+    clearance_latency_max_m: float = param(0.15, lo=0.0, unit="m",
+                                           doc="... at most this (a slow call must not grow the clearance without "
+                                               "bound: more rejected plans cost more checks and slow the next call)")
     clearance_min_pace: float = param(0.4, lo=0.0, lo_open=True, hi=1.0,
                                       doc="a plan rejected under the clearance slows the reference, not below this")
     clearance_slow_factor: float = param(0.8, lo=0.0, lo_open=True, hi=1.0,
@@ -133,136 +141,6 @@ class SupervisorConfig:
         return cls(**{f.name: getattr(config, f.name) for f in fields(cls) if hasattr(config, f.name)})
 
 
-@dataclass
-class Scene:
-    """The selected obstacles of one call: ``obstacles`` (as they are at ``t0_s``, grown by the call's
-    ``clearance``: what the optimizer plans around and the exact check tests), their ``keys``, ``movers`` (per
-    obstacle its motion, None = static), ``pack`` (padded arrays of ``obstacles``; with moving obstacles ``pack.trans
-    (T, M, 3)`` holds their translations at the predicted steps t = 1..T), ``true_obstacles`` (not grown) and
-    ``faces`` (the padding)."""
-
-    obstacles: list[Polytope]
-    keys: tuple[str, ...]
-    movers: tuple[MovingObstacle | None, ...]
-    t0_s: float
-    pack: ObstaclePack
-    selection: ObstacleSelection | None = None
-    clearance: Clearance = NO_CLEARANCE
-    true_obstacles: list[Polytope] | None = None
-    faces: int = 6
-    _true_pack: ObstaclePack | None = None
-
-    @property
-    def true_pack(self) -> ObstaclePack:
-        """The obstacles not grown (static arrays), built on first use."""
-        if self.true_obstacles is None:
-            return self.pack
-        if self._true_pack is None:
-            self._true_pack = ObstaclePack.from_obstacles(self.true_obstacles, self.faces)
-        return self._true_pack
-
-    @property
-    def M(self) -> int:
-        return len(self.obstacles)
-
-    def translations(self, t_s: np.ndarray) -> np.ndarray | None:
-        """Translations ``(S, M, 3)`` of the obstacles at times ``t_s (S,)`` relative to the state time; None when
-        all are static."""
-        if not any(m is not None for m in self.movers):
-            return None
-        t_s = np.asarray(t_s, dtype=float)
-        out = np.zeros((t_s.shape[0], self.M, 3))
-        for j, m in enumerate(self.movers):
-            if m is not None:
-                out[:, j] = m.translation_at(t_s) - m.translation_at(self.t0_s)[None]
-        return out
-
-
-def make_scene(chosen: list[Polytope], movers: list[MovingObstacle | None] | None, t0_s: float, dt_s: float,
-               horizon: int, obstacle_faces: int, keys: tuple[str, ...] | None = None,
-               selection: ObstacleSelection | None = None,
-               grow: Callable[[Polytope], Polytope] | None = None, clearance: Clearance = NO_CLEARANCE) -> Scene:
-    """A :class:`Scene` of the obstacles ``chosen`` (as they are at ``t0_s``; ``movers[j]`` obstacle j's motion,
-    None = static) padded to ``obstacle_faces``; with moving obstacles the pack holds their translations at the
-    ``horizon`` predicted steps of ``dt_s``; ``grow(obstacle)``: the obstacle grown by ``clearance`` (what the
-    optimizer and the check see)."""
-    grown = [grow(o) for o in chosen] if grow is not None else list(chosen)
-    pack = ObstaclePack.from_obstacles(grown, obstacle_faces)
-    scene = Scene(grown, tuple(keys) if keys is not None else tuple(o.name for o in chosen),
-                  tuple(movers) if movers is not None else (), float(t0_s), pack, selection,
-                  clearance if grow is not None else NO_CLEARANCE, list(chosen) if grow is not None else None,
-                  obstacle_faces)
-    tr = scene.translations(t0_s + dt_s * np.arange(1, horizon + 1))
-    if tr is not None:
-        scene.pack = pack.with_translations(tr)
-    return scene
-
-
-@dataclass
-class Problem:
-    """One MPC step for an optimizer: the measured state ``s0 (9,)`` at ``t_s``, the governed reference window
-    ``s_ref (T+1, 9)``, the ``scene``, the previous plan sent (``prev_plan``, None after a reset), the call's start
-    and deadline (``time.perf_counter`` seconds), the supervisor's exact check ``check(states, t_offset_steps=0)
-    -> SafetyReport`` with its expected duration ``check_time_s()``, and ``z_min_m (T,)``: the floor's lower bounds
-    on the planned height at steps 1..T (:meth:`~flightstack.planners.floor.Floor.com_lower_bounds`; None = no
-    floor), for the optimizer's state bounds."""
-
-    t_s: float
-    s0: np.ndarray
-    s_ref: np.ndarray
-    scene: Scene
-    prev_plan: Plan | None
-    t_start_s: float
-    deadline_s: float
-    check: Callable[..., SafetyReport]
-    check_time_s: Callable[[], float]
-    z_min_m: np.ndarray | None = None
-
-
-@dataclass
-class Candidate:
-    """An optimizer's answer: ``states (T+1, 9)`` (the inputs rolled out through the prediction model from
-    ``s0``), ``inputs (T, 4)``, ``status`` (CONVERGED, MAX_ITERATIONS, DEADLINE or FAILED), ``iterations``,
-    ``failure`` (non-empty: no usable candidate), ``report`` (the exact check of ``states`` when the optimizer ran
-    it), ``label`` / ``summary`` / ``message`` (texts: "ADMM plan", "after 12 iterations (CONVERGED)", what an
-    accepted plan says), ``note`` (appended to an accepted plan's message), counters, and ``warm``: what the
-    optimizer continues from on the next call (the supervisor hands it back)."""
-
-    states: np.ndarray
-    inputs: np.ndarray
-    status: PlanStatus
-    iterations: int = 0
-    failure: str = ""
-    report: SafetyReport | None = None
-    label: str = "plan"
-    summary: str = ""
-    message: str = ""
-    note: str = ""
-    residuals: dict[str, float] = field(default_factory=dict)
-    timings_s: dict[str, float] = field(default_factory=dict)
-    n_lcps: int = 0
-    info: dict[str, Any] = field(default_factory=dict)
-    warm: Any = None
-
-
-class Optimizer(Protocol):
-    """What the supervisor calls. ``config`` (a dataclass; supervisor fields of the same name are read from it),
-    ``model`` (prediction model), ``parts`` (robot parts, body frame), ``dt_s``, ``horizon``, ``name``."""
-
-    name: str
-    dt_s: float
-    horizon: int
-    config: Any
-
-    def solve(self, problem: Problem, warm: Any) -> Candidate:
-        """One MPC step; never raises on solver trouble (``Candidate.failure``)."""
-        ...
-
-    def reset(self) -> None:
-        """Forget what the optimizer keeps between calls (new flight)."""
-        ...
-
-
 class SupervisedPlanner:
     """A planner: ``optimizer`` under the supervisor (module docstring). ``plan()`` / ``reset()`` / ``name`` /
     ``dt_s`` / ``horizon`` / ``config`` / ``model`` / ``parts`` / ``last_safety`` / ``with_config()``; other
@@ -281,7 +159,7 @@ class SupervisedPlanner:
         # expected plan latency = this x the measured call time: 0 (deterministic) until set (onboard: 1, lockstep:
         # the compute_scale)
         self.latency_scale = 0.0
-        self._call_s: float | None = None
+        self._call_times_s: deque[float] = deque(maxlen=_CALL_WINDOW)
         self.parts_pack = getattr(optimizer, "parts_pack", None) or PartsPack.from_parts(list(optimizer.parts))
         self.floor = self._make_floor(sc)
         self.fallback = FallbackChain(optimizer.model, optimizer.horizon, optimizer.dt_s, sc, self._timed_check)
@@ -289,7 +167,7 @@ class SupervisedPlanner:
         self._warm: Any = None
         self._last_plan: Plan | None = None
         self._committed: CommittedTrajectory | None = None
-        self._grown_cache: dict[tuple[int, float, float], tuple[Polytope, Polytope]] = {}
+        self._grown_cache: dict[tuple[bytes, bytes, float, float], Polytope] = {}
         self._check_s: float | None = None
         self._check_total_s = 0.0
 
@@ -318,7 +196,7 @@ class SupervisedPlanner:
         self.fallback.reset()
         self.governor.reset()
         self.last_safety = None
-        self._call_s = None
+        self._call_times_s.clear()
         self.optimizer.reset()
 
     def with_config(self, **changes: Any) -> SupervisedPlanner:
@@ -338,8 +216,9 @@ class SupervisedPlanner:
         if s0.shape != (STATE_DIM,) or not np.all(np.isfinite(s0)):
             raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
         s_ref = self._reference(reference, state.t_s, s0)
-        clearance = self.clearance_for(s0, s_ref, state, obstacles)
+        clearance = self.clearance_for(s0, state, obstacles)
         scene = self.scene(obstacles, s0, state.t_s, clearance)
+        self._decide_waiver(scene, s0)
         self._check_total_s = 0.0
         budget = getattr(opt.config, "budget_s", None)
         deadline = t_start + (float(budget) if budget is not None else math.inf)
@@ -386,9 +265,7 @@ class SupervisedPlanner:
         self.last_safety = report
         t_safety = self._check_total_s  # every exact check of the call (the optimizer's, the fallback's)
         total = time.perf_counter() - t_start
-        # expected call time: up at once, down slowly
-        self._call_s = total if self._call_s is None else (
-            0.5 * (self._call_s + total) if total > self._call_s else 0.9 * self._call_s + 0.1 * total)
+        self._call_times_s.append(total)
         tm = dict(cand.timings_s)
         solver_s = sum(v for k, v in tm.items() if k in ("dual", "state", "multiplier"))
         tm.update({"safety": t_safety, "setup": t_setup,
@@ -477,19 +354,24 @@ class SupervisedPlanner:
             raise ValueError(f"latency_scale: {scale!r}, expected a finite number >= 0")
         self.latency_scale = float(scale)
 
-    def clearance_for(self, s0: np.ndarray, s_ref: np.ndarray, state: VehicleState,
+    def clearance_for(self, s0: np.ndarray, state: VehicleState,
                       obstacles: list[Polytope | MovingObstacle] | None = None) -> Clearance:
-        """The clearance budget of a plan from ``s0 (9,)`` along ``s_ref (T+1, 9)``
-        (:meth:`~flightstack.planners.clearance.ClearanceBudget.for_plan`; latency ``latency_scale`` x the expected
-        call time, the state's ``pos_sigma_enu_m``, the fastest moving obstacle)."""
+        """The clearance budget of a plan from ``s0 (9,)``
+        (:meth:`~flightstack.planners.clearance.ClearanceBudget.for_plan`: the previous plan, latency
+        ``latency_scale`` x :meth:`expected_call_s`, the state's ``pos_sigma_enu_m``, the fastest moving
+        obstacle)."""
         mover = 0.0
         for o in obstacles or ():
             if isinstance(o, MovingObstacle) and not o.is_static:
                 d = o.translation_at(state.t_s + self.dt_s) - o.translation_at(state.t_s)
                 mover = max(mover, float(np.linalg.norm(d)) / self.dt_s)
         prev = self._last_plan
-        return self.budget.for_plan(s0, s_ref, None if prev is None else prev.states, self.dt_s,
-                                    self.latency_scale * (self._call_s or 0.0), state.pos_sigma_enu_m, mover)
+        return self.budget.for_plan(s0, None if prev is None else prev.states, self.dt_s,
+                                    self.latency_scale * self.expected_call_s(), state.pos_sigma_enu_m, mover)
+
+    def expected_call_s(self) -> float:
+        """The expected duration of a plan() call: the median of the last calls' (0 before the first)."""
+        return float(np.median(self._call_times_s)) if self._call_times_s else 0.0
 
     # ------------------------------------------------------------------ obstacles and the exact check
     def scene(self, obstacles: list[Polytope | MovingObstacle], s0: np.ndarray, t_s: float,
@@ -521,35 +403,48 @@ class SupervisedPlanner:
                                 s0[0:3])
 
     def _grown(self, obstacle: Polytope, horizontal_m: float, vertical_m: float) -> Polytope:
-        """``obstacle`` grown by the clearance ellipsoid (cached per obstacle object and clearance)."""
-        key = (id(obstacle), horizontal_m, vertical_m)
+        """``obstacle`` grown by the clearance ellipsoid, cached by the obstacle's faces and the clearance (onboard,
+        every obstacle update brings new objects of the same shapes; the grown shape's vertices are what costs)."""
+        A, b = np.asarray(obstacle.A), np.asarray(obstacle.b)
+        key = (A.tobytes(), b.tobytes(), horizontal_m, vertical_m)
         hit = self._grown_cache.get(key)
-        if hit is not None and hit[0] is obstacle:
-            return hit[1]
+        if hit is not None and hit.name == obstacle.name and np.array_equal(hit.center, obstacle.center):
+            return hit
         grown = grow_polytope(obstacle, horizontal_m, vertical_m)
-        if len(self._grown_cache) > 4096:
-            self._grown_cache.clear()
-        self._grown_cache[key] = (obstacle, grown)
+        if len(self._grown_cache) >= _GROWN_CACHE_SIZE:
+            self._grown_cache.pop(next(iter(self._grown_cache)))  # the oldest
+        self._grown_cache[key] = grown
         return grown
+
+    def _decide_waiver(self, scene: Scene, s0: np.ndarray) -> None:
+        """Once per call: where the vehicle now (``s0 (9,)``) is already inside the clearance, the call's plans are
+        checked against the true obstacles (``scene.waived``; the old acceptance rule, so the vehicle can move on and
+        never closer than it allowed)."""
+        if scene.clearance.zero or not scene.M:
+            return
+        sc = self.supervisor_config
+        try:
+            rep = check_trajectory(self.parts_pack, scene.pack.with_translations(None), self.model, s0[None],
+                                   sc.safety_margin, lp_band=sc.safety_lp_band, exact_lp=sc.safety_exact_lp,
+                                   substeps=1)
+        except (ValueError, RuntimeError, FloatingPointError):
+            logger.exception("%s: clearance check of the current pose failed (clearance kept)", self.name)
+            return
+        scene.waived = not rep.safe
 
     def check(self, states: np.ndarray, scene: Scene, t_offset_steps: int = 0) -> SafetyReport:
         """The exact safety check of ``states`` (the first one ``t_offset_steps`` steps after the state time) against
-        the scene's obstacles grown by its clearance; where the first pose (the vehicle now) is already inside the
-        clearance, a plan that fails it is checked against the true obstacles instead (``clearance_waived``: the
-        vehicle may move on, never closer than the old acceptance rule allows). An error inside it counts as unsafe
+        the scene's obstacles grown by its clearance, or against the true obstacles where the vehicle is already
+        inside the clearance (``scene.waived``; reported as ``clearance_waived``). An error inside it counts as unsafe
         (reported, never raised)."""
-        sc = self.supervisor_config
         try:
-            rep = self._check_against(states, scene, scene.pack, t_offset_steps)
-            if not rep.safe and not scene.clearance.zero and rep.alpha_steps.shape[0] and \
-                    rep.alpha_steps[0] < 1.0 + sc.safety_margin and np.all(np.isfinite(states)):
-                true = self._check_against(states, scene, scene.true_pack, t_offset_steps)
-                if true.safe:
-                    c = scene.clearance
-                    return replace(true, clearance_waived=True, message=(
-                        f"clearance {c.horizontal_m:.2f}/{c.vertical_m:.2f} m (h/v) not met where the vehicle is now:"
-                        f" checked against the true obstacles; {true.message}"))
-            return rep
+            if not scene.waived:
+                return self._check_against(states, scene, scene.pack, t_offset_steps)
+            rep = self._check_against(states, scene, scene.true_pack, t_offset_steps)
+            c = scene.clearance
+            return replace(rep, clearance_waived=True, message=(
+                f"clearance {c.horizontal_m:.2f}/{c.vertical_m:.2f} m (h/v) not met where the vehicle is now: "
+                f"checked against the true obstacles; {rep.message}"))
         except (ValueError, RuntimeError, FloatingPointError) as exc:
             logger.exception("%s: safety check failed", self.name)
             n = states.shape[0]
