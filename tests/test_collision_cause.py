@@ -58,3 +58,29 @@ def test_a_lockstep_collision_is_attributed_in_the_flight_record():
     assert cause["plan_index"] is not None and cause["tracking_error_m"] < 0.3
     ok = fly(make_scenario("gap", 0), make_planner("scale_admm", budget_s=1.0), compute_scale=0.0)
     assert ok.collision is None and ok.to_dict()["collision_cause"] is None
+
+
+def test_sitl_records_attribute_the_contact_to_the_plan_in_force():
+    """A SITL flight's contact is attributed from the onboard's plan records (:func:`plan_record`: applied plans keep
+    their states) on the autopilot's clock (mission time + the track start): the plan in force is the last applied
+    one started before the contact; a rejected one after it does not count."""
+    from flightstack.onboard.summary import plan_record
+    from flightstack.sitl.result import collision_cause
+
+    parts = quadrotor_body()
+    track_t0_ap = 5.0
+    ev = CollisionEvent(step=60, t_s=track_t0_ap + 1.0, part=0, part_name=parts[0].name, obstacle=0,
+                        obstacle_name="wall", alpha=0.9, pos_enu_m=(0.0, 4.75, 1.0))
+    traj = {"t": np.array([track_t0_ap + 0.9, track_t0_ap + 1.0, track_t0_ap + 1.1]),
+            "pos_enu": np.array([[0.0, 4.6, 1.0], [0.0, 4.75, 1.0], [0.0, 4.9, 1.0]]),
+            "vel_enu": np.tile([0.0, 1.5, 0.0], (3, 1))}
+    into, clear = _plan(4.0, 5.6, source="optimizer"), _plan(4.0, 4.3, source="optimizer")
+    for plan, cause in ((into, "accepted plan predicted it"), (clear, "tracking error on an accepted plan")):
+        records = [plan_record(plan, None, 0.0, 0.02, "CONVERGED"),
+                   plan_record(_plan(4.0, 5.6), "unsafe", 0.5, 0.02, "REJECTED"),  # not sent: not in force
+                   plan_record(_plan(4.0, 5.6), None, 1.5, 0.02, "CONVERGED")]  # after the contact
+        assert records[0]["states"] and "states" not in records[1]
+        out = collision_cause(ev, records, track_t0_ap, parts, [WALL], traj)
+        assert out["cause"] == cause, out
+    assert out["tracking_error_m"] > 0.5  # the clear plan was at y 4.19 at the contact, the vehicle at 4.75
+    assert collision_cause(ev, records, None, parts, [WALL], traj)["cause"].startswith("unknown")  # no mission clock

@@ -39,7 +39,7 @@ from flightstack.onboard.publishers import BusPublishers, open_bus_session
 from flightstack.onboard.sdnotify import SdNotifier
 from flightstack.onboard.state_machine import Decision, MissionStateMachine, Observation, Phase
 from flightstack.onboard.streamer import SetpointStreamer
-from flightstack.onboard.summary import SUMMARY_SCHEMA, process_summary, write_summary
+from flightstack.onboard.summary import SUMMARY_SCHEMA, plan_record, process_summary, write_summary
 from flightstack.onboard.timing import LoopStats, MissionClock, PeriodicSchedule
 from flightstack.plan_check import plan_problem
 from flightstack.planners.base import obstacle_snapshot
@@ -437,14 +437,7 @@ class OnboardProcess:
             self.plan_ok = False
             if self.n_plan_rejected <= 5 or self.n_plan_rejected % 50 == 0:
                 logger.warning("plan not sent (%d so far): %s", self.n_plan_rejected, problem)
-        u0 = np.asarray(plan.inputs[0], float).tolist() if problem is None and len(plan.inputs) else None
-        self.plan_records.append({
-            "t_mission_s": t_state, "wall_s": time.time(), "solve_time_s": solve_s, "status": status,
-            "applied": problem is None, "message": problem or (plan.message if isinstance(plan, Plan) else ""),
-            "iterations": int(getattr(plan, "iterations", 0) or 0), "u0": u0,
-            "timings_s": {k: float(v) for k, v in (getattr(plan, "timings_s", None) or {}).items()},
-            "min_alpha": float(plan.min_alpha) if isinstance(plan, Plan) and math.isfinite(plan.min_alpha) else None,
-        })
+        self.plan_records.append(plan_record(plan, problem, t_state, solve_s, status))
         if self.recorder is not None:
             t_rec = time.monotonic() - self._t_start
             if not self._obstacles_static():  # the obstacles the planner got (moving ones where they were then)

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import logging
 import math
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,30 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 SUMMARY_SCHEMA = "flightstack.onboard-summary/1"
+
+
+def plan_record(plan: Any, problem: str | None, t_state_s: float, solve_s: float, status: str) -> dict[str, Any]:
+    """One planner call's record: ``plan`` (a Plan, or None after a planner exception), ``problem`` (why it was not
+    sent; None: applied), the state's mission time, the call's duration and the status name. An applied plan keeps
+    its states ``(T+1, 9)`` (mm / mrad, for the collision attribution of a SITL flight), its ``dt_s``, where it came
+    from (``plan_source``: optimizer / fallback) and the clearance it was accepted with."""
+    applied = problem is None
+    inputs = getattr(plan, "inputs", None)
+    min_alpha = getattr(plan, "min_alpha", None)
+    info = getattr(plan, "info", None) or {}
+    rec: dict[str, Any] = {
+        "t_mission_s": t_state_s, "wall_s": time.time(), "solve_time_s": solve_s, "status": status,
+        "applied": applied, "message": problem or str(getattr(plan, "message", "") or ""),
+        "iterations": int(getattr(plan, "iterations", 0) or 0),
+        "u0": np.asarray(inputs[0], float).tolist() if applied and inputs is not None and len(inputs) else None,
+        "timings_s": {k: float(v) for k, v in (getattr(plan, "timings_s", None) or {}).items()},
+        "min_alpha": float(min_alpha) if min_alpha is not None and math.isfinite(min_alpha) else None,
+    }
+    if applied and plan is not None:
+        rec.update({"t0_s": float(plan.t0_s), "dt_s": float(plan.dt_s),
+                    "states": np.round(np.asarray(plan.states, float), 3).tolist(),
+                    "plan_source": info.get("plan_source"), "clearance_m": info.get("clearance_m")})
+    return rec
 
 
 def process_summary(p: Any) -> dict[str, Any]:

@@ -8,6 +8,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -24,6 +25,7 @@ class SitlVerdict:
     success: bool
     collision: bool
     collision_event: dict[str, Any] | None
+    collision_cause: dict[str, Any] | None
     reached_goal: bool
     nav_time_s: float | None
     final_goal_distance_m: float | None
@@ -116,6 +118,34 @@ def applied_input_at(plan_records: list[dict[str, Any]], u_hover: np.ndarray) ->
     return input_at
 
 
+def collision_cause(event: Any, records: list[dict[str, Any]], track_t0_ap_s: float | None, parts: list[Any],
+                    obstacles: list[Any], traj: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The cause of a SITL flight's first contact ``event`` (a :class:`sim.judge.CollisionEvent`, autopilot time)
+    by :func:`sim.collision_cause.attribute_collision`: the plan in force is the last applied one of the onboard's
+    plan ``records`` (their states, in the onboard's frame: with an estimator error the tracking error includes
+    it) started at or before the contact (mission time = autopilot time - ``track_t0_ap_s``); the vehicle's true
+    position and velocity from ``traj``."""
+    from sim.collision_cause import attribute_collision
+
+    t, pos = np.asarray(traj["t"], float), np.asarray(traj["pos_enu"], float)
+    vel = np.asarray(traj.get("vel_enu", np.zeros_like(pos)), float)
+    k = int(np.clip(np.searchsorted(t, event.t_s), 0, len(t) - 1))
+    plan = None
+    if track_t0_ap_s is not None:
+        t_m = float(event.t_s) - track_t0_ap_s
+        applied = [r for r in records if r.get("applied") and r.get("states") and r["t_mission_s"] <= t_m]
+        if applied:
+            r = applied[-1]
+            plan = SimpleNamespace(states=np.asarray(r["states"], float), t0_s=float(r["t0_s"]) + track_t0_ap_s,
+                                   dt_s=float(r["dt_s"]), info={"plan_source": r.get("plan_source")},
+                                   message=str(r.get("message", "")))
+    out = attribute_collision(event, plan, None, parts, obstacles, pos[k], vel[k])
+    if track_t0_ap_s is None:
+        out["cause"] = "unknown (no mission clock to find the plan in force)"
+    out["frame"] = "the onboard's estimate (tracking error includes the estimate's error)"
+    return out
+
+
 def analyse(scenario: Any, ob_summary: dict[str, Any], ap_summary: dict[str, Any],
             traj: dict[str, np.ndarray]) -> SitlVerdict:
     """Judge the flight from the autopilot's ground truth (:func:`sim.judge.judge_trajectory`) and the onboard's
@@ -136,9 +166,10 @@ def analyse(scenario: Any, ob_summary: dict[str, Any], ap_summary: dict[str, Any
                          period_s=CONTROL_PERIOD_S,
                          cost_until_s=max((r["t_mission_s"] for r in records), default=0.0),
                          input_at=applied_input_at(records, weights["u_hover"]))
-    collision = None
+    collision, cause = None, None
     if v.collision is not None:
         c = v.collision
+        cause = collision_cause(c, records, track_t0_ap, quadrotor_body(), list(scenario.obstacles), traj)
         collision = {"t_s": c.t_s, "step": c.step, "part": c.part, "part_name": c.part_name,
                      "obstacle": c.obstacle, "obstacle_name": c.obstacle_name, "alpha": c.alpha,
                      "pos_enu_m": list(c.pos_enu_m)}
@@ -148,7 +179,7 @@ def analyse(scenario: Any, ob_summary: dict[str, Any], ap_summary: dict[str, Any
     success = (v.reached_goal and collision is None and ob_summary.get("exit_code") == 0 and landed
                and "goal" in str(ob_summary.get("outcome", "")))
     return SitlVerdict(
-        success=bool(success), collision=collision is not None, collision_event=collision,
+        success=bool(success), collision=collision is not None, collision_event=collision, collision_cause=cause,
         reached_goal=bool(v.reached_goal), nav_time_s=v.nav_time_s, final_goal_distance_m=v.final_goal_distance_m,
         cost=v.cost, cost_state=v.cost_state, cost_input=v.cost_input,
         cost_weights={k: np.asarray(w).tolist() for k, w in weights.items()},
@@ -189,8 +220,8 @@ def save_flight_dir(out: Path, planner_name: str, result: SitlResult, options: d
     fr = FlightResult(
         scenario=scenario.name, seed=scenario.seed, planner=planner_name, outcome=outcome,
         reached_goal=bool(result.reached_goal), nav_time_s=result.nav_time_s, collision=collision,
-        flight_time_s=float(t[-1]) if K else 0.0, cost=float(result.cost), cost_state=float(result.cost_state),
-        cost_input=float(result.cost_input), cost_weights=result.cost_weights,
+        collision_cause=result.collision_cause, flight_time_s=float(t[-1]) if K else 0.0, cost=float(result.cost),
+        cost_state=float(result.cost_state), cost_input=float(result.cost_input), cost_weights=result.cost_weights,
         cost_weights_source="planner config" if ob_summary.get("planner_config") else "default",
         compute_scale=1.0, planner_period_s=float(loop.get("period_s", 0.1)), plant_rate_hz=200.0, plans=plans,
         deadline_overruns=int(loop.get("deadline_misses") or 0), skipped_ticks=int(loop.get("skipped_slots") or 0),
