@@ -507,8 +507,11 @@ def test_brake_config_needs_settle_below_min_speed():
     with pytest.raises(ConfigError, match="brake_settle_speed_mps"):
         cfg(failsafe={"brake_on_stop": False, "brake_on_planner": False, "brake_on_land": True,
                       "brake_settle_speed_mps": 0.5})
+    with pytest.raises(ConfigError, match="brake_settle_speed_mps"):
+        cfg(failsafe={"brake_on_stop": False, "brake_on_planner": False, "brake_on_land": False,
+                      "brake_on_telemetry_timeout": True, "brake_settle_speed_mps": 0.5})
     off = cfg(failsafe={"brake_on_stop": False, "brake_on_stale_obstacles": False, "brake_on_planner": False,
-                        "brake_on_land": False, "brake_settle_speed_mps": 0.5})
+                        "brake_on_land": False, "brake_on_telemetry_timeout": False, "brake_settle_speed_mps": 0.5})
     assert off.failsafe.brake_on_stop is False and off.failsafe.brake_on_stale_obstacles is False
 
 
@@ -761,4 +764,48 @@ def test_stale_obstacles_during_a_planner_hold_take_over_the_reason():
     d = s.step(15, plan_ok=True)  # good plans on stale data: still holding
     assert d.phase == Phase.FAILSAFE and d.fault == Fault.STALE_OBSTACLES
     d = s.step(12, obstacles_ok=True)
+    assert d.phase == Phase.TRACK
+
+
+@pytest.mark.parametrize("case", ["settle", "telemetry_back", "slow", "off", "no_plan"])
+def test_telemetry_timeout_at_speed_brakes_from_the_propagated_state_then_holds_there(case):
+    """Position telemetry stops at 2.7 m/s: the last fix is behind the vehicle and a hold there flies it back after
+    overshooting by its braking distance. It brakes on the planner from the last state propagated along the plan
+    in force (Observation.plan_pos_enu_m / plan_speed_mps: what the autopilot tracks), re-anchored on the
+    propagation every tick, then holds where the propagation says it stopped; with telemetry back mid-braking it
+    brakes on the measured state, then the usual recovery."""
+    fs = {"recover_after_s": 1.0, "brake_on_telemetry_timeout": case != "off"}
+    s = Sim(cfg(failsafe=fs))
+    s.fly_to_track()
+    speed = 0.3 if case == "slow" else 2.7
+    plan = {} if case == "no_plan" else {"plan_pos_enu_m": (0.0, 3.8, 1.6), "plan_speed_mps": speed}
+    s.set(pos_enu_m=(0.0, 3.5, 1.6), speed_mps=speed, plan_ok=True)
+    d = s.step(telemetry_ok=False, **plan)
+    assert d.phase == Phase.FAILSAFE and d.fault == Fault.TELEMETRY_TIMEOUT
+    if case in ("slow", "off", "no_plan"):  # a hold: where the plan in force says (no plan: the last fix)
+        assert d.stream == "hold" and not d.run_planner and d.hold_reference is None
+        assert d.setpoint.pos_enu_m == ((0.0, 3.5, 1.6) if case == "no_plan" else (0.0, 3.8, 1.6))
+        return
+    assert d.stream == "plan" and d.run_planner and d.propagate_state and d.clock_running
+    assert d.hold_reference.pos_enu_m == (0.0, 3.8, 1.6)
+    assert "from the last state propagated along the plan in force (2.7 m/s at (0.00, 3.80, 1.60))" in \
+        s.sm.transitions[-1][3]
+    d = s.step(2, plan_pos_enu_m=(0.0, 4.1, 1.6), plan_speed_mps=1.1, plan_ok=True)  # the braking plans
+    assert d.stream == "plan" and d.propagate_state and d.hold_reference.pos_enu_m == (0.0, 4.1, 1.6)
+    assert d.phase == Phase.FAILSAFE
+    if case == "telemetry_back":  # measured again: brake on the measured state until slow
+        d = s.step(telemetry_ok=True, pos_enu_m=(0.0, 4.15, 1.6), speed_mps=0.9)
+        assert d.stream == "plan" and not d.propagate_state and d.hold_reference.pos_enu_m == (0.0, 4.15, 1.6)
+        d = s.step(pos_enu_m=(0.0, 4.2, 1.6), speed_mps=0.1)
+        assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 4.2, 1.6)
+        d = s.step(12, plan_ok=True)
+        assert d.phase == Phase.TRACK
+        return
+    d = s.step(plan_pos_enu_m=(0.0, 4.3, 1.6), plan_speed_mps=0.1)
+    assert any("telemetry_timeout: braking ended" in e and "(0.10 m/s by the plan in force); holding at "
+               "(0.00, 4.30, 1.60) (propagated)" in e for e in d.events), d.events
+    assert d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 4.3, 1.6) and not d.run_planner
+    d = s.step(3, plan_pos_enu_m=(0.0, 4.3, 1.6), plan_speed_mps=0.0)  # still no telemetry: the hold stays
+    assert d.phase == Phase.FAILSAFE and d.stream == "hold" and d.setpoint.pos_enu_m == (0.0, 4.3, 1.6)
+    d = s.step(12, telemetry_ok=True, pos_enu_m=(0.0, 4.35, 1.6), speed_mps=0.0)
     assert d.phase == Phase.TRACK

@@ -55,9 +55,9 @@ def test_planner_brakes_to_the_hold_reference_in_front_of_the_wall_without_touch
     assert np.linalg.norm(flown[-1, 0:3] - p0) < 1.5, flown[-1]
 
 
-def test_run_planner_brakes_among_the_last_plans_obstacles_when_the_data_is_stale():
-    """``freeze_obstacles``: the source may have dropped obstacles (an expired ``ttl_s``), so braking under stale
-    data plans among the obstacles of the last applied plan; with fresh data it asks the source again."""
+def _wall_process_after_one_plan(pos_enu_m, vel_enu_mps):
+    """An OnboardProcess on the wall scenario (its wall from a static source) that planned once from a fix at
+    ``pos_enu_m`` / ``vel_enu_mps`` at mission time 0; returns the process, the scenario and the fix."""
     import time
 
     from flightstack.link.commander import VehicleTelemetry
@@ -69,10 +69,20 @@ def test_run_planner_brakes_among_the_last_plans_obstacles_when_the_data_is_stal
     proc = OnboardProcess(config_from_dict({"mission": {"start": "auto"}}), mission=mission_from_scenario(sc),
                           planner=make_planner("scale_admm", budget_s=30.0))
     proc.obstacle_source = StaticObstacles(list(sc.obstacles))
-    tel = VehicleTelemetry(stamp_s=time.monotonic(), pos_enu_m=np.array([0.0, 3.45, 1.58]),
-                           vel_enu_mps=np.array([0.0, 2.9, 2.0]), quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]))
+    tel = VehicleTelemetry(stamp_s=time.monotonic(), pos_enu_m=np.array(pos_enu_m, float),
+                           vel_enu_mps=np.array(vel_enu_mps, float), quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]))
     proc.clock.start(0.0)
     proc.run_planner(tel, send=False)
+    assert proc.plan is not None
+    return proc, sc, tel
+
+
+def test_run_planner_brakes_among_the_last_plans_obstacles_when_the_data_is_stale():
+    """``freeze_obstacles``: the source may have dropped obstacles (an expired ``ttl_s``), so braking under stale
+    data plans among the obstacles of the last applied plan; with fresh data it asks the source again."""
+    from flightstack.onboard.loop import StaticObstacles
+
+    proc, sc, tel = _wall_process_after_one_plan([0.0, 3.45, 1.58], [0.0, 2.9, 2.0])
     assert proc.plan is not None and len(proc._plan_obstacles) == len(sc.obstacles) == 1
     proc.obstacle_source = StaticObstacles([])  # the wall dropped out of the (stale) data
     hold = TrajectorySetpoint.hold(np.array([0.0, 3.45, 1.58]), 0.0)
@@ -81,3 +91,28 @@ def test_run_planner_brakes_among_the_last_plans_obstacles_when_the_data_is_stal
     assert proc.plan.min_alpha >= 1.0 and np.all(proc.plan.states[:, 1] < 4.85 - 0.2)
     proc.run_planner(tel, send=False, hold_at=hold)
     assert proc.plan_records[-1]["applied"] and proc._plan_obstacles == []  # fresh data: the source's (none)
+
+
+def test_run_planner_brakes_from_the_propagated_state_when_telemetry_is_stale():
+    """``propagate``: with the telemetry frozen at its last fix (2.9 m/s, 2.9 m before the wall), braking plans are
+    planned from the plan in force propagated to now (where the autopilot is told to be), never from the stale fix
+    behind the vehicle; receding on those plans, the vehicle stops before the wall (measured: 1 m on, in 0.7 s), every
+    plan clear of it."""
+    from flightstack.onboard.braking import propagated_state
+
+    proc, _, stale = _wall_process_after_one_plan([0.0, 2.0, 1.2], [0.0, 2.9, 0.0])
+    speeds, ys = [], []
+    for k in range(1, 21):  # the fix never changes; mission time goes on
+        proc.clock.start(0.1 * k)
+        prop = propagated_state(proc.plan, 0.1 * k)
+        proc.run_planner(stale, send=False, hold_at=TrajectorySetpoint.hold(prop.pos_enu_m, 0.0), propagate=True)
+        rec = proc.plan_records[-1]
+        assert rec["applied"], rec["message"]
+        assert abs(proc.plan.t0_s - 0.1 * k) < 0.05  # planned from now ...
+        assert np.linalg.norm(proc.plan.states[0, 0:3] - prop.pos_enu_m) < 0.02  # ... at the propagated position
+        assert proc.plan.min_alpha >= 1.0  # clear of the wall (the braking fallback or the optimizer's)
+        speeds.append(float(np.linalg.norm(prop.vel_enu_mps)))
+        ys.append(float(prop.pos_enu_m[1]))
+    assert ys[0] > 2.0 + 0.2  # the propagation moved on from the stale fix
+    assert speeds[-1] < 0.2 and max(ys) - ys[-1] < 0.15 and max(ys) < 4.85 - 0.5  # stopped where braking took it
+    assert propagated_state(None, 1.0) is None

@@ -168,6 +168,10 @@ class FailsafeConfig:
                                 "braking, then the hold; a bare hold overshot ~1 m into the wall from 2.7 m/s (PX4)")
     brake_on_land: bool = _f(True, doc="a landing started from tracking at speed (the mission time limit, the goal): "
                              "the same braking, then the landing's hold and descent where the vehicle stopped")
+    brake_on_telemetry_timeout: bool = _f(True, doc="position telemetry timed out at speed: the same braking from "
+                                          "the last state propagated along the plan in force (what the autopilot "
+                                          "tracks), then a hold where that says it stopped (not at the last, stale, "
+                                          "position: behind the vehicle)")
     brake_min_speed_mps: float = _f(0.5, lo=0.0, hi=50.0, unit="m/s", doc="brake on the planner from this speed up")
     brake_settle_speed_mps: float = _f(0.2, lo=0.0, lo_open=True, hi=50.0, unit="m/s",
                                        doc="braking ends below this speed: hold where the vehicle is")
@@ -263,7 +267,8 @@ def _validate_cross(cfg: OnboardConfig) -> None:
         if not ep.startswith(("tcp/", "udp/", "unixsock-stream/")):
             raise ConfigError(f"obstacles endpoints: {ep!r} is not a Zenoh endpoint (expected e.g. tcp/127.0.0.1:7447)")
     fs = cfg.failsafe
-    braking_on = fs.brake_on_stop or fs.brake_on_stale_obstacles or fs.brake_on_planner or fs.brake_on_land
+    braking_on = (fs.brake_on_stop or fs.brake_on_stale_obstacles or fs.brake_on_planner or fs.brake_on_land
+                  or fs.brake_on_telemetry_timeout)
     if braking_on and fs.brake_settle_speed_mps >= fs.brake_min_speed_mps:
         raise ConfigError(f"failsafe.brake_settle_speed_mps: {fs.brake_settle_speed_mps} must be below "
                           f"failsafe.brake_min_speed_mps ({fs.brake_min_speed_mps})")

@@ -63,6 +63,10 @@ class Observation:
     pos_enu_m: tuple[float, float, float] | None = None
     speed_mps: float | None = None  # horizontal+vertical speed from telemetry (None: unknown)
     yaw_rad: float = 0.0
+    # the plan in force propagated to now (:func:`~flightstack.onboard.braking.propagated_state`): where the
+    # autopilot is told to be, its position and speed (None: no plan streamed)
+    plan_pos_enu_m: tuple[float, float, float] | None = None
+    plan_speed_mps: float | None = None
     obstacles_ok: bool = True
     plan_ok: bool | None = None  # None: no new plan this tick
     goal_reached: bool = False
@@ -85,6 +89,7 @@ class Decision:
     # for run_planner: plan towards holding here (position, yaw; zero velocity) instead of the mission's reference
     hold_reference: TrajectorySetpoint | None = None
     freeze_obstacles: bool = False  # for run_planner: plan among the obstacles of the last applied plan (stale data)
+    propagate_state: bool = False  # for run_planner: plan from the plan in force propagated to now (stale telemetry)
     clock_running: bool = False
     mission_start: str | None = None  # "zero" | "nearest": (re)start the mission clock
     commands: list[tuple] = field(default_factory=list)  # ("set_mode", "offboard"|"hold"|"land"), ("arm",),

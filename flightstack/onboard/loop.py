@@ -29,6 +29,7 @@ import numpy as np
 from flightstack.geometry import Polytope
 from flightstack.geometry.robot import quadrotor_body
 from flightstack.models import QuadrotorModel
+from flightstack.onboard.braking import hold_reference, propagated_state
 from flightstack.onboard.command_worker import CommandWorker
 from flightstack.onboard.config import OnboardConfig
 from flightstack.onboard.landing import LandingSearch, LandingSpot, find_landing_spot
@@ -46,7 +47,7 @@ from flightstack.planners.base import obstacle_snapshot
 from flightstack.planners.registry import make_planner
 from flightstack.planners.safety import PartsPack
 from flightstack.rotations import euler_zyx_from_quat
-from flightstack.types import Plan, PlanStatus, Reference, TrajectorySetpoint, VehicleState
+from flightstack.types import Plan, PlanStatus, TrajectorySetpoint, VehicleState
 
 logger = logging.getLogger(__name__)
 
@@ -282,6 +283,7 @@ class OnboardProcess:
             limit = self.cfg.mission.time_limit_s or self.mission.time_limit_s
             mission_over = self.clock.now() > limit
         self._log_stop_requests()
+        prop = propagated_state(self.plan, self.clock.at(now)) if self.streamer.mode == "plan" else None
         obs = Observation(
             now_s=now, link_ok=link_ok, telemetry_ok=telemetry_ok, armed=tel.armed, in_air=in_air,
             offboard=tel.mode == FlightMode.OFFBOARD, autopilot_hold=tel.mode in (FlightMode.HOLD, FlightMode.BRAKE),
@@ -290,6 +292,8 @@ class OnboardProcess:
             autopilot_in_air=(None if tel.landed_state == LandedState.UNDEFINED
                               else tel.landed_state == LandedState.IN_AIR),
             yaw_rad=float(yaw) if math.isfinite(yaw) else 0.0,
+            plan_pos_enu_m=None if prop is None else tuple(float(v) for v in prop.pos_enu_m),
+            plan_speed_mps=None if prop is None else float(np.linalg.norm(prop.vel_enu_mps)),
             obstacles_ok=self.obstacle_source.fresh(), plan_ok=self.plan_ok, goal_reached=goal_reached,
             mission_over=mission_over, stop_requests=self.stop_requests, takeoff_result=self._takeoff_result(),
             needs_prestream=getattr(self.commander.profile, "needs_setpoint_stream_before_offboard", True))
@@ -383,22 +387,29 @@ class OnboardProcess:
 
     # -- planning --------------------------------------------------------------------------------------
     def run_planner(self, tel: Any, *, send: bool = True, hold_at: TrajectorySetpoint | None = None,
-                    freeze_obstacles: bool = False) -> None:
+                    freeze_obstacles: bool = False, propagate: bool = False) -> None:
         """Plan from the latest state; hand a usable plan to the streamer when ``send``.
 
         ``hold_at``: plan towards holding there (its position and yaw, zero velocity) instead of following the
         mission's reference (braking after a stop request or stale obstacle data). ``freeze_obstacles``: plan among
         the obstacles of the last applied plan (stale data: the source may have dropped expired ones) instead of
-        the source's current ones."""
-        if not (np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz))):
-            return
-        t_state = self.clock.at(tel.stamp_s if math.isfinite(tel.stamp_s) else time.monotonic())
+        the source's current ones. ``propagate``: plan from the plan in force propagated to now instead of the
+        telemetry (a telemetry timeout)."""
         sig = getattr(tel, "pos_sigma_enu_m", None)  # ODOMETRY's (non-finite: the planner's configured ones)
-        state = VehicleState(t_s=t_state, pos_enu_m=np.array(tel.pos_enu_m, float),
-                             vel_enu_mps=np.nan_to_num(np.array(tel.vel_enu_mps, float)),
-                             rpy_rad=rpy_from_quat_wxyz(tel.quat_wxyz), pos_sigma_enu_m=sig)
-        # bus (wall) time of the state: other vehicles' plans are placed on our planner time axis by it
-        wall_state = time.time() - (time.monotonic() - tel.stamp_s) if math.isfinite(tel.stamp_s) else time.time()
+        if propagate:  # the last fix's sigma stays; the tracking part of the clearance covers the rest
+            state = propagated_state(self.plan, self.clock.at(time.monotonic()), sig)
+            if state is None:
+                return
+            t_state, wall_state = state.t_s, time.time()
+        else:
+            if not (np.all(np.isfinite(tel.pos_enu_m)) and np.all(np.isfinite(tel.quat_wxyz))):
+                return
+            t_state = self.clock.at(tel.stamp_s if math.isfinite(tel.stamp_s) else time.monotonic())
+            state = VehicleState(t_s=t_state, pos_enu_m=np.array(tel.pos_enu_m, float),
+                                 vel_enu_mps=np.nan_to_num(np.array(tel.vel_enu_mps, float)),
+                                 rpy_rad=rpy_from_quat_wxyz(tel.quat_wxyz), pos_sigma_enu_m=sig)
+            # bus (wall) time of the state: other vehicles' plans are placed on our planner time axis by it
+            wall_state = time.time() - (time.monotonic() - tel.stamp_s) if math.isfinite(tel.stamp_s) else time.time()
         frozen = freeze_obstacles and self.plan is not None
         obstacles = list(self._plan_obstacles) if frozen else self.planner_obstacles(t_state, wall_state)
         w0 = time.perf_counter()
@@ -539,7 +550,7 @@ class OnboardProcess:
         self.apply(d, obs)
         if d.run_planner and d.exit_code is None:
             self.run_planner(tel, send=d.stream == "plan", hold_at=d.hold_reference,
-                             freeze_obstacles=d.freeze_obstacles)
+                             freeze_obstacles=d.freeze_obstacles, propagate=d.propagate_state)
         ended = time.monotonic()
         if self.sm.phase in (Phase.TRACK, Phase.FAILSAFE, Phase.TAKEOFF, Phase.LAND):
             self.stats.record(scheduled, started, ended)
@@ -582,12 +593,3 @@ class OnboardProcess:
     def write_summary(self) -> None:
         """Log the summary and write it to ``record.summary_path`` (when set)."""
         write_summary(self.summary(), self.cfg.record.summary_path, self.cfg.resolve_path)
-
-
-def hold_reference(at: TrajectorySetpoint, t_s: float) -> Reference:
-    """A reference that holds ``at``'s position and yaw at zero velocity from mission time ``t_s`` on."""
-    pos = np.asarray(at.pos_enu_m, dtype=float).reshape(1, 3)
-    if not np.all(np.isfinite(pos)):
-        raise ValueError(f"hold_reference: position {at.pos_enu_m!r}, expected three finite numbers")
-    yaw = float(at.yaw_rad) if math.isfinite(at.yaw_rad) else 0.0
-    return Reference(t_s=np.array([float(t_s)]), pos_enu_m=pos, vel_enu_mps=np.zeros((1, 3)), yaw_rad=np.array([yaw]))

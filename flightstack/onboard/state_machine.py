@@ -17,8 +17,9 @@ Rules it enforces:
   position (``Decision.hold_reference``, re-anchored every tick): the MPC brakes around the obstacles, and the
   hold starts where the vehicle is once it is slow. A bare position hold at speed overshoots by metres and can
   meet what the plan avoided. Stale obstacle data at speed (``brake_on_stale_obstacles``) brakes the same way,
-  among the last plan's obstacles (``Decision.freeze_obstacles``), before its hold; so does the planner failsafe
-  (``brake_on_planner``: a bare hold from 2.7 m/s overshot ~1 m into the wall on real PX4).
+  among the last plan's obstacles (``Decision.freeze_obstacles``), before its hold; so do the planner failsafe
+  (``brake_on_planner``: a bare hold from 2.7 m/s overshot ~1 m into the wall on real PX4) and a telemetry
+  timeout, from the last state propagated along the plan in force (:mod:`~flightstack.onboard.braking`).
 - Takeoff is complete when the autopilot reports IN_AIR (``Observation.autopilot_in_air``; without a landed state,
   the estimate-based ``in_air``) and the estimate is within 0.15 m of the target; a link or telemetry failsafe
   during the takeoff resumes into TAKEOFF (the mission clock starts when the takeoff completes).
@@ -50,13 +51,14 @@ from flightstack.onboard.decision import (
     Phase,
 )
 from flightstack.onboard.landing import LandingSpot
+from flightstack.onboard.landing_steps import LandingSpotSteps
 from flightstack.types import TrajectorySetpoint
 
 __all__ = ["EXIT_HANDED_BACK", "EXIT_MISSION_FAILED", "EXIT_OK", "TAKEOFF_REFUSALS", "TRANSIENT", "Decision", "Fault",
            "MissionStateMachine", "Observation", "Phase"]
 
 
-class MissionStateMachine(PlannerBraking):
+class MissionStateMachine(PlannerBraking, LandingSpotSteps):
     """Pure mission logic; see the module docstring."""
 
     def __init__(self, config: OnboardConfig,
@@ -114,9 +116,11 @@ class MissionStateMachine(PlannerBraking):
             d.events.append(text)
 
     def _hold_here(self, obs: Observation) -> TrajectorySetpoint | None:
-        if obs.pos_enu_m is None:
+        """Hold where the vehicle is (without telemetry: where the plan in force says; the last fix lags behind)."""
+        pos = obs.plan_pos_enu_m if not obs.telemetry_ok and obs.plan_pos_enu_m is not None else obs.pos_enu_m
+        if pos is None:
             return self._hold_sp
-        return TrajectorySetpoint.hold(obs.pos_enu_m, obs.yaw_rad)
+        return TrajectorySetpoint.hold(pos, obs.yaw_rad)
 
     def _elapsed(self, obs: Observation) -> float:
         return obs.now_s - (self.entered_s if self.entered_s is not None else obs.now_s)
@@ -151,43 +155,6 @@ class MissionStateMachine(PlannerBraking):
             self._start_braking(obs)
             return
         self._find_landing_spot(d, obs)
-
-    def _find_landing_spot(self, d: Decision, obs: Observation) -> None:
-        """Land where the vehicle is, or first move to a spot whose descent column is clear."""
-        if not (self._landing_spot is not None and self.cfg.mission.land_check_clear and obs.in_air
-                and obs.pos_enu_m is not None):
-            return
-        try:
-            spot = self._landing_spot(tuple(obs.pos_enu_m))
-        except (ValueError, RuntimeError, FloatingPointError) as exc:  # never stop the landing on a check error
-            d.events.append(f"landing-spot check failed ({type(exc).__name__}: {exc}): landing here")
-            return
-        if spot.relocated:
-            self._relocate_sp = TrajectorySetpoint.hold(spot.pos_enu_m, obs.yaw_rad)
-            self._hold_sp = self._relocate_sp
-            d.events.append(f"landing: {spot.message}; moving there first")
-        elif not spot.clear:
-            d.events.append(f"landing: {spot.message}; landing here")
-
-    def _relocating(self, d: Decision, obs: Observation) -> bool:
-        """Moving to the landing spot: True while not there (hold setpoint = the spot), until the timeout."""
-        if self._relocate_sp is None or not (obs.link_ok and obs.in_air):
-            return False
-        mc = self.cfg.mission
-        dist = math.inf if obs.pos_enu_m is None else math.dist(obs.pos_enu_m, self._relocate_sp.pos_enu_m)
-        settled = dist <= mc.land_relocate_tolerance_m and (obs.speed_mps is None or obs.speed_mps < 0.3)
-        if not settled and self._elapsed(obs) < mc.land_relocate_timeout_s:
-            self._stream_hold(d)
-            return True
-        if settled:
-            d.events.append("landing: at the clear landing spot")
-        else:
-            d.events.append(f"landing: clear spot not reached in {mc.land_relocate_timeout_s:g} s "
-                            f"({dist:.2f} m away): landing where the vehicle is")
-        self._relocate_sp = None
-        self.entered_s = obs.now_s  # then the usual land_hold_s hold, at the spot
-        self._stream_hold(d)
-        return True
 
     # -- the step -------------------------------------------------------------------------------------
     def step(self, obs: Observation) -> Decision:
@@ -363,7 +330,9 @@ class MissionStateMachine(PlannerBraking):
         elif self._pilot_check(d, obs):
             pass
         elif not obs.telemetry_ok:
-            self._enter_failsafe(d, obs, Fault.TELEMETRY_TIMEOUT, "position telemetry timed out or stale")
+            self._telemetry_timeout(d, obs, "position telemetry timed out or stale")
+            if self._brake_yaw_rad is not None:
+                return True
         else:
             return False
         if self.phase == Phase.FAILSAFE and self.fault != Fault.PILOT_OVERRIDE:
@@ -530,15 +499,17 @@ class MissionStateMachine(PlannerBraking):
         if self.fault in (Fault.TELEMETRY_TIMEOUT, Fault.PLANNER, Fault.STALE_OBSTACLES) and not obs.link_ok:
             self._enter_failsafe(d, obs, Fault.LINK_LOST, f"no heartbeat (during {self.fault.value})")
         elif self.fault in (Fault.PLANNER, Fault.STALE_OBSTACLES) and not obs.telemetry_ok:
-            self._enter_failsafe(d, obs, Fault.TELEMETRY_TIMEOUT, f"position telemetry timed out (during "
-                                 f"{self.fault.value})")
+            self._telemetry_timeout(d, obs, f"position telemetry timed out (during {self.fault.value})")
+            if self._brake_yaw_rad is not None:
+                return
         elif self.fault == Fault.PLANNER and not obs.obstacles_ok and self._brake_yaw_rad is None:
             # plans made on stale data cannot clear the planner fault: the stale data is the reason now (its
             # recovery needs fresh obstacles); while braking, the braking goes on among the last plan's obstacles
             self._enter_failsafe(d, obs, Fault.STALE_OBSTACLES, "obstacle data is stale (during planner)")
         if self.phase != Phase.FAILSAFE:
             return
-        if (self._brake_yaw_rad is not None and self.fault in (Fault.STALE_OBSTACLES, Fault.PLANNER)
+        if (self._brake_yaw_rad is not None
+                and self.fault in (Fault.STALE_OBSTACLES, Fault.PLANNER, Fault.TELEMETRY_TIMEOUT)
                 and self._braking(d, obs)):
             return
         self._stream_hold(d)
