@@ -74,8 +74,19 @@ def test_budget_terms_add_up_and_round_up():
     assert sig.estimate_h_m == pytest.approx(0.6) and sig.estimate_v_m == pytest.approx(0.1)
     for bad in (np.array([np.nan, 0.1, 0.1]), np.array([-0.1, 0.1, 0.1]), np.array([0.1, 0.1])):
         assert b.of(0.0, sigma_enu_m=bad).estimate_h_m == pytest.approx(0.2)
-    # a moving obstacle moves during the latency too
-    assert b.of(1.0, latency_s=0.2, mover_speed_mps=2.0).latency_m == pytest.approx(0.5 * 0.2 * 3.0)
+    # a moving obstacle moves during the latency too: by its whole displacement (mover gain 1), the vehicle's own
+    # part by the fitted gain; and the latency part is capped
+    assert b.of(1.0, latency_s=0.2, mover_speed_mps=2.0).latency_m == pytest.approx(0.5 * 0.2 * 1.0)
+    m = ClearanceBudget(latency_gain=0.5, latency_mover_gain=1.0, latency_max_m=0.3)
+    assert m.of(1.0, latency_s=0.2, mover_speed_mps=1.0).latency_m == pytest.approx(0.5 * 0.2 * 1.0 + 0.2 * 1.0)
+    assert m.of(1.0, latency_s=0.2, mover_speed_mps=5.0).latency_m == pytest.approx(0.3)
+    # the vehicle's part takes the measured speed, not the previous plan's (the tracking part takes the larger)
+    prev = np.zeros((5, 9))
+    prev[:, 4] = 3.0
+    s0 = np.zeros(9)
+    s0[4] = 1.0
+    cp = m.for_plan(s0, prev, 0.1, 0.2, None)
+    assert cp.latency_m == pytest.approx(0.5 * 0.2 * 1.0) and cp.speed_mps == pytest.approx(3.0)
 
 
 def test_grown_obstacle_contains_the_minkowski_sum_with_the_ellipsoid():

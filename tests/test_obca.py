@@ -20,7 +20,8 @@ from flightstack.types import Reference
 from sim.world import make_scenario, spline_reference
 
 # the supervisor's speed-dependent clearance off: these tests measure OBCA's own margin and warm start
-NO_BUDGET = {"clearance_tracking_b_s": 0.0, "clearance_tracking_c_s2": 0.0, "clearance_latency_gain": 0.0}
+NO_BUDGET = {"clearance_tracking_b_s": 0.0, "clearance_tracking_c_s2": 0.0, "clearance_latency_gain": 0.0,
+             "clearance_latency_mover_gain": 0.0}
 
 
 def plan_min_scale(planner, plan, obstacles) -> float:

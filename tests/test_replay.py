@@ -24,7 +24,8 @@ from flightstack.types import Reference, VehicleState
 DATA = Path(__file__).parent / "data" / "replay"
 TOL = 1e-9
 # the clearance budget's tracking and latency parts, off as when the fixtures were recorded
-BEFORE_BUDGET = {"clearance_tracking_b_s": 0.0, "clearance_tracking_c_s2": 0.0, "clearance_latency_gain": 0.0}
+BEFORE_BUDGET = {"clearance_tracking_b_s": 0.0, "clearance_tracking_c_s2": 0.0, "clearance_latency_gain": 0.0,
+                 "clearance_latency_mover_gain": 0.0}
 
 
 def _load(case: str):

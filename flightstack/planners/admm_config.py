@@ -124,7 +124,7 @@ class ScaleADMMConfig(SupervisorConfig):
         base: dict[str, Any] = {"active_alpha": None, "obstacle_inflation_m": 0.0, "obstacle_slack_m": 0.0,
                                 "R_du": None, "escape": False,
                                 "clearance_tracking_b_s": 0.0, "clearance_tracking_c_s2": 0.0,
-                                "clearance_latency_gain": 0.0,
+                                "clearance_latency_gain": 0.0, "clearance_latency_mover_gain": 0.0,
                                 "safety_substeps": 1, "reference_lead_s": None,
                                 "model_tau_att_s": _MODEL_TAU_ATT_S, "model_drag_per_s": _MODEL_DRAG_PER_S}
         base.update(changes)

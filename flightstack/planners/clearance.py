@@ -7,11 +7,14 @@ Per plan, horizontally and vertically (metres):
     tracking  = a + b |v| + c |acc|          (a tracking-error bound, fitted by tools/fit_clearance.py)
     estimate  = k sigma                      (the autopilot's position standard deviation, per axis; configured
                                               where it sends none)
-    latency   = min(gain * expected latency * (|v0| + the fastest moving obstacle's speed), latency_max)
+    latency   = min(expected latency * (gain |v0| + mover_gain |v_mover|), latency_max)
 
 ``|v|`` is the speed the vehicle flies while the plan is computed and taken over (the larger of the measured speed
 and the previous plan's fastest), ``|v0|`` the measured speed (a vehicle blocked in front of an obstacle pays for
-the speed it has, not for the reference's), ``|acc|`` the previous plan's largest acceleration. The latency part
+the speed it has, not for the reference's), ``|acc|`` the previous plan's largest acceleration, ``|v_mover|`` the
+fastest moving obstacle's speed: the vehicle's own part is a fit (gain 0.2: the plant follows the old plan, close
+to the new one), a moving obstacle's is its whole displacement during the latency (mover_gain 1: it does not wait
+for our plan; another vehicle may change its own plan meanwhile). The latency part
 is capped: on a loaded machine a slow call must not grow the clearance without bound (a larger clearance rejects
 more plans, which costs more checks and slows the next call). Obstacles are grown by the clearance ellipsoid (horizontal
 semi-axis ``h``, vertical ``v``): face ``i`` moves out by its support ``sqrt(h^2 (n_x^2 + n_y^2) + v^2 n_z^2)``,
@@ -79,6 +82,7 @@ class ClearanceBudget:
     estimate_sigma_v_m: float = 0.0
     latency_gain: float = 0.0
     latency_max_m: float = math.inf
+    latency_mover_gain: float = 0.0
     resolution_m: float = 0.01
 
     @classmethod
@@ -88,7 +92,7 @@ class ClearanceBudget:
         return cls(config.safety_inflation_m, config.clearance_tracking_a_m, config.clearance_tracking_b_s,
                    config.clearance_tracking_c_s2, config.clearance_estimate_k, config.clearance_estimate_sigma_h_m,
                    config.clearance_estimate_sigma_v_m, config.clearance_latency_gain,
-                   config.clearance_latency_max_m)
+                   config.clearance_latency_max_m, config.clearance_latency_mover_gain)
 
     def of(self, speed_mps: float, accel_mps2: float = 0.0, latency_s: float = 0.0,
            sigma_enu_m: np.ndarray | None = None, mover_speed_mps: float = 0.0,
@@ -106,7 +110,7 @@ class ClearanceBudget:
             if s.shape == (3,) and np.all(np.isfinite(s)) and np.all(s >= 0):
                 sh, sv = float(max(s[0], s[1])), float(s[2])
         track = self.tracking_a_m + self.tracking_b_s * v + self.tracking_c_s2 * acc
-        lat_m = min(self.latency_gain * lat * (lv + mv), self.latency_max_m)
+        lat_m = min(lat * (self.latency_gain * lv + self.latency_mover_gain * mv), self.latency_max_m)
         eh, ev = self.estimate_k * sh, self.estimate_k * sv
         res = self.resolution_m
         return Clearance(_up(self.base_m + track + lat_m + eh, res), _up(self.base_m + track + lat_m + ev, res),

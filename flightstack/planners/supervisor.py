@@ -101,6 +101,8 @@ class SupervisorConfig:
                                                 doc="vertical position standard deviation when the state has none")
     clearance_latency_gain: float = param(0.2, lo=0.0, doc="the latency part: this x expected plan latency (the "
                                           "median of the recent call times) x the vehicle's speed (the plant's fit)")
+    clearance_latency_mover_gain: float = param(1.0, lo=0.0, doc="... plus this x expected latency x the fastest "
+                                                "moving obstacle's speed (it moves on meanwhile)")
     clearance_latency_max_m: float = param(0.15, lo=0.0, unit="m",
                                            doc="... at most this (a slow call must not grow the clearance without "
                                                "bound: more rejected plans cost more checks and slow the next call)")
