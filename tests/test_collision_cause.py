@@ -84,3 +84,24 @@ def test_sitl_records_attribute_the_contact_to_the_plan_in_force():
         assert out["cause"] == cause, out
     assert out["tracking_error_m"] > 0.5  # the clear plan was at y 4.19 at the contact, the vehicle at 4.75
     assert collision_cause(ev, records, None, parts, [WALL], traj)["cause"].startswith("unknown")  # no mission clock
+
+
+def test_fleet_contact_is_attributed_to_what_each_vehicle_flew():
+    """plan_in_force_at: the last applied plan record sent before the contact (by wall time, from the monotonic
+    contact time through the track start), its source; a FAILSAFE entered after it was sent means a hold."""
+    from flightstack.sitl.result import plan_in_force_at
+
+    ob = {"track_monotonic_t0_s": 100.0, "track_wall_t0_s": 5000.0,
+          "transitions": [{"t": 90.0, "to": "TAKEOFF/none"}, {"t": 100.0, "to": "TRACK/none"},
+                          {"t": 103.05, "to": "FAILSAFE/planner"}],
+          "plan_records": [{"applied": True, "wall_s": 5002.0, "plan_source": "optimizer", "status": "CONVERGED"},
+                           {"applied": True, "wall_s": 5002.9, "plan_source": "fallback", "status": "FALLBACK_BRAKE"},
+                           {"applied": False, "wall_s": 5002.95, "status": "REJECTED"},
+                           {"applied": True, "sent": False, "wall_s": 5003.2, "status": "CONVERGED"}]}  # in the hold
+    a = plan_in_force_at(ob, 102.5)
+    assert a["cause"] == "accepted plan" and a["phase"] == "TRACK/none" and a["plan"]["age_s"] == 0.5
+    b = plan_in_force_at(ob, 103.0)
+    assert b["cause"] == "fallback" and b["plan"]["status"] == "FALLBACK_BRAKE"  # the rejected one was not sent
+    assert plan_in_force_at(ob, 103.5)["cause"] == "hold"  # FAILSAFE since 103.05, no plan sent after it
+    assert plan_in_force_at(ob, 101.0)["cause"] == "hold" and plan_in_force_at(ob, 101.0)["plan"] is None
+    assert plan_in_force_at({}, 101.0)["cause"] == "hold"

@@ -448,7 +448,7 @@ class OnboardProcess:
             self.plan_ok = False
             if self.n_plan_rejected <= 5 or self.n_plan_rejected % 50 == 0:
                 logger.warning("plan not sent (%d so far): %s", self.n_plan_rejected, problem)
-        self.plan_records.append(plan_record(plan, problem, t_state, solve_s, status))
+        self.plan_records.append(plan_record(plan, problem, t_state, solve_s, status, send))
         if self.recorder is not None:
             t_rec = time.monotonic() - self._t_start
             if not self._obstacles_static():  # the obstacles the planner got (moving ones where they were then)

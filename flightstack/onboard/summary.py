@@ -18,9 +18,11 @@ logger = logging.getLogger(__name__)
 SUMMARY_SCHEMA = "flightstack.onboard-summary/1"
 
 
-def plan_record(plan: Any, problem: str | None, t_state_s: float, solve_s: float, status: str) -> dict[str, Any]:
-    """One planner call's record: ``plan`` (a Plan, or None after a planner exception), ``problem`` (why it was not
-    sent; None: applied), the state's mission time, the call's duration and the status name. An applied plan keeps
+def plan_record(plan: Any, problem: str | None, t_state_s: float, solve_s: float, status: str,
+                sent: bool = True) -> dict[str, Any]:
+    """One planner call's record: ``plan`` (a Plan, or None after a planner exception), ``problem`` (why it is not
+    usable; None: applied), the state's mission time, the call's duration, the status name and whether it was
+    ``sent`` to the autopilot (an applied plan in a hold is computed, not sent). An applied plan keeps
     its states ``(T+1, 9)`` (mm / mrad, for the collision attribution of a SITL flight), its ``dt_s``, where it came
     from (``plan_source``: optimizer / fallback) and the clearance it was accepted with."""
     applied = problem is None
@@ -29,7 +31,7 @@ def plan_record(plan: Any, problem: str | None, t_state_s: float, solve_s: float
     info = getattr(plan, "info", None) or {}
     rec: dict[str, Any] = {
         "t_mission_s": t_state_s, "wall_s": time.time(), "solve_time_s": solve_s, "status": status,
-        "applied": applied, "message": problem or str(getattr(plan, "message", "") or ""),
+        "applied": applied, "sent": applied and sent, "message": problem or str(getattr(plan, "message", "") or ""),
         "iterations": int(getattr(plan, "iterations", 0) or 0),
         "u0": np.asarray(inputs[0], float).tolist() if applied and inputs is not None and len(inputs) else None,
         "timings_s": {k: float(v) for k, v in (getattr(plan, "timings_s", None) or {}).items()},

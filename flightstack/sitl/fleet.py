@@ -53,7 +53,7 @@ from flightstack.sitl.processes import (
     stop_children,
 )
 from flightstack.sitl.relay import send_pilot_arm, send_pilot_mode
-from flightstack.sitl.result import analyse, autopilot_t0_monotonic
+from flightstack.sitl.result import analyse, autopilot_t0_monotonic, plan_in_force_at
 
 logger = logging.getLogger(__name__)
 
@@ -152,6 +152,7 @@ def vehicle_separation(trajs: list[dict[str, np.ndarray]], t0_mono: list[float],
         "n_samples": int(tm.size),
         "n_checked": int(near.size),
         "time_axis": "seconds from the start of the common ground-truth interval (monotonic clock)",
+        "t0_monotonic_s": float(lo),
     }
 
 
@@ -265,6 +266,7 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
     finally:
         bus_seen = stop_children(children, hub)
     vehicles: dict[str, Any] = {}
+    ob_of: dict[str, dict[str, Any]] = {}  # the onboard summaries
     trajs, t0s = [], []
     problems: list[str] = []
     for s in setups:
@@ -288,6 +290,7 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
         r["plans"] = ob.get("plans")
         r["work_dir"] = str(d)
         vehicles[v] = r
+        ob_of[v] = ob
         t0, _src = autopilot_t0_monotonic(ap, ob)
         trajs.append(traj)
         t0s.append(t0)
@@ -296,6 +299,9 @@ def run_sitl_fleet(scenario_name: str, *, work: Path, planner: str = "scale_admm
     else:
         sep = {"ok": False, "message": "missing ground truth or clock alignment", "min_center_distance_m": None}
         problems.append("separation not computed: missing ground truth or clock alignment")
+    if not sep.get("ok") and sep.get("worst_t_s") is not None:  # the contact attributed, per vehicle
+        t_c = float(sep["t0_monotonic_s"]) + float(sep["worst_t_s"])
+        sep["contact_cause"] = {v: plan_in_force_at(ob_of[v], t_c) for v in ob_of}
     flown = all(vehicles[v]["success"] for v in VEHICLES)
     return {
         "scenario": scenario_name, "avoid_vehicles": bool(avoid_vehicles), "vehicles": vehicles,

@@ -133,7 +133,8 @@ def collision_cause(event: Any, records: list[dict[str, Any]], track_t0_ap_s: fl
     plan = None
     if track_t0_ap_s is not None:
         t_m = float(event.t_s) - track_t0_ap_s
-        applied = [r for r in records if r.get("applied") and r.get("states") and r["t_mission_s"] <= t_m]
+        applied = [r for r in records
+                   if r.get("sent", r.get("applied")) and r.get("states") and r["t_mission_s"] <= t_m]
         if applied:
             r = applied[-1]
             plan = SimpleNamespace(states=np.asarray(r["states"], float), t0_s=float(r["t0_s"]) + track_t0_ap_s,
@@ -143,6 +144,39 @@ def collision_cause(event: Any, records: list[dict[str, Any]], track_t0_ap_s: fl
     if track_t0_ap_s is None:
         out["cause"] = "unknown (no mission clock to find the plan in force)"
     out["frame"] = "the onboard's estimate (tracking error includes the estimate's error)"
+    return out
+
+
+def plan_in_force_at(ob_summary: dict[str, Any], t_mono_s: float) -> dict[str, Any]:
+    """What one onboard process flew at monotonic time ``t_mono_s`` (its summary ``ob_summary``): its phase/fault
+    then (from its transitions) and the plan in force (the last plan record sent before it, by wall time:
+    ``wall = t_mono - track_monotonic_t0_s + track_wall_t0_s``; its source, status, iterations, clearance, message)
+    and ``cause``: ``accepted plan`` / ``fallback`` (what the plan in force was), ``hold`` (FAILSAFE or LAND without a
+    plan sent after it began, or no plan yet). For a contact between fleet vehicles, which have no plan of the
+    other's true pose."""
+    phase = "?"
+    t_phase = -math.inf
+    for tr in ob_summary.get("transitions", []):
+        if float(tr["t"]) <= t_mono_s:
+            phase, t_phase = str(tr["to"]), float(tr["t"])
+    out: dict[str, Any] = {"phase": phase, "cause": "hold", "plan": None}
+    mono0, wall0 = ob_summary.get("track_monotonic_t0_s"), ob_summary.get("track_wall_t0_s")
+    if mono0 is None or wall0 is None:
+        return out
+    wall = t_mono_s - float(mono0) + float(wall0)
+    applied = [r for r in ob_summary.get("plan_records", [])
+               if r.get("sent", r.get("applied")) and float(r["wall_s"]) <= wall]
+    if not applied:
+        return out
+    r = applied[-1]
+    r_mono = float(r["wall_s"]) - float(wall0) + float(mono0)
+    out["plan"] = {"age_s": round(wall - float(r["wall_s"]), 3), "status": r.get("status"),
+                   "plan_source": r.get("plan_source"), "iterations": r.get("iterations"),
+                   "clearance_m": r.get("clearance_m"), "solve_time_s": r.get("solve_time_s"),
+                   "message": str(r.get("message", ""))[:300]}
+    held = phase.split("/")[0] in ("FAILSAFE", "LAND") and r_mono < t_phase
+    if not held:
+        out["cause"] = "fallback" if r.get("plan_source") == "fallback" else "accepted plan"
     return out
 
 
