@@ -105,3 +105,6 @@ def test_fleet_contact_is_attributed_to_what_each_vehicle_flew():
     assert plan_in_force_at(ob, 103.5)["cause"] == "hold"  # FAILSAFE since 103.05, no plan sent after it
     assert plan_in_force_at(ob, 101.0)["cause"] == "hold" and plan_in_force_at(ob, 101.0)["plan"] is None
     assert plan_in_force_at({}, 101.0)["cause"] == "hold"
+    old = dict(ob, plan_records=[{"applied": True, "wall_s": 5002.0, "message": "ADMM plan unsafe ...; fallback: "
+                                  "braking trajectory (safe ...)"}])  # a record from before plan_source
+    assert plan_in_force_at(old, 102.5)["cause"] == "fallback"

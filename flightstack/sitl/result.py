@@ -175,8 +175,9 @@ def plan_in_force_at(ob_summary: dict[str, Any], t_mono_s: float) -> dict[str, A
                    "clearance_m": r.get("clearance_m"), "solve_time_s": r.get("solve_time_s"),
                    "message": str(r.get("message", ""))[:300]}
     held = phase.split("/")[0] in ("FAILSAFE", "LAND") and r_mono < t_phase
-    if not held:
-        out["cause"] = "fallback" if r.get("plan_source") == "fallback" else "accepted plan"
+    if not held:  # (records before plan_source: the fallback chain's message says so)
+        source = r.get("plan_source") or ("fallback" if "; fallback: " in str(r.get("message", "")) else "optimizer")
+        out["cause"] = "fallback" if source == "fallback" else "accepted plan"
     return out
 
 
