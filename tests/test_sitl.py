@@ -184,13 +184,19 @@ def _check_bus_and_recording(r: dict, rrd_path: Path) -> None:
 
 
 def test_sitl_telemetry_freeze_stale_obstacles_link_loss_and_return(tmp_path):
-    r = fly(tmp_path, "telemetry-freeze@2:1", "obstacle-loss@5:1.5", "link-loss@9:4.5", "telemetry-stale@18:1",
+    # a telemetry freeze at speed now brakes on the planner (the mission clock runs while braking), so the flight
+    # reaches the goal sooner: the faults are packed closer (each one 1 s or more after the last one's recovery)
+    r = fly(tmp_path, "telemetry-freeze@2:1", "obstacle-loss@5:1.5", "link-loss@8.5:4", "telemetry-stale@14.5:1",
             timeout_s=150.0)
     tr = transitions(r)
     i = 0
-    for fault in ("telemetry_timeout", "stale_obstacles", "link_lost", "telemetry_timeout"):
-        i = tr.index(f"FAILSAFE/{fault}", i)
-        assert "TRACK/none" in tr[i:], (fault, tr)  # resumed tracking after each fault cleared
+    # the obstacle loss is met by the stale-obstacle failsafe, or by a planner failsafe already braking among the
+    # last plan's obstacles when the data goes stale (which of the two depends on the timing of the plans after
+    # the telemetry freeze's braking)
+    for faults in (("telemetry_timeout",), ("stale_obstacles", "planner"), ("link_lost",), ("telemetry_timeout",)):
+        i = min((tr.index(f"FAILSAFE/{f}", i) for f in faults if f"FAILSAFE/{f}" in tr[i:]), default=-1)
+        assert i >= 0, (faults, tr)
+        assert "TRACK/none" in tr[i:], (faults, tr)  # resumed tracking after each fault cleared
         i += 1
     assert r.relay["down_replayed"] > 10  # the stale replay happened (and was detected: 2nd telemetry_timeout)
     # the autopilot's own offboard-loss failsafe held the vehicle; we re-entered OFFBOARD afterwards
