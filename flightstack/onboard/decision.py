@@ -63,8 +63,9 @@ class Observation:
     pos_enu_m: tuple[float, float, float] | None = None
     speed_mps: float | None = None  # horizontal+vertical speed from telemetry (None: unknown)
     yaw_rad: float = 0.0
-    # the plan in force propagated to now (:func:`~flightstack.onboard.braking.propagated_state`): where the
-    # autopilot is told to be, its position and speed (None: no plan streamed)
+    # without fresh telemetry, the plan in force propagated to now (:func:`~flightstack.onboard.braking.
+    # propagated_state`): where the autopilot is told to be, its position and speed (None: telemetry fresh, or no
+    # plan streamed)
     plan_pos_enu_m: tuple[float, float, float] | None = None
     plan_speed_mps: float | None = None
     obstacles_ok: bool = True

@@ -283,7 +283,9 @@ class OnboardProcess:
             limit = self.cfg.mission.time_limit_s or self.mission.time_limit_s
             mission_over = self.clock.now() > limit
         self._log_stop_requests()
-        prop = propagated_state(self.plan, self.clock.at(now)) if self.streamer.mode == "plan" else None
+        # without fresh telemetry, the plan in force propagated to now stands for the vehicle (holds, braking)
+        prop = propagated_state(self.plan, self.clock.at(now)) if not telemetry_ok and self.streamer.mode == "plan" \
+            else None
         obs = Observation(
             now_s=now, link_ok=link_ok, telemetry_ok=telemetry_ok, armed=tel.armed, in_air=in_air,
             offboard=tel.mode == FlightMode.OFFBOARD, autopilot_hold=tel.mode in (FlightMode.HOLD, FlightMode.BRAKE),

@@ -34,7 +34,7 @@ import numpy as np
 
 from flightstack.geometry import Polytope
 
-__all__ = ["Clearance", "ClearanceBudget", "grow_polytope"]
+__all__ = ["Clearance", "ClearanceBudget", "face_growth", "grow_polytope"]
 
 
 @dataclass(frozen=True)
@@ -130,9 +130,16 @@ class ClearanceBudget:
         return self.of(speed, acc, latency_s, sigma_enu_m, mover_speed_mps, latency_speed_mps=v0)
 
 
+def face_growth(normals: np.ndarray, horizontal_m: float, vertical_m: float) -> np.ndarray:
+    """How far the clearance ellipsoid (semi-axes h, h, v) pushes out faces of unit ``normals (..., 3)``:
+    ``sqrt(h^2 (n_x^2 + n_y^2) + v^2 n_z^2)``, shape ``(...)``."""
+    n = np.asarray(normals, dtype=float)
+    return np.sqrt(horizontal_m ** 2 * (n[..., 0] ** 2 + n[..., 1] ** 2) + vertical_m ** 2 * n[..., 2] ** 2)
+
+
 def grow_polytope(obstacle: Polytope, horizontal_m: float, vertical_m: float) -> Polytope:
-    """``obstacle`` with face ``i`` pushed out by ``sqrt(h^2 (n_x^2 + n_y^2) + v^2 n_z^2)`` (unit normals ``n``): it
-    contains the Minkowski sum of the obstacle and the ellipsoid of semi-axes (h, h, v)."""
+    """``obstacle`` with each face pushed out by :func:`face_growth`: it contains the Minkowski sum of the obstacle
+    and the ellipsoid of semi-axes (h, h, v)."""
     A = np.asarray(obstacle.A)
-    grow = np.sqrt(horizontal_m ** 2 * (A[:, 0] ** 2 + A[:, 1] ** 2) + vertical_m ** 2 * A[:, 2] ** 2)
+    grow = face_growth(A, horizontal_m, vertical_m)
     return Polytope._trusted(np.array(A), np.asarray(obstacle.b) + grow, np.asarray(obstacle.center), obstacle.name)

@@ -45,6 +45,7 @@ from flightstack.planners.admm_escape import LocalMinimumEscape
 from flightstack.planners.admm_iteration import ADMMGeometry, ADMMIteration, ADMMState, ADMMStats
 from flightstack.planners.admm_warm_start import WarmStart
 from flightstack.planners.base import MovingObstacle, Plan, PlanStatus
+from flightstack.planners.clearance import face_growth
 from flightstack.planners.safety import PartsPack, SafetyReport, rollout_np
 from flightstack.planners.supervisor import Candidate, Problem, Scene, SupervisedPlanner, SupervisorConfig, make_scene
 from flightstack.solvers.lcp import lemke_kernel_available
@@ -235,8 +236,7 @@ class ScaleADMMOptimizer(ADMMIteration, WarmStart, LocalMinimumEscape):
         T = self.horizon
         pack, cfg, cl = scene.pack, self.config, scene.clearance
         C = torch.as_tensor(pack.C, **tk)
-        grown = np.sqrt(cl.horizontal_m ** 2 * (pack.C[..., 0] ** 2 + pack.C[..., 1] ** 2)
-                        + cl.vertical_m ** 2 * pack.C[..., 2] ** 2)  # (M, F): what the clearance grew each face by
+        grown = face_growth(pack.C, cl.horizontal_m, cl.vertical_m)  # (M, F): what the clearance grew each face by
         extra = np.maximum(cfg.obstacle_inflation_m - grown, cfg.obstacle_slack_m)
         d = torch.as_tensor(pack.d + extra, **tk)
         if pack.trans is None:
