@@ -103,6 +103,35 @@ def test_a_reference_below_the_floor_gives_a_plan_that_stays_above_it(name) -> N
 
 
 @pytest.mark.parametrize("name", ["proposed", "obca", "rda"])
+def test_the_vertical_clearance_raises_the_floor(name) -> None:
+    """An estimate with sigma_v 0.3 m (k 2: a vertical clearance of at least 0.6 m) lifts the floor to it: the plan
+    toward a reference under the ground stops 0.6 m above it, by the true body; a small sigma leaves the floor's own
+    0.15 m (issue 17: PX4's estimate was up to 1.3 m too high and flights touched the ground)."""
+    for sigma_v, want in ((0.3, None), (0.02, 0.15)):
+        p = _planner(name)
+        try:
+            plan = None
+            for k in range(3):
+                st = VehicleState(0.1 * k, np.array([0.0, 0.0, 1.2]), np.zeros(3), np.zeros(3),
+                                  pos_sigma_enu_m=np.array([0.05, 0.05, sigma_v]))
+                plan = p.plan(st, _ref((0, 0, 1.2), (0, 0, -1.0), 1.0), [])
+            info = plan.info
+            assert not plan.status.is_fallback, plan.message
+            level = max(0.15, info["clearance_v_m"]) if want is None else want
+            if want is None:
+                assert info["clearance_v_m"] >= 0.6
+            assert info["floor_m"] == pytest.approx(level)
+            low = _true_lowest(plan.states)
+            assert low[1:].min() >= level - 1e-6, (low, level)
+            assert plan.states[-1, 2] < 1.1  # it followed the reference down to the (raised) floor
+            if name == "proposed":
+                z_lo = p.qp.qp_data()["x_l"][2:9 * p.horizon:9]
+                np.testing.assert_allclose(z_lo, level + p.floor.drop_max_m + p.floor.qp_margin_m)
+        finally:
+            _close(p)
+
+
+@pytest.mark.parametrize("name", ["proposed", "obca", "rda"])
 def test_takeoff_from_the_ground_plans_upward(name) -> None:
     p = _planner(name)
     try:

@@ -184,6 +184,33 @@ def test_late_plans_slow_the_reference_in_proportion_and_it_recovers() -> None:
     assert off.pace == 1.0
 
 
+def test_the_pace_loss_counts_the_slowed_time_not_a_stall() -> None:
+    """``pace_loss_s`` (the onboard mission limit grows by it) integrates ``1 - pace``: 4 s at pace 0.5 lose 2 s of
+    reference time; a vehicle held at a wall at pace 1 loses reference time (``delay_s``) but no pace time; nothing
+    after the reference's end."""
+    g = ReferenceGovernor(lead_s=0.5, pace_gain=1.0, min_pace=0.5, pace_tau_s=1e-3)  # pace 0.5 at once
+    y = 0.0
+    for k in range(41):
+        t = 0.1 * k
+        g.note_plan(t, late=True)
+        w = reference_window(REF, t, 0.1, 17, 0.0, g, np.array([0.0, y, 1.0]))
+        y = w[1, 1]
+    assert g.pace == pytest.approx(0.5)
+    assert g.pace_loss_s == pytest.approx(2.0, abs=0.06)
+    assert g.delay_s == pytest.approx(g.pace_loss_s, abs=0.1)  # the vehicle kept up with the slowed reference
+    stall = ReferenceGovernor(lead_s=0.5)
+    for k in range(80):  # held at y = 8 m from t = 2 s on
+        stall.time_for(REF, 0.1 * k, np.array([0.0, min(0.4 * k, 8.0), 1.0]))
+    assert stall.delay_s > 5.0 and stall.pace_loss_s == 0.0
+    end = ReferenceGovernor(lead_s=0.5, pace_gain=1.0, min_pace=0.5, pace_tau_s=1e-3)
+    for k in range(300):  # 30 s, the reference ends at 20 s
+        end.note_plan(0.1 * k, late=True)
+        end.time_for(REF, 0.1 * k, REF.pos_enu_m[-1])
+    assert end.pace_loss_s == pytest.approx(0.5 * 20.0, abs=0.06)
+    end.reset()
+    assert end.pace_loss_s == 0.0
+
+
 def test_the_supervisor_slows_the_reference_after_deadline_plans() -> None:
     """Under the supervisor the pace follows the optimizer's DEADLINE statuses (a budget too small for the ADMM
     to converge); the plan records the pace it was planned at."""

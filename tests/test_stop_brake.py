@@ -116,3 +116,40 @@ def test_run_planner_brakes_from_the_propagated_state_when_telemetry_is_stale():
     assert ys[0] > 2.0 + 0.2  # the propagation moved on from the stale fix
     assert speeds[-1] < 0.2 and max(ys) - ys[-1] < 0.15 and max(ys) < 4.85 - 0.5  # stopped where braking took it
     assert propagated_state(None, 1.0) is None
+
+
+def test_the_mission_time_limit_grows_by_the_time_the_planners_pace_lost():
+    """Plans cut at the compute deadline slow the reference (pace <= 0.5 here); the mission time limit grows by the
+    reference time lost to it, so a vehicle slowed by late plans or the clearance is not landed short of its goal
+    (issue 17: real PX4 flights stalled by the clearance were landed at the 16 s limit). A reset clock (resume)
+    resets it."""
+    import time
+
+    from flightstack.link.commander import VehicleTelemetry
+    from flightstack.onboard.config import config_from_dict
+    from flightstack.onboard.loop import OnboardProcess, StaticObstacles
+    from flightstack.onboard.mission import mission_from_scenario
+
+    sc = make_scenario("wall", 0)
+    planner = make_planner("scale_admm", budget_s=1e-4, reference_pace_gain=1.0, reference_min_pace=0.5,
+                           reference_pace_tau_s=0.01)  # every plan late: pace 0.5 (0.4 with rejected plans)
+    proc = OnboardProcess(config_from_dict({"mission": {"start": "auto"}}), mission=mission_from_scenario(sc),
+                          planner=planner)
+    proc.obstacle_source = StaticObstacles(list(sc.obstacles))
+    base = proc.mission_limit_s()
+    assert base == sc.time_limit_s
+    for k in range(21):  # 2 s of mission time, the vehicle on the slowed reference
+        proc.clock.start(0.1 * k)
+        pos = np.array([0.0, 3.6 + 0.02 * k, 1.0])  # before the wall: every plan needs the ADMM
+        tel = VehicleTelemetry(stamp_s=time.monotonic(), pos_enu_m=pos, vel_enu_mps=np.zeros(3),
+                               quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]))
+        proc.run_planner(tel, send=False)
+    assert proc.plan is not None and proc.plan.info["reference_pace"] < 0.6  # late plans (and rejected ones)
+    loss = proc.plan.info["reference_pace_loss_s"]
+    assert 0.5 < loss <= (1.0 - 0.4) * 2.0 + 1e-9  # (1 - pace) over the 2 s flown; the pace is never below 0.4
+    assert proc.mission_limit_s() == pytest.approx(base + loss)
+    # a (re)started mission clock resets the planner (OnboardProcess.apply): its next plan starts from no loss
+    proc.planner.reset()
+    proc.clock.start(0.0)
+    proc.run_planner(tel, send=False)
+    assert proc.plan.info["reference_pace_loss_s"] == 0.0 and proc.mission_limit_s() == base

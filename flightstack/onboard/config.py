@@ -92,7 +92,8 @@ class MissionConfig:
     land_relocate_tolerance_m: float = _f(0.3, lo=0.0, lo_open=True, unit="m", doc="at the landing spot within this")
     land_relocate_timeout_s: float = _f(20.0, lo=0.0, lo_open=True, unit="s",
                                         doc="land anyway (reported) when the spot is not reached in this time")
-    time_limit_s: float = _f(0.0, lo=0.0, unit="s", doc="mission time limit (tracking time); 0 = the mission file's")
+    time_limit_s: float = _f(0.0, lo=0.0, unit="s", doc="mission time limit (tracking time; plus the reference "
+                             "time the planner's pace lost); 0 = the mission file's")
 
 
 @dataclass(frozen=True)

@@ -280,8 +280,7 @@ class OnboardProcess:
         if pos is not None and self.sm.phase == Phase.TRACK:
             goal_reached = float(np.linalg.norm(np.asarray(pos) - self.mission.goal_enu_m)) <= \
                 self.cfg.mission.goal_tolerance_m
-            limit = self.cfg.mission.time_limit_s or self.mission.time_limit_s
-            mission_over = self.clock.now() > limit
+            mission_over = self.clock.now() > self.mission_limit_s()
         self._log_stop_requests()
         # without fresh telemetry, the plan in force propagated to now stands for the vehicle (holds, braking)
         prop = propagated_state(self.plan, self.clock.at(now)) if not telemetry_ok and self.streamer.mode == "plan" \
@@ -301,6 +300,14 @@ class OnboardProcess:
             needs_prestream=getattr(self.commander.profile, "needs_setpoint_stream_before_offboard", True))
         self.plan_ok = None
         return obs, tel
+
+    def mission_limit_s(self) -> float:
+        """The mission time limit now: the configured one (0: the mission file's) plus the reference time the
+        planner's pace lost since the clock (re)started (late plans, the clearance: a slowed vehicle is not landed
+        short; the latest plan's ``reference_pace_loss_s``, the planner is reset with the clock)."""
+        v = self.plan.info.get("reference_pace_loss_s") if self.plan is not None and self.plan.info else None
+        loss = float(v) if isinstance(v, int | float) and math.isfinite(v) and v > 0 else 0.0
+        return (self.cfg.mission.time_limit_s or self.mission.time_limit_s) + loss
 
     def _takeoff_result(self) -> str:
         """The result of the last takeoff command carried out ("" before any)."""

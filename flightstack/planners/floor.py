@@ -19,13 +19,16 @@ One :class:`Floor` per supervised planner (:class:`~flightstack.planners.supervi
    above guarantees (``min(level, z_0 + b_t - drop_max)`` less ``relax_tol_m`` for the rollout's deviation from the
    linearised QP); otherwise it is ``level``, strictly.
 
+Per plan the clearance is at least the plan's vertical clearance (the budget's, :meth:`Floor.with_clearance_at_least`):
+an estimate that may be that far too high must not put the body into the ground, as obstacles are grown by it.
+
 Core module: numpy only.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -102,6 +105,13 @@ class Floor:
            max_pitch_rad: float) -> Floor:
         V = np.asarray(vertices_body_m, dtype=float).reshape(-1, 3)
         return Floor(float(ground_z_m), float(clearance_m), V, max_drop_m(V, max_roll_rad, max_pitch_rad))
+
+    def with_clearance_at_least(self, clearance_m: float) -> Floor:
+        """This floor with its clearance raised to ``clearance_m`` where that is larger (a plan's vertical clearance:
+        the vehicle may be that far below its estimate); itself otherwise."""
+        if not clearance_m > self.clearance_m:
+            return self
+        return replace(self, clearance_m=float(clearance_m))
 
     @property
     def level_m(self) -> float:

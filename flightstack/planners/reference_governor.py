@@ -81,6 +81,7 @@ class ReferenceGovernor:
         self._late_t: float | None = None
         self._slow = 1.0
         self._slow_t: float | None = None
+        self._pace_loss = 0.0
 
     @property
     def pace(self) -> float:
@@ -115,6 +116,14 @@ class ReferenceGovernor:
             return 0.0
         return max(0.0, min(self._t, self._t_end) - self._tau)
 
+    @property
+    def pace_loss_s(self) -> float:
+        """Reference time lost to the pace alone so far: the integral of ``1 - pace`` over real time up to the
+        reference's end (a stalled vehicle's loss is not in it; at most ``1 - min pace`` of the time flown). The
+        onboard mission time limit grows by it: a vehicle slowed by late plans or the clearance is not landed short
+        of its goal."""
+        return self._pace_loss
+
     def time_for(self, reference: Reference, t_s: float, pos_enu_m: np.ndarray) -> float:
         """The reference time to track from at real time ``t_s`` with the vehicle at ``pos_enu_m (3,)``."""
         t_s = float(t_s)
@@ -124,6 +133,9 @@ class ReferenceGovernor:
         tau_prev = min(t_s, float(reference.t_s[0])) if fresh else self._tau
         # advances at most at the pace times the real-time rate
         nominal = t_s if fresh else min(t_s, tau_prev + self.pace * (t_s - self._t))
+        if not fresh:
+            t_end = float(reference.t_s[-1])
+            self._pace_loss += (1.0 - self.pace) * max(0.0, min(t_s, t_end) - min(self._t, t_end))
         lo = max(float(reference.t_s[0]), tau_prev - self.search_back_s)
         hi = max(lo, min(float(reference.t_s[-1]), max(nominal, tau_prev) + max(self.lead_s, self.search_back_s)))
         grid = np.arange(lo, hi + 0.5 * self.step_s, self.step_s)

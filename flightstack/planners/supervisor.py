@@ -116,7 +116,8 @@ class SupervisorConfig:
                                      doc="the ground's height in the planner's frame (onboard: the takeoff "
                                          "position's); None = no floor")
     ground_clearance_m: float = param(0.15, lo=0.0, unit="m",
-                                      doc="the lowest body point stays this far above the ground (the floor)")
+                                      doc="the lowest body point stays this far above the ground (the floor); a "
+                                          "plan's larger vertical clearance (the budget) replaces it")
     fallback_tracks_states: bool = param(True, doc="the fallback flies the previous plan's states shifted to now "
                                                    "(as the autopilot tracks them); False = its inputs re-rolled")
     fallback_track_tol_m: float = param(0.3, lo=0.0, unit="m",
@@ -224,7 +225,8 @@ class SupervisedPlanner:
         self._check_total_s = 0.0
         budget = getattr(opt.config, "budget_s", None)
         deadline = t_start + (float(budget) if budget is not None else math.inf)
-        z_min = None if self.floor is None else self.floor.com_lower_bounds(s0, opt.horizon, opt.dt_s)
+        floor = self.floor_for(clearance)
+        z_min = None if floor is None else floor.com_lower_bounds(s0, opt.horizon, opt.dt_s)
         problem = Problem(state.t_s, s0, s_ref, scene, self._last_plan, t_start, deadline,
                           lambda states, t_offset_steps=0: self._timed_check(states, scene, t_offset_steps),
                           self.check_time_s, z_min)
@@ -284,6 +286,7 @@ class SupervisedPlanner:
             info["tracking_cost"] = cost(states, inputs, s_ref)
         info["reference_delay_s"] = self.governor.delay_s
         info["reference_pace"] = self.governor.pace
+        info["reference_pace_loss_s"] = self.governor.pace_loss_s
         info["supervision"] = sc.supervision
         info["plan_source"] = "fallback" if "; fallback: " in message else "optimizer"  # what the vehicle flies
         info.update(self._clearance_info(report, clearance))
@@ -307,6 +310,12 @@ class SupervisedPlanner:
         roll, pitch = (float(min(abs(s_min[k]), abs(s_max[k]))) for k in (6, 7))
         roll, pitch = (min(a, math.pi / 2) for a in (roll, pitch))
         return Floor.of(sc.ground_z_m, sc.ground_clearance_m, verts, roll, pitch)
+
+    def floor_for(self, clearance: Clearance) -> Floor | None:
+        """The floor of a plan with ``clearance``: :attr:`floor` with its clearance at least the vertical one (as
+        obstacles are grown by it: an estimate up to ``vertical_m`` too high must not put the body into the ground);
+        ``ground_clearance_m`` stays the floor's own minimum, so small clearances leave the floor where it is."""
+        return None if self.floor is None else self.floor.with_clearance_at_least(clearance.vertical_m)
 
     def ground_z_below(self, pos_z_m: float) -> float:
         """The ground's height under the vehicle standing level on it with its centre of mass at ``pos_z_m`` (the
@@ -337,7 +346,7 @@ class SupervisedPlanner:
         own = getattr(cfg, "obstacle_inflation_m", None)
         if own is None:
             own = getattr(cfg, "d_min_m", 0.0)
-        fl = self.floor
+        fl = self.floor_for(clearance)
         margin = None
         if fl is not None and report is not None and report.floor_steps is not None:
             margin = float(report.floor_margin_m)
@@ -464,9 +473,10 @@ class SupervisedPlanner:
             self.parts_pack, pack.with_translations(None), self.model, states, sc.safety_margin,
             lp_band=sc.safety_lp_band, exact_lp=sc.safety_exact_lp, substeps=sub, translations=tr,
         )
-        if self.floor is None or not np.all(np.isfinite(states)):
+        floor = self.floor_for(scene.clearance)
+        if floor is None or not np.all(np.isfinite(states)):
             return rep
-        fl = self.floor.check(states, self.dt_s, sub)
+        fl = floor.check(states, self.dt_s, sub)
         msg = rep.message if fl.safe else f"{fl.message}; {rep.message}"
         return replace(rep, safe=rep.safe and fl.safe, message=msg, floor_margin_m=fl.margin_m,
                        floor_steps=fl.margin_steps)
