@@ -44,10 +44,10 @@ def attribute_collision(event: Any, plan: Any | None, record: Any | None, parts:
 
     Returns ``cause`` (module docstring), ``plan_index``, ``plan_status``, ``plan_source`` (optimizer / fallback /
     None), ``plan_alpha_at_contact`` (the plan's own alpha* for the touched part and obstacle at the contact time),
-    ``tracking_error_m`` (vehicle - plan position then), ``speed_mps`` and ``plan_message`` (its first 300
-    characters)."""
+    ``tracking_error_m`` (vehicle - plan position then; the plan's position ``plan_pos_enu_m``), ``speed_mps`` and
+    ``plan_message`` (its first 300 characters)."""
     out: dict[str, Any] = {"cause": "hold", "plan_index": None, "plan_status": None, "plan_source": None,
-                           "plan_alpha_at_contact": None, "tracking_error_m": None,
+                           "plan_alpha_at_contact": None, "tracking_error_m": None, "plan_pos_enu_m": None,
                            "speed_mps": round(float(np.linalg.norm(vel_enu_mps)), 3), "plan_message": None}
     if plan is None:
         return out
@@ -61,7 +61,8 @@ def attribute_collision(event: Any, plan: Any | None, record: Any | None, parts:
     cause = (f"{'accepted plan' if source == 'optimizer' else 'fallback'} predicted it" if alpha < 1.0
              else f"tracking error on {what}")
     out.update(cause=cause, plan_source=source, plan_alpha_at_contact=round(alpha, 4),
-               tracking_error_m=round(err, 4), plan_message=message[:300],
+               tracking_error_m=round(err, 4), plan_pos_enu_m=[round(float(x), 4) for x in p],
+               plan_message=message[:300],
                plan_index=None if record is None else int(record.index),
                plan_status=None if record is None else str(record.status))
     return out

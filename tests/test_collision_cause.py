@@ -86,6 +86,39 @@ def test_sitl_records_attribute_the_contact_to_the_plan_in_force():
     assert collision_cause(ev, records, None, parts, [WALL], traj)["cause"].startswith("unknown")  # no mission clock
 
 
+def test_a_real_px4_contact_is_split_by_the_estimate_error_then():
+    """Real PX4 (flightstack.sitl.px4_record.contact_cause): the truth touched the wall while the plan in force was
+    clear; with PX4's estimate 0.55 m behind the truth (the estimate on the plan) the cause is the estimate's error,
+    with the same plan and no estimate error it stays the tracking error."""
+    from flightstack.onboard.summary import plan_record
+    from flightstack.sitl.px4_record import contact_cause
+    from flightstack.sitl.result import collision_cause
+
+    parts = quadrotor_body()
+    track_t0_ap = 5.0
+    ev = CollisionEvent(step=60, t_s=track_t0_ap + 1.0, part=0, part_name=parts[0].name, obstacle=0,
+                        obstacle_name="wall", alpha=0.9, pos_enu_m=(0.0, 4.75, 1.0))
+    t = np.array([track_t0_ap + 0.9, track_t0_ap + 1.0, track_t0_ap + 1.1])
+    traj = {"t": t, "t_wall": 1000.0 + t, "pos_enu": np.array([[0.0, 4.6, 1.0], [0.0, 4.75, 1.0], [0.0, 4.9, 1.0]]),
+            "vel_enu": np.tile([0.0, 1.5, 0.0], (3, 1))}
+    records = [plan_record(_plan(4.0, 4.3, source="optimizer"), None, 0.0, 0.02, "CONVERGED")]  # y 4.19 at 1 s
+    base = collision_cause(ev, records, track_t0_ap, parts, [WALL], traj)
+    assert base["cause"] == "tracking error on an accepted plan" and abs(base["plan_pos_enu_m"][1] - 4.1875) < 1e-3
+    event = {"t_s": ev.t_s}
+    for lag_m, want in ((0.55, "estimate error"), (0.0, "tracking error on an accepted plan")):
+        truth = traj["pos_enu"]
+        series = {"t": 1000.0 + np.linspace(t[0] - 1, t[-1] + 1, 50)}
+        y = np.interp(series["t"], traj["t_wall"], truth[:, 1])
+        series["truth_world_enu_m"] = np.stack([np.zeros_like(y), y, np.ones_like(y)], axis=1)
+        series["estimate_world_enu_m"] = series["truth_world_enu_m"] - [0.0, lag_m, 0.0]
+        out = contact_cause(base, event, series, traj)
+        assert out["cause"] == want, out
+        assert abs(out["estimate_error_m"] - lag_m) < 1e-6
+        assert abs(out["onboard_tracking_error_m"] - abs(4.75 - lag_m - 4.1875)) < 1e-3
+    assert contact_cause(None, None, {}, traj) is None
+    assert contact_cause(base, event, {}, traj)["estimate_error_m"] is None  # no estimate series: not split
+
+
 def test_fleet_contact_is_attributed_to_what_each_vehicle_flew():
     """plan_in_force_at: the last applied plan record sent before the contact (by wall time, from the monotonic
     contact time through the track start), its source; a FAILSAFE entered after it was sent means a hold."""

@@ -65,6 +65,19 @@ def test_summary_counts_and_the_table():
     assert empty["success_rate"] is None and empty["nav_time_s"]["mean"] is None
 
 
+def test_a_batch_line_carries_the_collision_cause():
+    """Issue 18: every collision in a committed run is attributed in its record, the batch line included."""
+    from flightstack.sitl.batch import flight_record
+
+    cause = {"cause": "tracking error on an accepted plan", "tracking_error_m": 0.3}
+    res = {"success": False, "collision": True, "reached_goal": False, "landed": True, "collision_cause": cause,
+           "collision_event": {"t_s": 3.0, "part_name": "rotor_front_left", "obstacle_name": "wall"}}
+    line = flight_record(2, res, Path("seed_0002"))
+    assert line["collision_cause"] == cause and line["failure"].startswith("collision at 3.00 s")
+    clean = flight_record(1, {"success": True, "reached_goal": True, "landed": True}, Path("s"))
+    assert clean["collision_cause"] is None
+
+
 @pytest.mark.parametrize(("argv", "msg"), [
     (["--seeds", "0-1"], "no --save"),
     (["--seeds", "0-1", "--seed", "3", "--save", "{tmp}"], "--seed"),

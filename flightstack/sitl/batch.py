@@ -85,6 +85,7 @@ def flight_record(seed: int, sitl_result: SitlResult | dict[str, Any], flight_di
         "failure": "; ".join(reasons) if not result.get("success") else None,
         "collision": bool(result.get("collision")),
         "collision_event": result.get("collision_event"),
+        "collision_cause": result.get("collision_cause"),  # what was flown at the contact (sitl.result)
         "reached_goal": bool(result.get("reached_goal")),
         "landed": bool(result.get("landed")),
         "nav_time_s": result.get("nav_time_s"),

@@ -89,6 +89,40 @@ def estimate_error(series: dict[str, np.ndarray], traj: dict[str, np.ndarray], s
     return out
 
 
+def contact_cause(cause: dict[str, Any] | None, event: dict[str, Any] | None, series: dict[str, np.ndarray],
+                  traj: dict[str, np.ndarray]) -> dict[str, Any] | None:
+    """The SITL cause of the first contact (:func:`flightstack.sitl.result.collision_cause`: the plan in force, in
+    the onboard's frame, against the truth) split by PX4's estimate error then: ``estimate_error_enu_m`` (estimate -
+    truth at the contact, from the estimate-vs-truth ``series``) and ``onboard_tracking_error_m`` (the estimate's
+    distance from the plan: what the onboard could see). Where the plan was clear at that time and the estimate's
+    error is the larger part (``|e| >= onboard tracking error``), the cause is ``estimate error``: the vehicle was
+    where its estimate said the plan was. None without a contact."""
+    if cause is None or event is None:
+        return cause
+    out = dict(cause)
+    tw = traj.get("t_wall")
+    if not series or len(series.get("t", ())) == 0 or tw is None or len(tw) == 0:
+        out["estimate_error_m"] = None
+        return out
+    k = int(np.clip(np.searchsorted(traj["t"], float(event["t_s"])), 0, len(tw) - 1))
+    t_c = float(tw[k])
+    e_all = np.asarray(series["estimate_world_enu_m"], float) - np.asarray(series["truth_world_enu_m"], float)
+    st = np.asarray(series["t"], float)
+    e = np.array([np.interp(t_c, st, e_all[:, a]) for a in range(3)])
+    out["estimate_error_enu_m"] = [round(float(x), 3) for x in e]
+    out["estimate_error_m"] = round(float(np.linalg.norm(e)), 3)
+    out["estimate_error_dt_s"] = round(float(np.min(np.abs(st - t_c))), 3)  # nearest estimate sample
+    plan_p = out.get("plan_pos_enu_m")
+    if plan_p is not None:
+        on = float(np.linalg.norm(np.asarray(traj["pos_enu"][k], float) + e - np.asarray(plan_p, float)))
+        out["onboard_tracking_error_m"] = round(on, 3)
+        alpha = out.get("plan_alpha_at_contact")
+        if alpha is not None and alpha >= 1.0 and float(np.linalg.norm(e)) >= on:
+            out["cause_before_estimate"] = out["cause"]
+            out["cause"] = "estimate error"
+    return out
+
+
 def _failsafes(ob_summary: dict[str, Any]) -> list[Any]:
     out = []
     for tr in ob_summary.get("transitions", []):
@@ -115,6 +149,7 @@ def flight_record(scenario: Any, traj: dict[str, np.ndarray], series: dict[str, 
                                   "prior map in the true world frame, placed in PX4's local frame by the pair at rest"),
         "outcome": {"success": verdict.success, "reached_goal_by_truth": verdict.reached_goal,
                     "collision_by_truth": verdict.collision, "collision_event": verdict.collision_event,
+                    "collision_cause": contact_cause(verdict.collision_cause, verdict.collision_event, series, traj),
                     "landed_by_truth": verdict.landed, "onboard_outcome": verdict.onboard_outcome,
                     "onboard_exit_code": verdict.onboard_exit_code,
                     "final_goal_distance_m": verdict.final_goal_distance_m, "nav_time_s": verdict.nav_time_s},

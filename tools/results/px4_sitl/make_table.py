@@ -45,7 +45,12 @@ def cause(rec: dict[str, Any], facts: dict[str, Any]) -> str:
     parts = []
     ee = rec.get("estimate_error", {}).get("in_flight", {})
     if o["collision_by_truth"]:
-        parts.append(f"collision by truth ({(o.get('collision_event') or {}).get('part_name')})")
+        cc = o.get("collision_cause") or {}
+        why = cc.get("cause", "not attributed (recorded before the attribution)")
+        if cc.get("estimate_error_m") is not None:
+            why += (f"; estimate error {cc['estimate_error_m']} m, off the plan by the estimate "
+                    f"{cc.get('onboard_tracking_error_m')} m")
+        parts.append(f"collision by truth ({(o.get('collision_event') or {}).get('part_name')}: {why})")
     if rec["ground_contact_in_flight"]:
         parts.append(f"ground contact in flight (min height {rec['ground'].get('min_height_in_flight_m')} m)")
     if not o["reached_goal_by_truth"]:
