@@ -86,6 +86,39 @@ def test_sitl_records_attribute_the_contact_to_the_plan_in_force():
     assert collision_cause(ev, records, None, parts, [WALL], traj)["cause"].startswith("unknown")  # no mission clock
 
 
+def test_the_plan_in_force_is_found_by_wall_time_across_a_paused_mission_clock():
+    """The mission clock pauses in a failsafe (3 s here), so the autopilot time - track start overstates the
+    mission time: with the onboard's summary the plan in force is the last sent before the contact by wall time,
+    its pose taken at its own mission time then (clear: the tracking error), not at the overstated one (which would
+    put it inside the wall); a contact during the failsafe hold, with no plan sent since it began, is a hold."""
+    from flightstack.onboard.summary import plan_record
+    from flightstack.sitl.result import collision_cause
+
+    parts = quadrotor_body()
+    track_t0_ap, mono0, wall0 = 5.0, 50.0, 1000.0
+    a = plan_record(_plan(4.0, 4.3, source="optimizer"), None, 0.0, 0.02, "CONVERGED")
+    b_plan = _plan(4.0, 5.0, source="optimizer")  # ends inside the wall (y 4.85..5.15)
+    b_plan.t0_s = 0.6
+    b = plan_record(b_plan, None, 0.6, 0.02, "CONVERGED")
+    a["wall_s"], b["wall_s"] = wall0 + 0.0, wall0 + 3.6  # b: after the 3 s pause (mission time 0.5 -> 0.6)
+    summary = {"track_monotonic_t0_s": mono0, "track_wall_t0_s": wall0, "plan_records": [a, b],
+               "transitions": [{"t": mono0, "to": "TRACK"}, {"t": mono0 + 0.5, "to": "FAILSAFE"},
+                               {"t": mono0 + 3.5, "to": "TRACK"}]}
+    traj = {"t": np.array([0.0, 20.0]), "pos_enu": np.array([[0.0, 4.75, 1.0], [0.0, 4.75, 1.0]]),
+            "vel_enu": np.zeros((2, 3))}
+    ev = CollisionEvent(step=60, t_s=track_t0_ap + 4.0, part=0, part_name=parts[0].name, obstacle=0,
+                        obstacle_name="wall", alpha=0.9, pos_enu_m=(0.0, 4.75, 1.0))
+    by_mission = collision_cause(ev, [a, b], track_t0_ap, parts, [WALL], traj)  # b at mission 4.0: its end, y 5.0
+    assert by_mission["cause"] == "accepted plan predicted it", by_mission
+    by_wall = collision_cause(ev, [a, b], track_t0_ap, parts, [WALL], traj, summary)  # b at mission 1.0: y 4.25
+    assert by_wall["cause"] == "tracking error on an accepted plan", by_wall
+    assert abs(by_wall["plan_pos_enu_m"][1] - 4.25) < 1e-3
+    in_hold = CollisionEvent(step=30, t_s=track_t0_ap + 1.5, part=0, part_name=parts[0].name, obstacle=0,
+                             obstacle_name="wall", alpha=0.9, pos_enu_m=(0.0, 4.75, 1.0))
+    held = collision_cause(in_hold, [a, b], track_t0_ap, parts, [WALL], traj, summary)
+    assert held["cause"] == "hold" and held["held_in"] == "FAILSAFE", held
+
+
 def test_a_real_px4_contact_is_split_by_the_estimate_error_then():
     """Real PX4 (flightstack.sitl.px4_record.contact_cause): the truth touched the wall while the plan in force was
     clear; with PX4's estimate 0.55 m behind the truth (the estimate on the plan) the cause is the estimate's error,

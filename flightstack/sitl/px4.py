@@ -320,6 +320,8 @@ def _result(scenario: Any, seed: int, planner: str, work: Path, px4: Any, percep
     rec = flight_record(scenario, traj, series, ob_summary, verdict, frame=frame, rest=rest, machine=machine,
                         px4=px4, perception=percep.perception.summary() if percep else {},
                         n_stale=percep.n_stale if percep else 0, estimate_counts=percep.est.counts() if percep else {})
+    # the clocks, to re-analyse the flight from its files (truth t = 0 on the monotonic clock; the track start on it)
+    rec["clock"] = {"truth_t0_monotonic_s": t0_mono, "track_start_autopilot_t_s": verdict.track_start_autopilot_t_s}
     (work / "px4_record.json").write_text(json.dumps(rec, indent=1, default=float))
     if reporter is not None:
         reporter.say(f"verdict: {'SUCCESS' if verdict.success else 'FAILED'} (goal reached {verdict.reached_goal}, "

@@ -119,28 +119,48 @@ def applied_input_at(plan_records: list[dict[str, Any]], u_hover: np.ndarray) ->
 
 
 def collision_cause(event: Any, records: list[dict[str, Any]], track_t0_ap_s: float | None, parts: list[Any],
-                    obstacles: list[Any], traj: dict[str, np.ndarray]) -> dict[str, Any]:
+                    obstacles: list[Any], traj: dict[str, np.ndarray],
+                    ob_summary: dict[str, Any] | None = None) -> dict[str, Any]:
     """The cause of a SITL flight's first contact ``event`` (a :class:`sim.judge.CollisionEvent`, autopilot time)
-    by :func:`sim.collision_cause.attribute_collision`: the plan in force is the last applied one of the onboard's
-    plan ``records`` (their states, in the onboard's frame: with an estimator error the tracking error includes
-    it) started at or before the contact (mission time = autopilot time - ``track_t0_ap_s``); the vehicle's true
-    position and velocity from ``traj``."""
+    by :func:`sim.collision_cause.attribute_collision`: the plan in force is the last applied (sent) one of the
+    onboard's plan ``records`` (their states, in the onboard's frame: with an estimator error the tracking error
+    includes it) before the contact; the vehicle's true position and velocity from ``traj``.
+
+    With the onboard's summary ``ob_summary`` the plan in force is found as :func:`plan_in_force_at` finds it: by
+    wall time (the mission clock pauses in failsafes, so mission time = autopilot time - ``track_t0_ap_s`` would pick
+    a later plan), and a FAILSAFE or LAND phase that began after it makes the cause ``hold``; the plan's pose is
+    taken at its own mission time then (its record's mission time + the wall time since). Without it: by mission
+    time."""
     from sim.collision_cause import attribute_collision
 
     t, pos = np.asarray(traj["t"], float), np.asarray(traj["pos_enu"], float)
     vel = np.asarray(traj.get("vel_enu", np.zeros_like(pos)), float)
     k = int(np.clip(np.searchsorted(t, event.t_s), 0, len(t) - 1))
     plan = None
+    held = None
     if track_t0_ap_s is not None:
-        t_m = float(event.t_s) - track_t0_ap_s
-        applied = [r for r in records
-                   if r.get("sent", r.get("applied")) and r.get("states") and r["t_mission_s"] <= t_m]
-        if applied:
+        t_m = float(event.t_s) - track_t0_ap_s  # mission time had the clock never paused
+        sent = [r for r in records if r.get("sent", r.get("applied")) and r.get("states")]
+        mono0 = None if ob_summary is None else ob_summary.get("track_monotonic_t0_s")
+        wall0 = None if ob_summary is None else ob_summary.get("track_wall_t0_s")
+        if mono0 is not None and wall0 is not None and all("wall_s" in r for r in sent):
+            wall_c = float(wall0) + t_m
+            applied = [r for r in sent if float(r["wall_s"]) <= wall_c]
+            force = plan_in_force_at(ob_summary, float(mono0) + t_m)
+            held = force["phase"] if force["cause"] == "hold" and applied else None
+            if applied:  # the plan's own mission time at the contact
+                t_m = float(applied[-1]["t_mission_s"]) + wall_c - float(applied[-1]["wall_s"])
+        else:
+            applied = [r for r in sent if r["t_mission_s"] <= t_m]
+        if applied and held is None:
             r = applied[-1]
-            plan = SimpleNamespace(states=np.asarray(r["states"], float), t0_s=float(r["t0_s"]) + track_t0_ap_s,
+            plan = SimpleNamespace(states=np.asarray(r["states"], float),
+                                   t0_s=float(r["t0_s"]) + float(event.t_s) - t_m,
                                    dt_s=float(r["dt_s"]), info={"plan_source": r.get("plan_source")},
                                    message=str(r.get("message", "")))
     out = attribute_collision(event, plan, None, parts, obstacles, pos[k], vel[k])
+    if held is not None:
+        out["held_in"] = held
     if track_t0_ap_s is None:
         out["cause"] = "unknown (no mission clock to find the plan in force)"
     out["frame"] = "the onboard's estimate (tracking error includes the estimate's error)"
@@ -204,7 +224,7 @@ def analyse(scenario: Any, ob_summary: dict[str, Any], ap_summary: dict[str, Any
     collision, cause = None, None
     if v.collision is not None:
         c = v.collision
-        cause = collision_cause(c, records, track_t0_ap, quadrotor_body(), list(scenario.obstacles), traj)
+        cause = collision_cause(c, records, track_t0_ap, quadrotor_body(), list(scenario.obstacles), traj, ob_summary)
         collision = {"t_s": c.t_s, "step": c.step, "part": c.part, "part_name": c.part_name,
                      "obstacle": c.obstacle, "obstacle_name": c.obstacle_name, "alpha": c.alpha,
                      "pos_enu_m": list(c.pos_enu_m)}
