@@ -183,3 +183,25 @@ def test_onboard_process_checks_the_landing_spot_against_mission_and_received_ob
     proc.obstacle_source = StaticObstacles([Polytope.box((0.5, 0.5, 0.5), (0.0, 3.0, 0.5), name="crate")])
     spot = proc.landing_spot((0.0, 3.0, 1.8))
     assert spot.relocated and spot.blocked_by == ("crate",)
+
+
+def test_the_onboard_landing_keeps_the_estimates_clearance_too():
+    """OnboardProcess.landing_spot adds the clearance budget's estimate part (k sigma_h, k = 2) to land_clearance_m:
+    a descent 0.45 m from the wall is clear with the exact estimate and moved away from the wall with PX4's
+    sigma_h 0.3 m (issue 17: a real PX4 landing touched an obstacle with the estimate 0.68 m off)."""
+    from flightstack.onboard.config import config_from_dict
+    from flightstack.onboard.loop import OnboardProcess
+    from flightstack.onboard.mission import mission_from_scenario
+    from flightstack.planners.registry import make_planner
+    from sim.world import make_scenario
+
+    proc = OnboardProcess(config_from_dict({}), mission=mission_from_scenario(make_scenario("wall", 0)),
+                          planner=make_planner("scale_admm"))
+    pos = (0.0, 4.85 - 0.2 - 0.45, 1.5)  # the body's front edge (0.2 m) 0.45 m before the wall's face
+    exact = proc.landing_spot(pos)
+    assert exact.clear and not exact.relocated, exact.message
+    px4 = proc.landing_spot(pos, sigma_enu_m=np.array([0.3, 0.3, 0.3]))
+    assert px4.clear and px4.relocated and px4.blocked_by == ("wall",), px4.message
+    q = np.asarray(px4.pos_enu_m)
+    grown = Polytope(WALL.A, WALL.b + 0.3 + 0.6, name="grown")  # land_clearance_m + 2 sigma_h
+    assert _path_alpha(q, np.array([q[0], q[1], 0.1]), [grown]) >= 1.0

@@ -377,9 +377,12 @@ class OnboardProcess:
             self.recorder.log_event(t, text, level)
 
     # -- landing ---------------------------------------------------------------------------------------
-    def landing_spot(self, pos_enu_m: tuple[float, float, float]) -> LandingSpot:
+    def landing_spot(self, pos_enu_m: tuple[float, float, float], sigma_enu_m: Any = None) -> LandingSpot:
         """Where to land from ``pos_enu_m``: :func:`find_landing_spot` over the mission's obstacles and the latest
-        received ones (moving ones at their last reported pose), with the planner's body (default quadrotor body)."""
+        received ones (moving ones at their last reported pose), with the planner's body (default quadrotor body),
+        ``land_clearance_m`` plus the clearance budget's estimate part (k sigma_h: the descent is where the estimate
+        says, the vehicle may be that far off; issue 17: a real PX4 landing touched an obstacle 0.68 m off);
+        ``sigma_enu_m (3,)``: the estimate's standard deviations (None: the latest telemetry's)."""
         obstacles: list[Polytope] = [o for o in self.mission.obstacles if isinstance(o, Polytope)]
         if self.obstacle_source is not None:
             for o in self.obstacle_source.obstacles():
@@ -388,7 +391,11 @@ class OnboardProcess:
                     obstacles.append(poly)
         parts = getattr(self.planner, "parts", None) or quadrotor_body()
         mc = self.cfg.mission
-        search = LandingSearch(clearance_m=mc.land_clearance_m, ground_z_m=self._ground_z or 0.0,
+        if sigma_enu_m is None and self.commander is not None:
+            sigma_enu_m = getattr(self.commander.telemetry(), "pos_sigma_enu_m", None)
+        budget = getattr(self.planner, "budget", None)
+        est = 0.0 if budget is None else budget.of(0.0, sigma_enu_m=sigma_enu_m).estimate_h_m
+        search = LandingSearch(clearance_m=mc.land_clearance_m + est, ground_z_m=self._ground_z or 0.0,
                                max_radius_m=mc.land_search_radius_m)
         spot = find_landing_spot(parts, obstacles, pos_enu_m, search)
         logger.info("landing spot from (%.2f, %.2f, %.2f): %s", *pos_enu_m, spot.message)
