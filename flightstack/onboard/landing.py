@@ -18,6 +18,7 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,8 @@ from flightstack.geometry import Polytope
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["LandingSpot", "LandingSearch", "body_extent", "find_landing_spot", "volume_blockers"]
+__all__ = ["LandingSpot", "LandingSearch", "body_extent", "find_landing_spot", "onboard_landing_spot",
+           "volume_blockers"]
 
 _I3 = np.eye(3)
 
@@ -157,3 +159,24 @@ def find_landing_spot(
                                f"({spot[0]:.2f}, {spot[1]:.2f}) instead")
     return LandingSpot(here, False, False, names,
                        f"descent blocked by {', '.join(names)} and no clear spot within {s.max_radius_m:g} m")
+
+
+def onboard_landing_spot(planner: Any, obstacles: Sequence[Any], pos_enu_m: tuple[float, float, float],
+                         mission_cfg: Any, ground_z_m: float, sigma_enu_m: Any = None) -> LandingSpot:
+    """The onboard process's landing spot: :func:`find_landing_spot` from ``pos_enu_m`` among ``obstacles`` (polytopes,
+    moving ones at their last reported pose) with the planner's body (default quadrotor body) and the clearance
+    ``land_clearance_m`` plus the planner's clearance budget's estimate part (k sigma_h for the estimate's
+    ``sigma_enu_m``: the descent is where the estimate says, the vehicle may be that far off; issue 17: a real PX4
+    landing touched an obstacle with the estimate 0.68 m off)."""
+    from flightstack.geometry.robot import quadrotor_body
+
+    polys = [p for p in (o if isinstance(o, Polytope) else getattr(o, "polytope", None) for o in obstacles)
+             if isinstance(p, Polytope)]
+    parts = getattr(planner, "parts", None) or quadrotor_body()
+    budget = getattr(planner, "budget", None)
+    est = 0.0 if budget is None else budget.of(0.0, sigma_enu_m=sigma_enu_m).estimate_h_m
+    search = LandingSearch(clearance_m=mission_cfg.land_clearance_m + est, ground_z_m=ground_z_m,
+                           max_radius_m=mission_cfg.land_search_radius_m)
+    spot = find_landing_spot(parts, polys, pos_enu_m, search)
+    logger.info("landing spot from (%.2f, %.2f, %.2f): %s", *pos_enu_m, spot.message)
+    return spot

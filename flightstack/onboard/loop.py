@@ -32,7 +32,7 @@ from flightstack.models import QuadrotorModel
 from flightstack.onboard.braking import hold_reference, propagated_state
 from flightstack.onboard.command_worker import CommandWorker
 from flightstack.onboard.config import OnboardConfig
-from flightstack.onboard.landing import LandingSearch, LandingSpot, find_landing_spot
+from flightstack.onboard.landing import LandingSpot, onboard_landing_spot
 from flightstack.onboard.link_loss_guard import DriftModel, plan_feedforward_scales
 from flightstack.onboard.mission import Mission, load_mission
 from flightstack.onboard.obstacle_sources import StaticObstacles, ZenohObstacles
@@ -378,28 +378,14 @@ class OnboardProcess:
 
     # -- landing ---------------------------------------------------------------------------------------
     def landing_spot(self, pos_enu_m: tuple[float, float, float], sigma_enu_m: Any = None) -> LandingSpot:
-        """Where to land from ``pos_enu_m``: :func:`find_landing_spot` over the mission's obstacles and the latest
-        received ones (moving ones at their last reported pose), with the planner's body (default quadrotor body),
-        ``land_clearance_m`` plus the clearance budget's estimate part (k sigma_h: the descent is where the estimate
-        says, the vehicle may be that far off; issue 17: a real PX4 landing touched an obstacle 0.68 m off);
-        ``sigma_enu_m (3,)``: the estimate's standard deviations (None: the latest telemetry's)."""
-        obstacles: list[Polytope] = [o for o in self.mission.obstacles if isinstance(o, Polytope)]
-        if self.obstacle_source is not None:
-            for o in self.obstacle_source.obstacles():
-                poly = o if isinstance(o, Polytope) else getattr(o, "polytope", None)
-                if isinstance(poly, Polytope):
-                    obstacles.append(poly)
-        parts = getattr(self.planner, "parts", None) or quadrotor_body()
-        mc = self.cfg.mission
+        """:func:`~flightstack.onboard.landing.onboard_landing_spot` from ``pos_enu_m`` among the mission's and the
+        latest received obstacles; ``sigma_enu_m (3,)``: the estimate's standard deviations (None: the telemetry's)."""
         if sigma_enu_m is None and self.commander is not None:
             sigma_enu_m = getattr(self.commander.telemetry(), "pos_sigma_enu_m", None)
-        budget = getattr(self.planner, "budget", None)
-        est = 0.0 if budget is None else budget.of(0.0, sigma_enu_m=sigma_enu_m).estimate_h_m
-        search = LandingSearch(clearance_m=mc.land_clearance_m + est, ground_z_m=self._ground_z or 0.0,
-                               max_radius_m=mc.land_search_radius_m)
-        spot = find_landing_spot(parts, obstacles, pos_enu_m, search)
-        logger.info("landing spot from (%.2f, %.2f, %.2f): %s", *pos_enu_m, spot.message)
-        return spot
+        received = self.obstacle_source.obstacles() if self.obstacle_source is not None else []
+        mission = [o for o in self.mission.obstacles if isinstance(o, Polytope)]
+        return onboard_landing_spot(self.planner, [*mission, *received], pos_enu_m, self.cfg.mission,
+                                    self._ground_z or 0.0, sigma_enu_m)
 
     # -- planning --------------------------------------------------------------------------------------
     def run_planner(self, tel: Any, *, send: bool = True, hold_at: TrajectorySetpoint | None = None,
