@@ -118,6 +118,13 @@ def applied_input_at(plan_records: list[dict[str, Any]], u_hover: np.ndarray) ->
     return input_at
 
 
+def _sent_before(records: list[dict[str, Any]], wall_s: float = math.inf) -> list[dict[str, Any]]:
+    """The plan records that were sent to the autopilot (older records: applied), recorded at or before wall time
+    ``wall_s`` (the one selection of "the plan in force" for :func:`collision_cause` and :func:`plan_in_force_at`)."""
+    return [r for r in records
+            if r.get("sent", r.get("applied")) and (wall_s == math.inf or float(r["wall_s"]) <= wall_s)]
+
+
 def collision_cause(event: Any, records: list[dict[str, Any]], track_t0_ap_s: float | None, parts: list[Any],
                     obstacles: list[Any], traj: dict[str, np.ndarray],
                     ob_summary: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -140,12 +147,12 @@ def collision_cause(event: Any, records: list[dict[str, Any]], track_t0_ap_s: fl
     held = None
     if track_t0_ap_s is not None:
         t_m = float(event.t_s) - track_t0_ap_s  # mission time had the clock never paused
-        sent = [r for r in records if r.get("sent", r.get("applied")) and r.get("states")]
+        sent = [r for r in _sent_before(records) if r.get("states")]
         mono0 = None if ob_summary is None else ob_summary.get("track_monotonic_t0_s")
         wall0 = None if ob_summary is None else ob_summary.get("track_wall_t0_s")
         if mono0 is not None and wall0 is not None and all("wall_s" in r for r in sent):
             wall_c = float(wall0) + t_m
-            applied = [r for r in sent if float(r["wall_s"]) <= wall_c]
+            applied = _sent_before(sent, wall_c)
             force = plan_in_force_at(ob_summary, float(mono0) + t_m)
             held = force["phase"] if force["cause"] == "hold" and applied else None
             if applied:  # the plan's own mission time at the contact
@@ -184,8 +191,7 @@ def plan_in_force_at(ob_summary: dict[str, Any], t_mono_s: float) -> dict[str, A
     if mono0 is None or wall0 is None:
         return out
     wall = t_mono_s - float(mono0) + float(wall0)
-    applied = [r for r in ob_summary.get("plan_records", [])
-               if r.get("sent", r.get("applied")) and float(r["wall_s"]) <= wall]
+    applied = _sent_before(ob_summary.get("plan_records", []), wall)
     if not applied:
         return out
     r = applied[-1]
