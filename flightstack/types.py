@@ -138,8 +138,9 @@ class Plan:
     n_lcps: int = 0
     min_alpha: float = math.inf
     message: str = ""
-    # (T+1,) factors in [0, 1] on the velocity/acceleration feed-forward that setpoint_at sends (None: 1); set by
-    # the onboard link-loss guard (flightstack.onboard.link_loss_guard) where a frozen setpoint would drift unsafely
+    # factors in [0, 1] on the feed-forward that setpoint_at sends (None: 1): (T+1, 2) velocity and acceleration per
+    # step, or (T+1,) one for both; set by the onboard link-loss guard (flightstack.onboard.link_loss_guard) where a
+    # frozen setpoint would drift unsafely
     feedforward_scale: np.ndarray | None = None
     # diagnostics of the call (obstacle keys, solver counters, tracking cost, ...): what each planner reports
     info: dict[str, Any] = field(default_factory=dict)
@@ -152,7 +153,7 @@ class Plan:
         """The plan interpolated at ``t_s`` as a position/velocity/acceleration/yaw setpoint.
 
         Before ``t0`` the first state is used; after the horizon the last state is held at zero velocity. With
-        :attr:`feedforward_scale`, velocity and acceleration are multiplied by the smaller factor of the interval.
+        :attr:`feedforward_scale`, velocity and acceleration are multiplied by the interval's smaller factors.
         """
         k_f = (t_s - self.t0_s) / self.dt_s
         n = self.states.shape[0]
@@ -167,8 +168,9 @@ class Plan:
         vel = (1 - a) * s0[VEL] + a * s1[VEL]
         acc = (s1[VEL] - s0[VEL]) / self.dt_s
         if self.feedforward_scale is not None:
-            c = min(float(self.feedforward_scale[k]), float(self.feedforward_scale[k + 1]))
-            vel, acc = c * vel, c * acc
+            f = np.asarray(self.feedforward_scale, dtype=float)
+            c = np.minimum(f[k], f[k + 1]).reshape(-1)  # (1,) or (2,)
+            vel, acc = float(c[0]) * vel, float(c[-1]) * acc
         yaw0, yaw1 = float(s0[YAW]), float(s1[YAW])
         dyaw = math.remainder(yaw1 - yaw0, math.tau)
         return TrajectorySetpoint(

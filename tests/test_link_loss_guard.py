@@ -15,7 +15,8 @@ from flightstack.models import QuadrotorModel
 from flightstack.onboard.link_loss_guard import (
     DEFAULT_SCALES,
     DriftModel,
-    drift_vectors,
+    candidate_pairs,
+    drift_components,
     feedforward_scales,
     plan_feedforward_scales,
 )
@@ -48,9 +49,13 @@ def last_cruise_step(states: np.ndarray) -> int:
     return int(np.flatnonzero(v >= v.max() - 1e-9)[-1]) - 1
 
 
-def drift_alpha(states: np.ndarray, k: int, scale: float, drift: DriftModel, obs: ObstaclePack) -> float:
-    """Independent check: min alpha* (exact LP) over a fine sampling of the step-k drift at ``scale``."""
-    d = drift_vectors(states, DT, drift)[k]
+def drift_alpha(states: np.ndarray, k: int, scale, drift: DriftModel, obs: ObstaclePack) -> float:
+    """Independent check: min alpha* (exact LP) over a fine sampling of the step-k drift at ``scale`` (one factor, or
+    a (velocity, acceleration) pair)."""
+    s_v, s_a = (scale, scale) if np.ndim(scale) == 0 else scale
+    d_v, d_a = drift_components(states, DT, drift)
+    d = s_v * d_v[k] + s_a * d_a[k]
+    scale = 1.0
     f = np.linspace(0.0, 1.0, 21)
     poses = np.repeat(states[k:k + 1], f.size, 0)
     poses[:, 0:3] += scale * f[:, None] * d[None]
@@ -73,18 +78,19 @@ def test_scales_are_the_largest_safe_candidate_per_step():
     obs = ObstaclePack.from_obstacles([WALL])
     drift = DriftModel()
     sc = feedforward_scales(PARTS, obs, MODEL, s, DT, drift)
-    assert sc.shape == (s.shape[0],)
-    assert set(np.unique(sc)) <= {0.0, *DEFAULT_SCALES}
-    assert sc[0] == 1.0  # at rest far from the wall: nothing to cut
-    assert (sc < 1.0).sum() >= 3
-    cands = (*DEFAULT_SCALES, 0.0)
+    assert sc.shape == (s.shape[0], 2)
+    cands = [tuple(p) for p in candidate_pairs(DEFAULT_SCALES)] + [(0.0, 0.0)]
+    assert {tuple(p) for p in sc} <= set(cands)
+    np.testing.assert_array_equal(sc[0], 1.0)  # at rest far from the wall: nothing to cut
+    assert (sc[:, 0] < 1.0).sum() >= 3
     for k in range(s.shape[0]):
-        # every drift at or below the chosen factor is clear (checked finely, with the exact LP)...
+        # every drift at or below the chosen factors is clear (checked finely, with the exact LP)...
         assert drift_alpha(s, k, sc[k], drift, obs) >= 1.0 - 1e-3, (k, sc[k])
-        # ...and the next larger candidate is not (up to the guard's coarser sampling)
-        i = cands.index(sc[k])
-        if i > 0:
-            assert drift_alpha(s, k, cands[i - 1], drift, obs) < 1.0 + 0.05, (k, sc[k])
+        # ...and no earlier pair in the list is (up to the guard's coarser sampling)
+        i = cands.index(tuple(sc[k]))
+        for c in cands[:i]:  # c, or a listed pair on its segment, drifts into the wall
+            below = [b for b in cands[:-1] if b[0] <= c[0] and b[1] <= c[1] and abs(b[0] * c[1] - b[1] * c[0]) < 1e-12]
+            assert any(drift_alpha(s, k, b, drift, obs) < 1.0 + 0.05 for b in below), (k, sc[k], c)
 
 
 def test_motion_along_the_wall_keeps_full_feedforward():
@@ -142,7 +148,7 @@ def test_moving_obstacle_is_checked_where_it_will_be():
     moving = plan_feedforward_scales(plan, PARTS, MODEL,
                                      [MovingObstacle.from_velocity(box, 0.0, np.array([0.0, -1.5, 0.0]), "m")])
     np.testing.assert_array_equal(static, 1.0)
-    assert moving[0] < 1.0  # the box reaches the drift's end (y 0.3) at about t = 2 s
+    assert moving[0, 0] < 1.0  # the box reaches the drift's end (y 0.3) at about t = 2 s
     # an obstacle far outside the range is left out (and would not matter)
     far = Polytope.box((0.5, 0.5, 0.5), (50.0, 0.0, 1.0), name="far")
     np.testing.assert_array_equal(plan_feedforward_scales(plan, PARTS, MODEL, [far]), 1.0)
@@ -159,6 +165,39 @@ def test_setpoint_at_scales_velocity_and_acceleration_by_the_interval_minimum():
     np.testing.assert_allclose(cut.vel_enu_mps, 0.25 * np.asarray(full.vel_enu_mps))
     np.testing.assert_allclose(cut.acc_enu_mps2, 0.25 * np.asarray(full.acc_enu_mps2))
     assert plan.setpoint_at(0.65).vel_enu_mps == full_at(s, 0.65).vel_enu_mps  # interval 6..7: untouched
+    # (T+1, 2): velocity and acceleration factors apart
+    plan.feedforward_scale = np.ones((s.shape[0], 2))
+    plan.feedforward_scale[5] = (0.5, 0.0)
+    cut = plan.setpoint_at(0.45)
+    np.testing.assert_allclose(cut.vel_enu_mps, 0.5 * np.asarray(full.vel_enu_mps))
+    np.testing.assert_allclose(cut.acc_enu_mps2, 0.0)
+
+
+def test_start_from_rest_above_an_obstacle_keeps_the_velocity_feedforward():
+    """The wall SITL's crawl (issue 18): the vehicle hovers 0.35 m above the wall's top and the plan starts the
+    descent behind it, from rest, with a hard first acceleration down. A frozen step-0 setpoint with that
+    acceleration drifts into the wall; its velocity (zero) cannot. The guard cuts the acceleration only, so the
+    streamed setpoint still moves with the plan's velocity (one shared factor streamed a still position setpoint and
+    every new plan started from rest again)."""
+    n = 17
+    top_z = WALL.vertices()[:, 2].max()
+    vz = np.concatenate([[0.0, -0.7, -0.2], np.zeros(n - 3)])  # 7 m/s^2 down on interval 0, then braked
+    vy = np.minimum(0.3 * np.arange(n), 0.9)  # and off the wall's top, +y
+    s = np.zeros((n, 9))
+    s[:, 4], s[:, 5] = vy, vz
+    s[:, 1] = 5.0 + np.concatenate([[0.0], np.cumsum(0.5 * (vy[1:] + vy[:-1]) * DT)])
+    s[:, 2] = top_z + 0.35 + np.concatenate([[0.0], np.cumsum(0.5 * (vz[1:] + vz[:-1]) * DT)])
+    obs = ObstaclePack.from_obstacles([WALL])
+    d_v, d_a = drift_components(s, DT, DriftModel())
+    assert d_a[0, 2] < -3.0  # 0.5 s^2 * 7 m/s^2: 3.5 m into the wall's top
+    assert drift_alpha(s, 0, 1.0, DriftModel(), obs) < 1.0
+    sc = feedforward_scales(PARTS, obs, MODEL, s, DT)
+    np.testing.assert_array_equal(sc[0], (1.0, 0.0))
+    plan = Plan(0.0, DT, s, np.zeros((n - 1, 4)), PlanStatus.CONVERGED, feedforward_scale=sc)
+    sp = plan.setpoint_at(0.05)
+    np.testing.assert_allclose(sp.vel_enu_mps, 0.5 * s[1, 3:6])  # the vehicle is told to move: full velocity
+    np.testing.assert_allclose(sp.acc_enu_mps2, 0.0)
+    assert drift_alpha(s, 0, sc[0], DriftModel(), obs) >= 1.0 - 1e-3
 
 
 def full_at(states: np.ndarray, t: float):

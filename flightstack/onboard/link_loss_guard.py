@@ -7,15 +7,21 @@ integrator settles the vehicle near ``p + v / K_p`` (PX4: ``MPC_XY_P`` = 0.95 /s
 ``PSC_POSXY_P`` = 1), and ``a`` pushes it further during the transient. A plan that brakes 0.7 m in front of a
 wall at 0.8 m/s is safe while it streams and unsafe as a frozen setpoint.
 
-:func:`feedforward_scales` finds, per plan step, the largest factor ``s`` (from a short list, down to 0) such
-that the drift ``p_k + f * s * (vel_s * v_k + acc_s2 * a_k)``, ``f`` in ``(0, 1]``, is collision-free for the
-whole body (exact alpha* test, :func:`~flightstack.planners.safety.check_trajectory`). ``s = 0`` (a plain position
-setpoint on the verified plan) is always allowed. The streamer multiplies the feed-forward by it
-(:attr:`Plan.feedforward_scale`), so the tracking loses feed-forward only where the frozen setpoint would be
-unsafe, mostly while the plan flies towards an obstacle. Only steps at or below ``DriftModel.max_speed_mps`` are
-judged: at flight speed a cut makes the vehicle trail the plan by metres, so a link loss at speed is not covered.
+:func:`feedforward_scales` finds, per plan step, the first pair of factors ``(s_v, s_a)`` (velocity,
+acceleration; from a short list, down to ``(0, 0)``) such that the drift ``p_k + f * (s_v vel_s v_k + s_a acc_s2
+a_k)``, ``f`` in ``(0, 1]``, is collision-free for the whole body (exact alpha* test,
+:func:`~flightstack.planners.safety.check_trajectory`), and so are the listed pairs on the same segment.
+``(0, 0)`` (a plain position setpoint on the verified plan) is always allowed. The streamer multiplies the
+feed-forward by them (:attr:`Plan.feedforward_scale`), so the tracking loses feed-forward only where the frozen
+setpoint would be unsafe, mostly while the plan flies towards an obstacle. The acceleration is cut on its own
+first: a plan that starts from rest next to an obstacle (the wall's top, the descent behind it) has zero velocity
+and a large first acceleration at step 0; one factor for both cut the velocity too, every new plan streamed only
+its step-0 position and the vehicle crawled (the wall SITL's mission time limit, issue 18). Only steps at or below
+``DriftModel.max_speed_mps`` are judged: at flight speed a cut makes the vehicle trail the plan by metres, so a
+link loss at speed is not covered.
 
-Shapes: ``states (T+1, 9)`` model states ``(p, v, roll, pitch, yaw)``; the result is ``(T+1,)``.
+Shapes: ``states (T+1, 9)`` model states ``(p, v, roll, pitch, yaw)``; the result is ``(T+1, 2)`` (velocity,
+acceleration factor per step).
 """
 
 from __future__ import annotations
@@ -31,7 +37,13 @@ from flightstack.models import QuadrotorModel
 from flightstack.planners.base import MovingObstacle, Plan
 from flightstack.planners.safety import ObstaclePack, PartsPack, check_trajectory
 
-DEFAULT_SCALES: tuple[float, ...] = (1.0, 0.5, 0.25)  # tried in this order; 0 when none is safe
+DEFAULT_SCALES: tuple[float, ...] = (1.0, 0.5, 0.25)  # velocity factors, largest first; 0 when none is safe
+
+
+def candidate_pairs(scales: Sequence[float]) -> np.ndarray:
+    """``(C, 2)`` (velocity, acceleration) factors in the order tried: per velocity factor ``s``, ``(s, s)`` then
+    ``(s, 0)`` (full velocity feed-forward matters more to the tracking than the acceleration's)."""
+    return np.array([p for s in scales for p in ((s, s), (s, 0.0))], dtype=float)
 
 
 @dataclass(frozen=True)
@@ -60,13 +72,20 @@ class DriftModel:
             raise ValueError(f"DriftModel.samples: {self.samples!r}, expected an int >= 1")
 
 
-def drift_vectors(states: np.ndarray, dt_s: float, drift: DriftModel) -> np.ndarray:
-    """``(T+1, 3)`` drift of a frozen setpoint at each step: ``vel_s v_k + acc_s2 a_k``, with ``a_k`` the
-    acceleration the streamer sends on interval ``k`` (``(v_{k+1} - v_k) / dt``; 0 at the last step)."""
+def drift_components(states: np.ndarray, dt_s: float, drift: DriftModel) -> tuple[np.ndarray, np.ndarray]:
+    """``(T+1, 3)`` twice: the drift of a frozen setpoint at each step from its velocity (``vel_s v_k``) and from its
+    acceleration (``acc_s2 a_k``, ``a_k`` the acceleration the streamer sends on interval ``k``:
+    ``(v_{k+1} - v_k) / dt``; 0 at the last step)."""
     v = states[:, 3:6]
     a = np.zeros_like(v)
     a[:-1] = (v[1:] - v[:-1]) / dt_s
-    return drift.vel_s * v + drift.acc_s2 * a
+    return drift.vel_s * v, drift.acc_s2 * a
+
+
+def drift_vectors(states: np.ndarray, dt_s: float, drift: DriftModel) -> np.ndarray:
+    """``(T+1, 3)`` drift of a frozen setpoint with its full feed-forward: ``vel_s v_k + acc_s2 a_k``."""
+    d_v, d_a = drift_components(states, dt_s, drift)
+    return d_v + d_a
 
 
 def feedforward_scales(
@@ -82,14 +101,14 @@ def feedforward_scales(
     translations_at: Callable[[np.ndarray], np.ndarray] | None = None,
     t0_s: float = 0.0,
 ) -> np.ndarray:
-    """Per-step feed-forward factor ``(T+1,)`` in ``[0, 1]`` (see the module docstring).
+    """Per-step feed-forward factors ``(T+1, 2)`` (velocity, acceleration) in ``[0, 1]`` (see the module docstring).
 
     Args:
         parts, obs: the robot and the obstacles (``obs`` static, untranslated when ``translations_at`` is given).
         model: gives the body rotation of a state.
         states: ``(T+1, 9)`` the plan's states from ``t0_s`` at ``dt_s``.
         drift: the frozen-setpoint drift model (default :class:`DriftModel`).
-        scales: candidate factors, largest first; each must be in ``(0, 1]``.
+        scales: candidate velocity factors, largest first; each must be in ``(0, 1]`` (pairs: :func:`candidate_pairs`).
         margin: required ``alpha* >= 1 + margin`` along the drift.
         translations_at: moving obstacles: ``t (P,) -> (P, M, 3)`` translations at mission times ``t``; a drift
             pose at fraction ``f`` of step ``k`` is checked against the obstacles at ``t0 + k dt + f duration``.
@@ -103,8 +122,9 @@ def feedforward_scales(
     cand = np.asarray(list(scales), dtype=float)
     if cand.ndim != 1 or cand.size == 0 or not np.all((cand > 0) & (cand <= 1)) or np.any(np.diff(cand) >= 0):
         raise ValueError(f"scales: {list(scales)!r}, expected decreasing factors in (0, 1]")
+    pairs = candidate_pairs(cand)  # (C, 2)
     n_t = states.shape[0]
-    out = np.zeros(n_t)
+    out = np.zeros((n_t, 2))
     if obs.m == 0 or not np.all(np.isfinite(states)):
         out[:] = 1.0 if obs.m == 0 else 0.0
         return out
@@ -113,14 +133,15 @@ def feedforward_scales(
     if not slow.any():
         return out
     idx = np.flatnonzero(slow)
-    d = drift_vectors(states, dt_s, drift)[idx]  # (K, 3) the judged steps' drifts
+    d_v, d_a = drift_components(states, dt_s, drift)
+    d_v, d_a = d_v[idx], d_a[idx]  # (K, 3) each: the judged steps' velocity / acceleration drifts
     st = states[idx]  # (K, 9)
     n_k = idx.size
     f = np.arange(1, drift.samples + 1, dtype=float) / drift.samples  # (S,)
-    n_c, n_s = cand.size, f.size
-    w = cand[None, :, None] * f[None, None, :]  # (1, C, S) fraction of the full drift
+    n_c, n_s = pairs.shape[0], f.size
+    d = pairs[None, :, 0, None] * d_v[:, None, :] + pairs[None, :, 1, None] * d_a[:, None, :]  # (K, C, 3)
     poses = np.repeat(np.repeat(st[:, None, None, :], n_c, 1), n_s, 2).copy()  # (K, C, S, 9)
-    poses[..., 0:3] += w[..., None] * d[:, None, None, :]
+    poses[..., 0:3] += f[None, None, :, None] * d[:, :, None, :]
     poses[..., 3:6] = 0.0
     poses[..., 6:8] *= (1.0 - f)[None, None, :, None]  # roll/pitch -> level along the drift
     flat = np.concatenate([states[:1], poses.reshape(-1, 9)], 0)  # a leading dummy pose (row 0 is not judged)
@@ -132,9 +153,12 @@ def feedforward_scales(
     rep = check_trajectory(parts, obs, model, flat, margin=margin, exact_lp=False, refine_below=0.0,
                            translations=tr)
     ok = (rep.alpha_steps[1:] >= 1.0 + margin).reshape(n_k, n_c, n_s).all(axis=2)  # (K, C)
-    ok = np.flip(np.cumprod(np.flip(ok, 1), 1), 1).astype(bool)  # candidate c counts only if all smaller ones do
-    first = np.where(ok.any(axis=1), ok.argmax(axis=1), -1)  # the largest safe candidate per judged step
-    out[idx] = np.where(first >= 0, cand[np.maximum(first, 0)], 0.0)
+    # a pair counts only if the shorter pairs on its drift line are safe too (they sample the same segment more finely)
+    cross = pairs[:, None, 0] * pairs[None, :, 1] - pairs[:, None, 1] * pairs[None, :, 0]  # (C, C)
+    below = (np.abs(cross) < 1e-12) & np.all(pairs[None, :, :] <= pairs[:, None, :], axis=2)  # j on c's segment
+    ok = ~np.any(below[None, :, :] & ~ok[:, None, :], axis=2)
+    first = np.where(ok.any(axis=1), ok.argmax(axis=1), -1)  # the first safe pair per judged step
+    out[idx] = np.where(first[:, None] >= 0, pairs[np.maximum(first, 0)], 0.0)
     return out
 
 

@@ -484,7 +484,7 @@ class OnboardProcess:
             self.stats_guard_s.append(time.perf_counter() - w0)
         except Exception:  # noqa: BLE001 - the loop never dies on the guard; no feed-forward is the safe side
             logger.exception("link-loss guard failed: streaming this plan without feed-forward")
-            scale = np.zeros(np.asarray(plan.states).shape[0])
+            scale = np.zeros((np.asarray(plan.states).shape[0], 2))
         plan.feedforward_scale = scale
         self.n_guard_cut += int(bool(np.any(scale < 1.0)))
 
