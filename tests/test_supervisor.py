@@ -145,3 +145,30 @@ def test_planner_configs_are_declarative_with_a_doc_line_per_field() -> None:
         RDAConfig(socp_grouping="rows")
     with pytest.raises(ParamError, match=r"ScaleADMMConfig\.Q_u: \(0\.5, -1\.0, 0\.2, 0\.05\), expected .* >= 0"):
         ScaleADMMConfig(Q_u=(0.5, -1.0, 0.2, 0.05))
+
+
+def test_safe_stop_rejects_a_plan_that_cannot_brake_before_a_wall() -> None:
+    """safe_stop: braking from a plan's step 1 must clear the obstacles too. At 4 m/s north a wall 1.2 m ahead is
+    beyond a swerving plan's path but inside the straight stopping distance: stop_report is unsafe there (and the
+    check is an honest one: the exact alpha* of the braking rollout is < 1), safe with the wall 6 m ahead; an
+    accepted plan that stops short of the wall passes."""
+    from flightstack.planners.safety import brake_trajectory
+
+    pl = make_planner("proposed", budget_s=10.0, escape=False)
+    s0 = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
+    vs = VehicleState(0.0, s0[0:3], s0[3:6], s0[6:9])
+    plan_states = rollout_np(pl.model, s0, np.repeat(pl.model.hover_input().numpy()[None], 16, 0))
+    for y_wall, safe in ((1.6, False), (7.0, True)):
+        wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, y_wall, 1.0), name="wall")]
+        scene = pl.scene(wall, s0, 0.0, pl.clearance_for(s0, vs, wall))
+        rep = pl.fallback.stop_report(plan_states, scene)
+        assert rep.safe is safe, (y_wall, rep.message)
+        stop, _ = brake_trajectory(pl.model, plan_states[1], 16)
+        assert (_exact_min_alpha(wall, stop) >= 1.0) is safe
+    # the planner itself: from 4 m/s with the wall at 1.6 m, whatever it sends brakes (no plan without a stop)
+    wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, 1.6, 1.0), name="wall")]
+    out = pl.plan(vs, _straight((0, 0, 1), (0, 40, 1), 10.0), wall)
+    if out.status == PlanStatus.FALLBACK_BRAKE:
+        assert "no safe stop" in out.message or "unsafe" in out.message, out.message
+    assert out.status.is_fallback or pl.fallback.stop_report(out.states, pl.scene(
+        wall, s0, 0.0, pl.clearance_for(s0, vs, wall))).safe, out.message

@@ -1,7 +1,9 @@
 """The fallback chain of :class:`~flightstack.planners.supervisor.SupervisedPlanner`: what is sent when the new
 plan is unusable (the optimizer failed, or its plan is unsafe by the exact check).
 
-In order, each candidate checked against the obstacles now (the first safe one is sent):
+In order, each candidate checked against the obstacles now (the first safe one is sent; with ``safe_stop``, the
+first three also need braking from their step 1 to be safe, :meth:`FallbackChain.stop_report`, else braking now
+comes first and they follow it):
 
 1. the previous plan's states shifted to now and continued by braking from its end (``fallback_tracks_states``:
    the path the autopilot was tracking), while the vehicle is on it (within ``fallback_track_tol_m`` / ``_mps``)
@@ -83,7 +85,7 @@ class FallbackChain:
                     rep_c = self.check(st_c, scene)
                     dp, dv = self._offset(s0, rem[0][0])
                     off = f"{dp:.2f} m / {dv:.2f} m/s off"
-                    if rep_c.safe:
+                    if rep_c.safe and self._stops(st_c, scene):
                         msg = (f"fallback: previous plan's states shifted by {rem[2]}, converging from {off} "
                                f"({rep_c.message})")
                         return st_c[: T + 1], rem[1][:T], PlanStatus.FALLBACK_SHIFTED, rep_c, msg, None
@@ -103,13 +105,24 @@ class FallbackChain:
         if rem is not None:
             st, u, k = rem
             rep = self.check(st, scene)  # obstacles seen since it was sent
-            if rep.safe:
+            if rep.safe and self._stops(st, scene):
                 msg = f"fallback: {what} {k} ({rep.message})"
                 return st[: T + 1], u[:T], PlanStatus.FALLBACK_SHIFTED, rep, msg, None if tracked else (st, u)
             shifted = (st, u, rep, k)
-            shifted_msg = f"{what} {k} unsafe ({rep.message})"
+            shifted_msg = f"{what} {k} {'has no safe stop' if rep.safe else 'unsafe'} ({rep.message})"
         st, u = brake_trajectory(self.model, s0, T)
         rep = self.check(st, scene)
+        # without a safe stop after them, a safe shifted / converging candidate still beats an unsafe braking
+        safe_later = [c for c in ((shifted[0], shifted[1], shifted[2], f"{what} {shifted[3]}", not tracked)
+                                  if shifted is not None else None,
+                                  (converging[0], converging[1], converging[2], converging[3], False)
+                                  if converging is not None else None) if c is not None and c[2].safe]
+        if not rep.safe and safe_later:
+            st_l, u_l, rep_l, what_l, commit = safe_later[0]
+            msg = (f"{shifted_msg}; braking trajectory NOT SAFE ({rep.message}); fallback: {what_l}, safe over the "
+                   f"horizon, no safe stop after it ({rep_l.message})")
+            return (st_l[: T + 1], u_l[:T], PlanStatus.FALLBACK_SHIFTED, rep_l, msg,
+                    (st_l, u_l) if commit else None)
 
         def score(r: SafetyReport) -> tuple[int, float]:
             return (r.first_unsafe_step(thr), float(r.min_alpha))
@@ -130,6 +143,17 @@ class FallbackChain:
         verdict = "safe" if rep.safe else "NOT SAFE either"
         msg = f"{shifted_msg}; fallback: braking trajectory ({verdict}: {rep.message})"
         return st[: T + 1], u[:T], PlanStatus.FALLBACK_BRAKE, rep, msg, (st, u)
+
+    def stop_report(self, states: np.ndarray, scene: Any) -> SafetyReport:
+        """The check of braking from ``states[1]`` (where the vehicle is when the next plan is due; ``states (K, 9)``,
+        ``K >= 2``) over the horizon, on the time axis one step after ``states[0]``: safe means a failed next call
+        can still stop outside the (grown) obstacles."""
+        st, _ = brake_trajectory(self.model, np.asarray(states[1], dtype=float), self.horizon)
+        return self.check(st, scene, 1)
+
+    def _stops(self, states: np.ndarray, scene: Any) -> bool:
+        """``stop_report(states, scene).safe``, or True without ``safe_stop``."""
+        return not getattr(self.config, "safe_stop", False) or self.stop_report(states, scene).safe
 
     def _extended(self, c: CommittedTrajectory, n: int) -> CommittedTrajectory:
         """``c.extended(model, n)``, computed once per committed trajectory (a fallback streak reuses it)."""

@@ -118,6 +118,9 @@ class SupervisorConfig:
     ground_clearance_m: float = param(0.15, lo=0.0, unit="m",
                                       doc="the lowest body point stays this far above the ground (the floor); a "
                                           "plan's larger vertical clearance (the budget) replaces it")
+    safe_stop: bool = param(True, doc="a plan is sent only if braking from its next step (where the vehicle is at the "
+                                      "next tick) is safe too, so a later failed call can still stop; else the "
+                                      "fallback chain")
     fallback_tracks_states: bool = param(True, doc="the fallback flies the previous plan's states shifted to now "
                                                    "(as the autopilot tracks them); False = its inputs re-rolled")
     fallback_track_tol_m: float = param(0.3, lo=0.0, unit="m",
@@ -248,11 +251,16 @@ class SupervisedPlanner:
             else:
                 if report is None:
                     report = self._timed_check(states, scene)
+                under = "" if clearance.zero else (
+                    f" under clearance {clearance.horizontal_m:.2f}/{clearance.vertical_m:.2f} m (h/v)")
                 if not report.safe:
-                    under = "" if clearance.zero else (
-                        f" under clearance {clearance.horizontal_m:.2f}/{clearance.vertical_m:.2f} m (h/v)")
                     message = f"{cand.label} unsafe {cand.summary}{under}: {report.message}"
                     rejected = True
+                elif sc.safe_stop:
+                    stop = self.fallback.stop_report(states, scene)
+                    if not stop.safe:
+                        message = f"{cand.label} {cand.summary} has no safe stop from step 1{under}: {stop.message}"
+                        rejected = True
             if message:
                 states, inputs, status, report, fb_msg, full = self.fallback.choose(
                     s0, state.t_s, scene, self._last_plan, self._committed)
