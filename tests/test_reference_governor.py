@@ -219,8 +219,10 @@ def test_the_supervisor_slows_the_reference_after_deadline_plans() -> None:
     from flightstack.planners.registry import make_planner
 
     box = [Polytope.box((0.5, 0.5, 1.0), (0.6, 6.0, 1.0), name="box")]
-    tight = make_planner("scale_admm", budget_s=1e-4, reference_pace_gain=0.5)  # deadline after one iteration
-    ok = make_planner("scale_admm", budget_s=30.0, reference_pace_gain=0.5)
+    # safe_stop off: a plan without a safe stop slows the reference too (tests/test_supervisor.py), here only the
+    # deadline share is under test
+    tight = make_planner("scale_admm", budget_s=1e-4, reference_pace_gain=0.5, safe_stop=False)
+    ok = make_planner("scale_admm", budget_s=30.0, reference_pace_gain=0.5, safe_stop=False)
     for planner in (tight, ok):
         s = np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0, 0], float)
         for k in range(15):

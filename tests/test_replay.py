@@ -4,8 +4,9 @@ The fixtures were recorded with tests/data/replay/record.py before the planner w
 fdb4fce), with a compute budget so large that only the iteration cap and the convergence criteria stop the ADMM
 (deterministic: two recordings agree exactly). Every recorded planner event is replayed in order (warm-up call,
 ``reset()``, each ``plan()``), so the warm starts are those of the recording. The recordings predate the clearance
-budget's speed-dependent parts (issue 18), so they replay with those parts off (``BEFORE_BUDGET``): with them
-off the planner must give the recorded plans bit for bit; what the budget changes is tested in test_clearance.py.
+budget's speed-dependent parts and the safe-stop rule (issue 18), so they replay with those off
+(``BEFORE_BUDGET``): with them off the planner must give the recorded plans bit for bit; what they change is tested
+in test_clearance.py and test_supervisor.py.
 """
 
 from __future__ import annotations
@@ -23,9 +24,9 @@ from flightstack.types import Reference, VehicleState
 
 DATA = Path(__file__).parent / "data" / "replay"
 TOL = 1e-9
-# the clearance budget's tracking and latency parts, off as when the fixtures were recorded
+# the clearance budget's tracking and latency parts and the safe stop, off as when the fixtures were recorded
 BEFORE_BUDGET = {"clearance_tracking_b_s": 0.0, "clearance_tracking_c_s2": 0.0, "clearance_latency_gain": 0.0,
-                 "clearance_latency_mover_gain": 0.0}
+                 "clearance_latency_mover_gain": 0.0, "safe_stop": False}
 
 
 def _load(case: str):

@@ -290,7 +290,9 @@ def test_cuda_matches_cpu() -> None:
 
 
 def test_obstacle_inflation_grows_the_planning_obstacles_only() -> None:
-    pl = ScaleADMMPlanner(ScaleADMMConfig(obstacle_inflation_m=0.05, budget_s=30.0))
+    # START is 1.2 m before the box at 2 m/s: braking from the plan's step 1 would reach it, so safe_stop would
+    # (rightly) brake; this test is about the inflation of the obstacles the ADMM plans around
+    pl = ScaleADMMPlanner(ScaleADMMConfig(obstacle_inflation_m=0.05, budget_s=30.0, safe_stop=False))
     geom = pl._geometry(BOX_AHEAD)
     assert geom.d.shape == (pl.horizon, 1, geom.no)  # per-step offsets (T, M, no); static: the same every step
     np.testing.assert_allclose(geom.d.numpy(), np.broadcast_to(geom.obs_pack.d + 0.05, geom.d.shape))  # 5 cm out

@@ -168,7 +168,5 @@ def test_safe_stop_rejects_a_plan_that_cannot_brake_before_a_wall() -> None:
     # the planner itself: from 4 m/s with the wall at 1.6 m, whatever it sends brakes (no plan without a stop)
     wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, 1.6, 1.0), name="wall")]
     out = pl.plan(vs, _straight((0, 0, 1), (0, 40, 1), 10.0), wall)
-    if out.status == PlanStatus.FALLBACK_BRAKE:
-        assert "no safe stop" in out.message or "unsafe" in out.message, out.message
-    assert out.status.is_fallback or pl.fallback.stop_report(out.states, pl.scene(
-        wall, s0, 0.0, pl.clearance_for(s0, vs, wall))).safe, out.message
+    assert "no safe stop" in out.message or "unsafe" in out.message, out.message  # the new plan was not sent as is
+    assert pl.governor.pace <= 0.8 + 1e-9  # and the reference slows (clearance_slow_factor), as for any rejection

@@ -52,6 +52,7 @@ class FallbackChain:
         self._converge_step = scipy.linalg.expm(np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]) * dt_s)
         # (committed, n, committed.extended(model, n)): the braking extension, built once per committed trajectory
         self._extended_cache: tuple[CommittedTrajectory, int, CommittedTrajectory] | None = None
+        self.last_stops = False  # the last choice is safe and so is braking after its step 1 (or it brakes, safely)
 
     def reset(self) -> None:
         self._extended_cache = None
@@ -63,6 +64,7 @@ class FallbackChain:
         cfg = self.config
         T = self.horizon
         thr = 1.0 + cfg.safety_margin
+        self.last_stops = False
         hover = self.model.hover_input().numpy()
         shifted = None
         converging = None  # (states, inputs, report, what): the off-path candidate converging onto the remainder
@@ -88,6 +90,7 @@ class FallbackChain:
                     if rep_c.safe and self._stops(st_c, scene):
                         msg = (f"fallback: previous plan's states shifted by {rem[2]}, converging from {off} "
                                f"({rep_c.message})")
+                        self.last_stops = True
                         return st_c[: T + 1], rem[1][:T], PlanStatus.FALLBACK_SHIFTED, rep_c, msg, None
                     converging = (st_c, rem[1], rep_c, f"previous plan's states converging from {off}")
                 rem = None  # the vehicle is off it: re-roll instead
@@ -107,6 +110,7 @@ class FallbackChain:
             rep = self.check(st, scene)  # obstacles seen since it was sent
             if rep.safe and self._stops(st, scene):
                 msg = f"fallback: {what} {k} ({rep.message})"
+                self.last_stops = True
                 return st[: T + 1], u[:T], PlanStatus.FALLBACK_SHIFTED, rep, msg, None if tracked else (st, u)
             shifted = (st, u, rep, k)
             shifted_msg = f"{what} {k} {'has no safe stop' if rep.safe else 'unsafe'} ({rep.message})"
@@ -140,16 +144,19 @@ class FallbackChain:
                 "SAFE, its first unsafe step is later"
             )
             return st_s[: T + 1], u_s[:T], PlanStatus.FALLBACK_SHIFTED, rep_s, msg, None if tracked else (st_s, u_s)
+        self.last_stops = rep.safe
         verdict = "safe" if rep.safe else "NOT SAFE either"
         msg = f"{shifted_msg}; fallback: braking trajectory ({verdict}: {rep.message})"
         return st[: T + 1], u[:T], PlanStatus.FALLBACK_BRAKE, rep, msg, (st, u)
 
     def stop_report(self, states: np.ndarray, scene: Any) -> SafetyReport:
         """The check of braking from ``states[1]`` (where the vehicle is when the next plan is due; ``states (K, 9)``,
-        ``K >= 2``) over the horizon, on the time axis one step after ``states[0]``: safe means a failed next call
-        can still stop outside the (grown) obstacles."""
+        ``K >= 2``) over the horizon, on the time axis one step after ``states[0]``, against the static obstacles
+        (a moving one can run into a stopped vehicle; the plan's own check covers those): safe means a failed next
+        call can still stop outside the (grown) obstacles."""
         st, _ = brake_trajectory(self.model, np.asarray(states[1], dtype=float), self.horizon)
-        return self.check(st, scene, 1)
+        static = scene.static_part() if callable(getattr(scene, "static_part", None)) else scene
+        return self.check(st, static, 1)
 
     def _stops(self, states: np.ndarray, scene: Any) -> bool:
         """``stop_report(states, scene).safe``, or True without ``safe_stop``."""

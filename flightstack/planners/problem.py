@@ -5,7 +5,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -39,6 +39,7 @@ class Scene:
     faces: int = 6
     waived: bool = False
     _true_pack: ObstaclePack | None = None
+    _static: Scene | None = None
 
     @property
     def true_pack(self) -> ObstaclePack:
@@ -52,6 +53,20 @@ class Scene:
     @property
     def M(self) -> int:
         return len(self.obstacles)
+
+    def static_part(self) -> Scene:
+        """This scene without its moving obstacles (itself when it has none; built once): what a stop is checked
+        against, since stopping is no refuge from an obstacle that moves into the vehicle."""
+        if all(m is None for m in self.movers):
+            return self
+        if self._static is None:
+            keep = [j for j, m in enumerate(self.movers) if m is None]
+            obs = [self.obstacles[j] for j in keep]
+            true = None if self.true_obstacles is None else [self.true_obstacles[j] for j in keep]
+            self._static = replace(self, obstacles=obs, keys=tuple(self.keys[j] for j in keep),
+                                   movers=(None,) * len(keep), pack=ObstaclePack.from_obstacles(obs, self.faces),
+                                   true_obstacles=true, _true_pack=None, _static=None)
+        return self._static
 
     def translations(self, t_s: np.ndarray) -> np.ndarray | None:
         """Translations ``(S, M, 3)`` of the obstacles at times ``t_s (S,)`` relative to the state time; None when

@@ -240,6 +240,7 @@ class SupervisedPlanner:
         full: tuple[np.ndarray, np.ndarray] | None = None
         rejected = False  # the optimizer's plan was unsafe under the clearance
         message = ""
+        no_stop = None  # the optimizer's plan when it is safe but braking after its step 1 is not
         if self.bare:
             if report is None and (scene.M or self.floor is not None):
                 report = self._timed_check(states, scene)
@@ -261,10 +262,18 @@ class SupervisedPlanner:
                     if not stop.safe:
                         message = f"{cand.label} {cand.summary} has no safe stop from step 1{under}: {stop.message}"
                         rejected = True
+                        no_stop = (states, inputs, status, report)
             if message:
-                states, inputs, status, report, fb_msg, full = self.fallback.choose(
-                    s0, state.t_s, scene, self._last_plan, self._committed)
-                message = f"{message}; {fb_msg}"
+                fb = self.fallback.choose(s0, state.t_s, scene, self._last_plan, self._committed)
+                if no_stop is not None and not self.fallback.last_stops:
+                    # nothing with a safe stop either: the new plan, safe over its horizon, beats the rest
+                    states, inputs, status, report = no_stop
+                    message = (f"{message}; {fb[4]}; sent the {cand.label} plan: safe over the horizon, the "
+                               "fallbacks are no better")
+                    full = (states, inputs)
+                else:
+                    states, inputs, status, report, fb_msg, full = fb
+                    message = f"{message}; {fb_msg}"
                 logger.warning("%s: %s", opt.name, message)
             else:
                 message = f"{cand.message}; {report.message}{cand.note}"
@@ -296,7 +305,7 @@ class SupervisedPlanner:
         info["reference_pace"] = self.governor.pace
         info["reference_pace_loss_s"] = self.governor.pace_loss_s
         info["supervision"] = sc.supervision
-        info["plan_source"] = "fallback" if "; fallback: " in message else "optimizer"  # what the vehicle flies
+        info["plan_source"] = "fallback" if PlanStatus(status).is_fallback else "optimizer"  # what the vehicle flies
         info.update(self._clearance_info(report, clearance))
         plan = Plan(
             t0_s=state.t_s, dt_s=opt.dt_s, states=states, inputs=inputs, status=status,
