@@ -137,13 +137,12 @@ class FleetConfig:
     enabled: bool = _f(False, doc="fleet: publish our state and plan and watch the other vehicles' (flightstack/*/plan,"
                        " state) on the [obstacles] Zenoh session")
     avoid_vehicles: bool = _f(True, doc="plan around every other vehicle as a box moving along its published plan")
-    # the other vehicle's body (0.26 m from its centre to a rotor guard's tip, 0.04 m above/below it) + the 0.2 m the
-    # fleet keeps between bodies + 0.05 m for how far it departs from the plan we hold (its re-plan over the bus and
-    # our call's latency: 0.5 * 4 m/s^2 * (0.15 s)^2); our own tracking is in the planner's clearance budget
-    vehicle_half_width_m: float = _f(0.5, lo=0.0, lo_open=True, hi=10.0, unit="m",
-                                     doc="half size (east, north) of the box around another vehicle's centre: its "
-                                         "body's reach plus the separation to keep")
-    vehicle_half_height_m: float = _f(0.3, lo=0.0, lo_open=True, hi=10.0, unit="m",
+    # 0.4 m: the other vehicle's body reaches 0.26 m from its centre. 0.5 m (its reach + the fleet's 0.2 m + 0.05 m)
+    # was tried on 11e43c1: 2 of 10 hog crossings deadlocked, each vehicle inside the other's box, where every plan
+    # is unsafe against it (the box is the obstacle itself, so no clearance waiver helps); see docs/results.md
+    vehicle_half_width_m: float = _f(0.4, lo=0.0, lo_open=True, hi=10.0, unit="m",
+                                     doc="half size (east, north) of the box around another vehicle's centre")
+    vehicle_half_height_m: float = _f(0.2, lo=0.0, lo_open=True, hi=10.0, unit="m",
                                       doc="half height of the box around another vehicle's centre")
     max_plan_age_s: float = _f(0.5, lo=0.0, lo_open=True, unit="s",
                                doc="another vehicle's plan (or state) received longer ago than this is dropped")
