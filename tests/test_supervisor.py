@@ -170,3 +170,26 @@ def test_safe_stop_rejects_a_plan_that_cannot_brake_before_a_wall() -> None:
     out = pl.plan(vs, _straight((0, 0, 1), (0, 40, 1), 10.0), wall)
     assert "no safe stop" in out.message or "unsafe" in out.message, out.message  # the new plan was not sent as is
     assert pl.governor.pace <= 0.8 + 1e-9  # and the reference slows (clearance_slow_factor), as for any rejection
+
+
+def test_stop_step_counts_the_next_plans_latency() -> None:
+    """The stop is checked from where the vehicle is when the next plan can take effect: step 1 when latency is not
+    charged (latency_scale 0), 1 + ceil(p90 call time / dt) when it is, at most half the horizon; and braking from
+    that step is what stop_report checks (a wall that braking from step 1 clears, braking from step 4 does not)."""
+    from flightstack.planners.safety import brake_trajectory
+
+    pl = make_planner("proposed", budget_s=10.0, escape=False)
+    pl._call_times_s.extend([0.05] * 8 + [0.25, 0.25])
+    assert pl.stop_step() == 1  # latency_scale 0
+    pl.set_latency_scale(1.0)
+    assert pl.stop_step() == 1 + 3  # p90 of the calls: 0.25 s -> 3 more steps
+    pl._call_times_s.extend([10.0] * 10)
+    assert pl.stop_step() == pl.horizon // 2
+    s0 = np.array([0.0, 0.0, 1.0, 0.0, 3.0, 0.0, 0.0, 0.0, np.pi / 2])
+    vs = VehicleState(0.0, s0[0:3], s0[3:6], s0[6:9])
+    plan_states = rollout_np(pl.model, s0, np.repeat(pl.model.hover_input().numpy()[None], 16, 0))
+    y_stop_1 = brake_trajectory(pl.model, plan_states[1], 16)[0][:, 1].max()
+    wall = [Polytope.box((3.0, 0.15, 3.0), (0.0, y_stop_1 + 0.15 + 0.3 + 0.45, 1.0), name="wall")]
+    scene = pl.scene(wall, s0, 0.0, pl.clearance_for(s0, vs, wall))
+    assert pl.fallback.stop_report(plan_states, scene, 1).safe
+    assert not pl.fallback.stop_report(plan_states, scene, 4).safe  # 0.9 m further on at 3 m/s

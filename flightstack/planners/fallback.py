@@ -2,8 +2,8 @@
 plan is unusable (the optimizer failed, or its plan is unsafe by the exact check).
 
 In order, each candidate checked against the obstacles now (the first safe one is sent; with ``safe_stop``, the
-first three also need braking from their step 1 to be safe, :meth:`FallbackChain.stop_report`, else braking now
-comes first and they follow it):
+first three also need braking from their stop step to be safe, :meth:`FallbackChain.stop_report`, else braking
+now comes first and they follow it):
 
 1. the previous plan's states shifted to now and continued by braking from its end (``fallback_tracks_states``:
    the path the autopilot was tracking), while the vehicle is on it (within ``fallback_track_tol_m`` / ``_mps``)
@@ -52,7 +52,10 @@ class FallbackChain:
         self._converge_step = scipy.linalg.expm(np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]) * dt_s)
         # (committed, n, committed.extended(model, n)): the braking extension, built once per committed trajectory
         self._extended_cache: tuple[CommittedTrajectory, int, CommittedTrajectory] | None = None
-        self.last_stops = False  # the last choice is safe and so is braking after its step 1 (or it brakes, safely)
+        self.last_stops = False  # the last choice is safe and so is braking after its stop step (or it brakes, safely)
+        # the step a stop is checked from: 1 (the next tick) plus the steps the next plan's latency adds (the
+        # supervisor sets it per call from its call times)
+        self.stop_step = 1
 
     def reset(self) -> None:
         self._extended_cache = None
@@ -149,14 +152,15 @@ class FallbackChain:
         msg = f"{shifted_msg}; fallback: braking trajectory ({verdict}: {rep.message})"
         return st[: T + 1], u[:T], PlanStatus.FALLBACK_BRAKE, rep, msg, (st, u)
 
-    def stop_report(self, states: np.ndarray, scene: Any) -> SafetyReport:
-        """The check of braking from ``states[1]`` (where the vehicle is when the next plan is due; ``states (K, 9)``,
-        ``K >= 2``) over the horizon, on the time axis one step after ``states[0]``, against the static obstacles
-        (a moving one can run into a stopped vehicle; the plan's own check covers those): safe means a failed next
-        call can still stop outside the (grown) obstacles."""
-        st, _ = brake_trajectory(self.model, np.asarray(states[1], dtype=float), self.horizon)
+    def stop_report(self, states: np.ndarray, scene: Any, step: int | None = None) -> SafetyReport:
+        """The check of braking from ``states[step]`` (default :attr:`stop_step`: where the vehicle is when the next
+        plan can take effect; ``states (K, 9)``, ``K > step``) over the horizon, on the time axis ``step`` steps
+        after ``states[0]``, against the static obstacles (a moving one can run into a stopped vehicle; the plan's
+        own check covers those): safe means a failed next call can still stop outside the (grown) obstacles."""
+        k = min(int(self.stop_step if step is None else step), states.shape[0] - 1)
+        st, _ = brake_trajectory(self.model, np.asarray(states[k], dtype=float), self.horizon)
         static = scene.static_part() if callable(getattr(scene, "static_part", None)) else scene
-        return self.check(st, static, 1)
+        return self.check(st, static, k)
 
     def _stops(self, states: np.ndarray, scene: Any) -> bool:
         """``stop_report(states, scene).safe``, or True without ``safe_stop``."""

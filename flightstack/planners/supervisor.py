@@ -118,9 +118,9 @@ class SupervisorConfig:
     ground_clearance_m: float = param(0.15, lo=0.0, unit="m",
                                       doc="the lowest body point stays this far above the ground (the floor); a "
                                           "plan's larger vertical clearance (the budget) replaces it")
-    safe_stop: bool = param(True, doc="a plan is sent only if braking from its next step (where the vehicle is at the "
-                                      "next tick) is safe too, so a later failed call can still stop; else the "
-                                      "fallback chain")
+    safe_stop: bool = param(True, doc="a plan is sent only if braking from the step where the next plan can take "
+                                      "effect (1 + its expected latency) is safe too, so a later failed call can "
+                                      "still stop; else the fallback chain")
     fallback_tracks_states: bool = param(True, doc="the fallback flies the previous plan's states shifted to now "
                                                    "(as the autopilot tracks them); False = its inputs re-rolled")
     fallback_track_tol_m: float = param(0.3, lo=0.0, unit="m",
@@ -225,6 +225,7 @@ class SupervisedPlanner:
         clearance = self.clearance_for(s0, state, obstacles)
         scene = self.scene(obstacles, s0, state.t_s, clearance)
         self._decide_waiver(scene, s0)
+        self.fallback.stop_step = self.stop_step()
         self._check_total_s = 0.0
         budget = getattr(opt.config, "budget_s", None)
         deadline = t_start + (float(budget) if budget is not None else math.inf)
@@ -260,7 +261,8 @@ class SupervisedPlanner:
                 elif sc.safe_stop:
                     stop = self.fallback.stop_report(states, scene)
                     if not stop.safe:
-                        message = f"{cand.label} {cand.summary} has no safe stop from step 1{under}: {stop.message}"
+                        message = (f"{cand.label} {cand.summary} has no safe stop from step "
+                                   f"{self.fallback.stop_step}{under}: {stop.message}")
                         rejected = True
                         no_stop = (states, inputs, status, report)
             if message:
@@ -396,6 +398,13 @@ class SupervisedPlanner:
         prev = self._last_plan
         return self.budget.for_plan(s0, None if prev is None else prev.states, self.dt_s,
                                     self.latency_scale * self.expected_call_s(), state.pos_sigma_enu_m, mover)
+
+    def stop_step(self) -> int:
+        """The plan step a safe stop is checked from: 1 (the next tick) + the steps the next plan may take to take
+        effect (``latency_scale`` x the 90th percentile of the recent call times, rounded up), at most half the
+        horizon. 1 with ``latency_scale`` 0 (deterministic)."""
+        late = self.latency_scale * (float(np.quantile(self._call_times_s, 0.9)) if self._call_times_s else 0.0)
+        return int(min(1 + math.ceil(late / self.dt_s - 1e-9), max(1, self.optimizer.horizon // 2)))
 
     def expected_call_s(self) -> float:
         """The expected duration of a plan() call: the median of the last calls' (0 before the first)."""
