@@ -148,13 +148,13 @@ def test_planner_configs_are_declarative_with_a_doc_line_per_field() -> None:
 
 
 def test_safe_stop_rejects_a_plan_that_cannot_brake_before_a_wall() -> None:
-    """safe_stop: braking from a plan's step 1 must clear the obstacles too. At 4 m/s north a wall 1.2 m ahead is
-    beyond a swerving plan's path but inside the straight stopping distance: stop_report is unsafe there (and the
-    check is an honest one: the exact alpha* of the braking rollout is < 1), safe with the wall 6 m ahead; an
-    accepted plan that stops short of the wall passes."""
+    """safe_stop (off by default): braking from a plan's step 1 must clear the obstacles too. At 4 m/s north a wall
+    1.2 m ahead is inside the straight stopping distance: stop_report is unsafe there (and the check is an honest
+    one: the exact alpha* of the braking rollout is < 1), safe with the wall 6 m ahead; the planner does not send
+    its plan as is and slows the reference."""
     from flightstack.planners.safety import brake_trajectory
 
-    pl = make_planner("proposed", budget_s=10.0, escape=False)
+    pl = make_planner("proposed", budget_s=10.0, escape=False, safe_stop=True)
     s0 = np.array([0.0, 0.0, 1.0, 0.0, 4.0, 0.0, 0.0, 0.0, np.pi / 2])
     vs = VehicleState(0.0, s0[0:3], s0[3:6], s0[6:9])
     plan_states = rollout_np(pl.model, s0, np.repeat(pl.model.hover_input().numpy()[None], 16, 0))
@@ -178,7 +178,7 @@ def test_stop_step_counts_the_next_plans_latency() -> None:
     that step is what stop_report checks (a wall that braking from step 1 clears, braking from step 4 does not)."""
     from flightstack.planners.safety import brake_trajectory
 
-    pl = make_planner("proposed", budget_s=10.0, escape=False)
+    pl = make_planner("proposed", budget_s=10.0, escape=False, safe_stop=True)
     pl._call_times_s.extend([0.05] * 8 + [0.25, 0.25])
     assert pl.stop_step() == 1  # latency_scale 0
     pl.set_latency_scale(1.0)

@@ -118,9 +118,9 @@ class SupervisorConfig:
     ground_clearance_m: float = param(0.15, lo=0.0, unit="m",
                                       doc="the lowest body point stays this far above the ground (the floor); a "
                                           "plan's larger vertical clearance (the budget) replaces it")
-    safe_stop: bool = param(True, doc="a plan is sent only if braking from the step where the next plan can take "
-                                      "effect (1 + its expected latency) is safe too, so a later failed call can "
-                                      "still stop; else the fallback chain")
+    safe_stop: bool = param(False, doc="a plan is sent only if braking from the step where the next plan can take "
+                                       "effect (1 + its expected latency) is safe too; else the fallback chain (off: "
+                                       "more collisions under a CPU hog, docs/decisions/safe-stop.md)")
     fallback_tracks_states: bool = param(True, doc="the fallback flies the previous plan's states shifted to now "
                                                    "(as the autopilot tracks them); False = its inputs re-rolled")
     fallback_track_tol_m: float = param(0.3, lo=0.0, unit="m",
