@@ -120,10 +120,11 @@ class FallbackChain:
         st, u = brake_trajectory(self.model, s0, T)
         rep = self.check(st, scene)
         # without a safe stop after them, a safe shifted / converging candidate still beats an unsafe braking
-        safe_later = [c for c in ((shifted[0], shifted[1], shifted[2], f"{what} {shifted[3]}", not tracked)
-                                  if shifted is not None else None,
-                                  (converging[0], converging[1], converging[2], converging[3], False)
-                                  if converging is not None else None) if c is not None and c[2].safe]
+        safe_later = []  # (states, inputs, report, what, commit); only with safe_stop can these be safe here
+        if shifted is not None and shifted[2].safe:
+            safe_later.append((shifted[0], shifted[1], shifted[2], f"{what} {shifted[3]}", not tracked))
+        if converging is not None and converging[2].safe:
+            safe_later.append((*converging, False))
         if not rep.safe and safe_later:
             st_l, u_l, rep_l, what_l, commit = safe_later[0]
             msg = (f"{shifted_msg}; braking trajectory NOT SAFE ({rep.message}); fallback: {what_l}, safe over the "
@@ -159,12 +160,11 @@ class FallbackChain:
         own check covers those): safe means a failed next call can still stop outside the (grown) obstacles."""
         k = min(int(self.stop_step if step is None else step), states.shape[0] - 1)
         st, _ = brake_trajectory(self.model, np.asarray(states[k], dtype=float), self.horizon)
-        static = scene.static_part() if callable(getattr(scene, "static_part", None)) else scene
-        return self.check(st, static, k)
+        return self.check(st, scene.static_part(), k)
 
     def _stops(self, states: np.ndarray, scene: Any) -> bool:
         """``stop_report(states, scene).safe``, or True without ``safe_stop``."""
-        return not getattr(self.config, "safe_stop", False) or self.stop_report(states, scene).safe
+        return not self.config.safe_stop or self.stop_report(states, scene).safe
 
     def _extended(self, c: CommittedTrajectory, n: int) -> CommittedTrajectory:
         """``c.extended(model, n)``, computed once per committed trajectory (a fallback streak reuses it)."""

@@ -225,7 +225,8 @@ class SupervisedPlanner:
         clearance = self.clearance_for(s0, state, obstacles)
         scene = self.scene(obstacles, s0, state.t_s, clearance)
         self._decide_waiver(scene, s0)
-        self.fallback.stop_step = self.stop_step()
+        if sc.safe_stop:  # (off by default: no work on the loop's path)
+            self.fallback.stop_step = self.stop_step()
         self._check_total_s = 0.0
         budget = getattr(opt.config, "budget_s", None)
         deadline = t_start + (float(budget) if budget is not None else math.inf)
@@ -241,7 +242,7 @@ class SupervisedPlanner:
         full: tuple[np.ndarray, np.ndarray] | None = None
         rejected = False  # the optimizer's plan was unsafe under the clearance
         message = ""
-        no_stop = None  # the optimizer's plan when it is safe but braking after its step 1 is not
+        no_stop = None  # the optimizer's plan when it is safe but braking from its stop step is not
         if self.bare:
             if report is None and (scene.M or self.floor is not None):
                 report = self._timed_check(states, scene)
