@@ -137,13 +137,17 @@ class FleetConfig:
     enabled: bool = _f(False, doc="fleet: publish our state and plan and watch the other vehicles' (flightstack/*/plan,"
                        " state) on the [obstacles] Zenoh session")
     avoid_vehicles: bool = _f(True, doc="plan around every other vehicle as a box moving along its published plan")
-    # 0.4 m: the other vehicle's body reaches 0.26 m from its centre. 0.5 m (its reach + the fleet's 0.2 m + 0.05 m)
-    # was tried on 11e43c1: 2 of 10 hog crossings deadlocked, each vehicle inside the other's box, where every plan
-    # is unsafe against it (the box is the obstacle itself, so no clearance waiver helps); see docs/results.md
-    vehicle_half_width_m: float = _f(0.4, lo=0.0, lo_open=True, hi=10.0, unit="m",
-                                     doc="half size (east, north) of the box around another vehicle's centre")
+    # the box is the other vehicle's body (reach 0.26 m at any yaw; 0.04 m thick, 0.2 m covers its tilt); the
+    # separation is a margin around it, not a larger box: a box of body + separation is the obstacle itself, and
+    # in 2 of 10 hog crossings (11e43c1, 0.5 m box) both vehicles ended inside each other's and deadlocked
+    vehicle_half_width_m: float = _f(0.26, lo=0.0, lo_open=True, hi=10.0, unit="m",
+                                     doc="half size (east, north) of the box around another vehicle's centre: its body")
     vehicle_half_height_m: float = _f(0.2, lo=0.0, lo_open=True, hi=10.0, unit="m",
-                                      doc="half height of the box around another vehicle's centre")
+                                      doc="half height of the box around another vehicle's centre: its body, tilted")
+    vehicle_margin_m: float = _f(0.25, lo=0.0, hi=10.0, unit="m",
+                                 doc="keep-out around another vehicle's box on top of the planner's clearance (the "
+                                 "fleet's 0.2 m between bodies + 0.05 m for its tracking error); a vehicle already "
+                                 "inside it is checked against the box itself, so it can leave")
     max_plan_age_s: float = _f(0.5, lo=0.0, lo_open=True, unit="s",
                                doc="another vehicle's plan (or state) received longer ago than this is dropped")
 

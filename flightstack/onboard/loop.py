@@ -184,7 +184,8 @@ class OnboardProcess:
             self.fleet = FleetObstacles(FleetView(self.bus_session, topics=("state", "plan"),
                                                   exclude=self.cfg.vehicle.name),
                                         half_width_m=fleet.vehicle_half_width_m,
-                                        half_height_m=fleet.vehicle_half_height_m, max_age_s=fleet.max_plan_age_s)
+                                        half_height_m=fleet.vehicle_half_height_m, max_age_s=fleet.max_plan_age_s,
+                                        margin_m=fleet.vehicle_margin_m)
         if self.cfg.obstacles.source == "zenoh":
             self.obstacle_source = ZenohObstacles(self.cfg, self.bus_session)
         else:
@@ -426,6 +427,8 @@ class OnboardProcess:
         solve_s = time.perf_counter() - w0
         self.stats.solve_s.append(solve_s)
         problem = err or plan_problem(plan, self.cfg.planner.min_plan_alpha)
+        if problem is None and send and self.fleet is not None and self.cfg.fleet.avoid_vehicles and not frozen:
+            problem = self.fleet.recheck(self.planner, plan, state, obstacles, t_state, wall_state)  # others' news
         if err:
             status = "ERROR"
         elif isinstance(plan, Plan) and plan.status in {int(x) for x in PlanStatus}:

@@ -51,11 +51,13 @@ class MovingObstacle:
     At time ``t`` it is ``polytope`` translated by ``translation_at(t)``: the translations ``translations_enu_m
     (K, 3)`` sampled at ``t0_s + k dt_s`` (k = 0..K-1), linearly interpolated, and extrapolated at the constant
     velocity of the first / last segment outside the samples; ``K = 1`` is a static obstacle. ``id`` is the
-    obstacle's identity (the planner's warm start follows it between MPC steps).
+    obstacle's identity (the planner's warm start follows it between MPC steps). ``margin_m``: a keep-out distance
+    around it on top of the call's clearance (the supervisor grows it by both; a vehicle already inside either is
+    checked against the obstacle itself, so it can leave), e.g. the separation a fleet keeps between its bodies.
 
     Raises:
         ValueError: non-finite or wrongly shaped translations, non-finite ``t0_s``, ``dt_s <= 0`` (K > 1),
-            empty ``id``. TypeError: ``polytope`` is not a Polytope.
+            empty ``id``, ``margin_m`` not a finite number >= 0. TypeError: ``polytope`` is not a Polytope.
     """
 
     polytope: Polytope
@@ -63,6 +65,7 @@ class MovingObstacle:
     dt_s: float
     translations_enu_m: np.ndarray
     id: str
+    margin_m: float = 0.0
 
     def __post_init__(self) -> None:
         from flightstack.geometry import Polytope as _Polytope
@@ -82,6 +85,10 @@ class MovingObstacle:
         dt = float(self.dt_s)
         if tr.shape[0] > 1 and not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"MovingObstacle.dt_s: expected a finite step > 0 s for K = {tr.shape[0]}, got {dt!r}")
+        margin = float(self.margin_m)
+        if not (math.isfinite(margin) and margin >= 0.0):
+            raise ValueError(f"MovingObstacle.margin_m: expected a finite distance >= 0 m, got {self.margin_m!r}")
+        object.__setattr__(self, "margin_m", margin)
         tr.setflags(write=False)
         object.__setattr__(self, "translations_enu_m", tr)
         object.__setattr__(self, "t0_s", t0)
@@ -98,17 +105,18 @@ class MovingObstacle:
         return tr.shape[0] == 1 or bool(np.all(tr == tr[0]))
 
     @staticmethod
-    def from_velocity(polytope: Polytope, t0_s: float, vel_enu_mps: np.ndarray, id: str = "") -> MovingObstacle:
+    def from_velocity(polytope: Polytope, t0_s: float, vel_enu_mps: np.ndarray, id: str = "",
+                      margin_m: float = 0.0) -> MovingObstacle:
         """``polytope`` as it is at ``t0_s``, moving at the constant velocity ``vel_enu_mps (3,)``."""
         v = np.asarray(vel_enu_mps, dtype=float)
         if v.shape != (3,) or not np.all(np.isfinite(v)):
             raise ValueError(f"MovingObstacle.from_velocity: vel_enu_mps expected 3 finite numbers, got {v!r}")
-        return MovingObstacle(polytope, t0_s, 1.0, np.stack([np.zeros(3), v]), id or polytope.name)
+        return MovingObstacle(polytope, t0_s, 1.0, np.stack([np.zeros(3), v]), id or polytope.name, margin_m)
 
     @staticmethod
     def from_path(
         polytope: Polytope, t0_s: float, dt_s: float, pos_enu_m: np.ndarray, id: str = "",
-        origin_enu_m: np.ndarray | None = None,
+        origin_enu_m: np.ndarray | None = None, margin_m: float = 0.0,
     ) -> MovingObstacle:
         """``polytope`` (placed about ``origin_enu_m``, default the world origin) carried along a sampled path
         ``pos_enu_m (K, 3)`` at ``t0_s + k dt_s``, e.g. a box around another vehicle along its published plan."""
@@ -118,7 +126,7 @@ class MovingObstacle:
             raise ValueError(f"MovingObstacle.from_path: origin_enu_m expected 3 finite numbers, got {o!r}")
         if p.ndim != 2 or p.shape[1:] != (3,):
             raise ValueError(f"MovingObstacle.from_path: pos_enu_m expected shape (K, 3), got {p.shape}")
-        return MovingObstacle(polytope, t0_s, dt_s, p - o[None], id or polytope.name)
+        return MovingObstacle(polytope, t0_s, dt_s, p - o[None], id or polytope.name, margin_m)
 
     def translation_at(self, t_s: float | np.ndarray) -> np.ndarray:
         """Translation (3,) at ``t_s`` (or ``(S, 3)`` for times ``(S,)``); linear between the samples, constant

@@ -173,6 +173,7 @@ class SupervisedPlanner:
         self._warm: Any = None
         self._last_plan: Plan | None = None
         self._committed: CommittedTrajectory | None = None
+        self._before: tuple[Plan | None, CommittedTrajectory | None] = (None, None)
         self._grown_cache: dict[tuple[bytes, bytes, float, float], Polytope] = {}
         self._check_s: float | None = None
         self._check_total_s = 0.0
@@ -205,6 +206,19 @@ class SupervisedPlanner:
         self._call_times_s.clear()
         self.optimizer.reset()
 
+    def recheck(self, plan: Plan, state: VehicleState, obstacles: list[Polytope | MovingObstacle]) -> SafetyReport:
+        """The exact check of ``plan`` (made from ``state``) against ``obstacles`` that changed while it was made,
+        e.g. another vehicle's newer plan, under the clearance and margins :meth:`plan` would use now."""
+        s0 = np.asarray(state.as_vector(), dtype=float)
+        scene = self.scene(obstacles, s0, state.t_s, self.clearance_for(s0, state, obstacles))
+        self._decide_waiver(scene, s0)
+        return self._timed_check(np.asarray(plan.states, dtype=float), scene)
+
+    def withdraw(self) -> None:
+        """The last plan was not flown (e.g. it failed :meth:`recheck`): the vehicle goes on with the one before,
+        which becomes the next call's previous plan and fallback base again."""
+        self._last_plan, self._committed = self._before
+
     def with_config(self, **changes: Any) -> SupervisedPlanner:
         """A new planner with some settings changed (same parts and model)."""
         if self._rebuild is None:
@@ -218,6 +232,7 @@ class SupervisedPlanner:
         t_start = time.perf_counter()
         opt = self.optimizer
         sc = self.supervisor_config
+        self._before = (self._last_plan, self._committed)
         s0 = np.asarray(state.as_vector(), dtype=float)
         if s0.shape != (STATE_DIM,) or not np.all(np.isfinite(s0)):
             raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
@@ -422,16 +437,19 @@ class SupervisedPlanner:
         sel = select_obstacles(snaps, s0[0:3], sc.sensing_box_m, sc.max_obstacles)
         chosen = [snaps[j] for j in sel.indices]
         movers = [o if isinstance(o, MovingObstacle) and not o.is_static else None for o in obstacles]
-        return self.scene_of(chosen, [movers[j] for j in sel.indices], t_s, sel.keys, sel, clearance)
+        margins = {o.id: o.margin_m for o in obstacles if isinstance(o, MovingObstacle) and o.margin_m > 0.0}
+        return self.scene_of(chosen, [movers[j] for j in sel.indices], t_s, sel.keys, sel, clearance, margins)
 
     def scene_of(self, chosen: list[Polytope], movers: list[MovingObstacle | None] | None = None, t0_s: float = 0.0,
                  keys: tuple[str, ...] | None = None, selection: ObstacleSelection | None = None,
-                 clearance: Clearance = NO_CLEARANCE) -> Scene:
+                 clearance: Clearance = NO_CLEARANCE, margins: dict[str, float] | None = None) -> Scene:
         """A :class:`Scene` of the obstacles ``chosen`` (as they are at ``t0_s``; ``movers[j]`` obstacle j's motion,
-        None = static), grown by ``clearance``."""
+        None = static), grown by ``clearance`` and, the obstacle named k, by ``margins[k]`` (m) on top."""
         sc = self.supervisor_config
         h, v = clearance.horizontal_m, clearance.vertical_m
-        grow = None if clearance.zero else (lambda o: self._grown(o, h, v))
+        extra = margins or {}
+        grow = None if clearance.zero and not extra else (
+            lambda o: self._grown(o, h + extra.get(o.name, 0.0), v + extra.get(o.name, 0.0)))
         return make_scene(chosen, movers, t0_s, self.dt_s, self.horizon, sc.obstacle_faces, keys, selection, grow,
                           clearance)
 
@@ -458,7 +476,7 @@ class SupervisedPlanner:
         """Once per call: where the vehicle now (``s0 (9,)``) is already inside the clearance, the call's plans are
         checked against the true obstacles (``scene.waived``; the old acceptance rule, so the vehicle can move on and
         never closer than it allowed)."""
-        if scene.clearance.zero or not scene.M:
+        if scene.true_obstacles is None or not scene.M:  # nothing grown (no clearance, no margins)
             return
         sc = self.supervisor_config
         try:
