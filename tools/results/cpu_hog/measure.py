@@ -25,10 +25,12 @@ from sim.cpu_hog import CpuHog  # noqa: E402
 OUT = Path(__file__).resolve().parent
 
 
-def _cpu_times() -> tuple[int, int]:
+def _cpu_times() -> tuple[int, int, int]:
+    """(total, idle + iowait, steal) jiffies of all cores (/proc/stat; steal: taken by the host, 8th field)."""
     vals = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
     idle = vals[3] + vals[4]
-    return sum(vals), idle
+    steal = vals[7] if len(vals) > 7 else 0
+    return sum(vals), idle, steal
 
 
 def _vehicle(r: dict) -> dict:
@@ -81,7 +83,7 @@ def one(kind: str, i: int, tmp: Path) -> dict:
     else:
         cmd += ["--fleet", "crossing", "--save", str(tmp / f"fleet{i}")]
     cmd += os.environ.get("MEASURE_SITL_ARGS", "").split()  # e.g. planner options of an A/B run (recorded in cmd)
-    load0, (tot0, idle0), t0 = os.getloadavg(), _cpu_times(), time.monotonic()
+    load0, (tot0, idle0, steal0), t0 = os.getloadavg(), _cpu_times(), time.monotonic()
     hog = CpuHog(1) if kind == "fleet" else None
     if hog:
         hog.start()
@@ -91,10 +93,12 @@ def one(kind: str, i: int, tmp: Path) -> dict:
     finally:
         if hog:
             hog.stop()
-    (tot1, idle1), wall = _cpu_times(), time.monotonic() - t0
+    (tot1, idle1, steal1), wall = _cpu_times(), time.monotonic() - t0
     rec: dict = {"run": i, "kind": kind, "cmd": " ".join(cmd[1:]), "rc": p.returncode, "wall_s": round(wall, 1),
                  "loadavg_before": load0, "loadavg_after": os.getloadavg(),
                  "machine_busy_fraction": round(1 - (idle1 - idle0) / max(tot1 - tot0, 1), 3),
+                 # the host's share of our cores (a run above a few per cent is not a 1-of-2-cores hog run)
+                 "host_steal_fraction": round((steal1 - steal0) / max(tot1 - tot0, 1), 3),
                  "ncpu": os.cpu_count(), "commit": _commit()}
     try:
         r = json.loads(res.read_text())
@@ -145,7 +149,8 @@ def main() -> None:
         rec = one(kind, i, tmp)
         with open(OUT / f"{kind}_runs.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
-        print(json.dumps({k: rec.get(k) for k in ("run", "success", "rc", "wall_s", "machine_busy_fraction")}),
+        print(json.dumps({k: rec.get(k) for k in ("run", "success", "rc", "wall_s", "machine_busy_fraction",
+                                                 "host_steal_fraction")}),
               flush=True)
 
 

@@ -8,6 +8,12 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
+def _busy(r: dict) -> str:
+    """The busy fraction of all cores, with the host's steal where the run recorded it (from run 100 on)."""
+    st = r.get("host_steal_fraction")
+    return f"{r.get('machine_busy_fraction')}" + ("" if st is None else f" (steal {st})")
+
+
 def _load(name: str) -> list[dict]:
     p = HERE / f"{name}_runs.jsonl"
     return [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.exists() else []
@@ -77,7 +83,8 @@ def _by_code(runs: list[dict]) -> list[tuple[str, list[dict]]]:
 
 def main() -> None:
     lines = ["# Flights with a CPU hog on 1 of the 2 cores (issue 18)", "",
-             "Made by `measure.py` (one flight at a time; other sessions shared the machine: see the busy fraction).",
+             "Made by `measure.py` (one flight at a time; other sessions shared the machine: see the busy fraction; "
+             "from run 100 on, the host's CPU steal too).",
              ""]
     for code, wall in _by_code(_load("wall")):
         ok = sum(bool(r.get("success")) for r in wall)
@@ -93,7 +100,7 @@ def main() -> None:
                 f"{r.get('collision')} | {r.get('deadline_misses')}/{r.get('loop_iterations')} | "
                 f"{_f(r.get('solve_median_ms'))}/{_f(r.get('solve_p95_ms'))}/{_f(r.get('solve_max_ms'))} | "
                 f"{_f(r.get('max_setpoint_gap_s'), '.2f')} | {_f(hog[0].get('cpu_s') if hog else None)} | "
-                f"{r.get('machine_busy_fraction')} | {r['loadavg_before'][0]:.2f} | {_skips(r)} | {_why(r)} |")
+                f"{_busy(r)} | {r['loadavg_before'][0]:.2f} | {_skips(r)} | {_why(r)} |")
         lines.append("")
     for code, fleet in _by_code(_load("fleet")):
         ok = sum(bool(r.get("success")) for r in fleet)
@@ -116,7 +123,7 @@ def main() -> None:
             lines.append(
                 f"| {r['run']} | {r.get('success')} | {_f(sep.get('min_center_distance_m'), '.2f')} | "
                 f"{_f(sep.get('min_alpha_grown'), '.3f')} | {sep.get('bodies_touched')} | {cells[0]} | {cells[1]} | "
-                f"{_f((r.get('hog') or {}).get('cpu_s'))} | {r.get('machine_busy_fraction')} | "
+                f"{_f((r.get('hog') or {}).get('cpu_s'))} | {_busy(r)} | "
                 f"{r['loadavg_before'][0]:.2f} | {_skips(r)} | {_why(r)} |")
         lines.append("")
     (HERE / "summary.md").write_text("\n".join(lines))
