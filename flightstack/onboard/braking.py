@@ -17,6 +17,7 @@ import numpy as np
 
 from flightstack.onboard.config import OnboardConfig
 from flightstack.onboard.decision import EXIT_OK, Decision, Fault, Observation, Phase
+from flightstack.planners.prediction import plan_state_at
 from flightstack.types import Plan, Reference, TrajectorySetpoint, VehicleState
 
 
@@ -34,19 +35,9 @@ def propagated_state(plan: Plan | None, t_s: float, pos_sigma_enu_m: np.ndarray 
     one at rest, as :meth:`~flightstack.types.Plan.setpoint_at` holds it): the last measured state propagated by what
     the autopilot was tracking since, with the position sigma ``pos_sigma_enu_m (3,)`` (None: unknown). None without
     a plan or with a non-finite one."""
-    if plan is None:
+    s = plan_state_at(plan, t_s)
+    if s is None:
         return None
-    st = np.asarray(plan.states, float)
-    k_f = (float(t_s) - float(plan.t0_s)) / float(plan.dt_s)
-    if st.ndim != 2 or st.shape[0] < 2 or st.shape[1] < 9 or not np.all(np.isfinite(st)) or not np.isfinite(k_f):
-        return None
-    if k_f >= st.shape[0] - 1:
-        s = st[-1].copy()
-        s[3:6] = 0.0
-    else:
-        k = int(np.floor(max(k_f, 0.0)))
-        a = max(k_f, 0.0) - k
-        s = (1.0 - a) * st[k] + a * st[k + 1]
     return VehicleState(float(t_s), s[0:3].copy(), s[3:6].copy(), s[6:9].copy(), pos_sigma_enu_m=pos_sigma_enu_m)
 
 

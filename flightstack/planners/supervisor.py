@@ -47,6 +47,7 @@ from flightstack.planners.contingency import CommittedTrajectory
 from flightstack.planners.fallback import FallbackChain
 from flightstack.planners.floor import Floor
 from flightstack.planners.obstacle_select import PAPER_SENSING_BOX_M, ObstacleSelection, select_obstacles
+from flightstack.planners.prediction import predicted_state
 from flightstack.planners.problem import Candidate, Optimizer, Problem, Scene, make_scene
 from flightstack.planners.reference_governor import DEFAULT_LEAD_S, ReferenceGovernor, reference_window
 from flightstack.planners.safety import ObstaclePack, PartsPack, SafetyReport, check_trajectory
@@ -118,6 +119,10 @@ class SupervisorConfig:
     ground_clearance_m: float = param(0.15, lo=0.0, unit="m",
                                       doc="the lowest body point stays this far above the ground (the floor); a "
                                           "plan's larger vertical clearance (the budget) replaces it")
+    latency_compensation: bool = param(True, doc="plan from the state predicted where the expected latency (the "
+                                       "median call time x the latency scale) takes the vehicle along the plan in "
+                                       "force, so a plan takes over where the vehicle is when it arrives "
+                                       "(flightstack.planners.prediction); off: from the measured state")
     safe_stop: bool = param(False, doc="a plan is sent only if braking from the step where the next plan can take "
                                        "effect (1 + its expected latency) is safe too; else the fallback chain (off: "
                                        "more collisions under a CPU hog, docs/decisions/safe-stop.md)")
@@ -207,12 +212,16 @@ class SupervisedPlanner:
         self.optimizer.reset()
 
     def recheck(self, plan: Plan, state: VehicleState, obstacles: list[Polytope | MovingObstacle]) -> SafetyReport:
-        """The exact check of ``plan`` (made from ``state``) against ``obstacles`` that changed while it was made,
-        e.g. another vehicle's newer plan, under the clearance and margins :meth:`plan` would use now."""
-        s0 = np.asarray(state.as_vector(), dtype=float)
-        scene = self.scene(obstacles, s0, state.t_s, self.clearance_for(s0, state, obstacles))
+        """The exact check of ``plan`` (made from ``state``; checked from its own start, which latency compensation
+        puts ahead of ``state``) against ``obstacles`` that changed while it was made, e.g. another vehicle's newer
+        plan, under the clearance and margins :meth:`plan` would use now."""
+        states = np.asarray(plan.states, dtype=float)
+        start = VehicleState(t_s=float(plan.t0_s), pos_enu_m=states[0, 0:3], vel_enu_mps=states[0, 3:6],
+                             rpy_rad=states[0, 6:9], pos_sigma_enu_m=state.pos_sigma_enu_m)  # the plan's own start
+        s0 = np.asarray(start.as_vector(), dtype=float)
+        scene = self.scene(obstacles, s0, start.t_s, self.clearance_for(s0, start, obstacles))
         self._decide_waiver(scene, s0)
-        return self._timed_check(np.asarray(plan.states, dtype=float), scene)
+        return self._timed_check(states, scene)
 
     def withdraw(self) -> None:
         """The last plan was not flown (e.g. it failed :meth:`recheck`): the vehicle goes on with the one before,
@@ -236,6 +245,10 @@ class SupervisedPlanner:
         s0 = np.asarray(state.as_vector(), dtype=float)
         if s0.shape != (STATE_DIM,) or not np.all(np.isfinite(s0)):
             raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
+        lead_s = self.latency_scale * self.expected_call_s() if sc.latency_compensation and not self.bare else 0.0
+        if lead_s > 0.0 and self._last_plan is not None:
+            state = predicted_state(self._last_plan, state, lead_s)
+            s0 = np.asarray(state.as_vector(), dtype=float)
         s_ref = self._reference(reference, state.t_s, s0)
         clearance = self.clearance_for(s0, state, obstacles)
         scene = self.scene(obstacles, s0, state.t_s, clearance)
@@ -323,6 +336,7 @@ class SupervisedPlanner:
         info["reference_pace"] = self.governor.pace
         info["reference_pace_loss_s"] = self.governor.pace_loss_s
         info["supervision"] = sc.supervision
+        info["latency_lead_s"] = lead_s if self._before[0] is not None else 0.0  # the plan starts this far ahead
         info["plan_source"] = "fallback" if PlanStatus(status).is_fallback else "optimizer"  # what the vehicle flies
         info.update(self._clearance_info(report, clearance))
         plan = Plan(
