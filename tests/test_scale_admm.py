@@ -372,6 +372,32 @@ def test_escape_shares_the_budget_and_rotates_the_candidates_it_had_no_time_for(
         ScaleADMMConfig(escape_share=1.0)
 
 
+def test_a_pending_escape_tries_one_candidate_even_past_the_deadline(caplog) -> None:
+    """On a starved CPU the call's setup can use the whole budget: the tick after one that had no time for any
+    candidate (the pending escape, run from the warm start) still tries the first candidate, one at a time in
+    rotation, instead of "no time left" on every tick (wall + hog run 95)."""
+    pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape_after=3))
+    st = VehicleState(4.0, np.array([0.0, 4.3, 1.0]), np.zeros(3), np.zeros(3))
+    s0_np = np.asarray(st.as_vector(), float)
+    s0 = torch.as_tensor(s0_np, dtype=pl.dtype)
+    geom = pl._geometry(WALL)
+    s_ref = pl._reference(_straight((0, 0, 1), (0, 10, 1), 5.0), st.t_s, s0_np)
+    labels = [g[0] for g in pl._escape_guides(s0_np, s_ref, WALL[0])]
+    opt = pl.optimizer
+    it = opt._cold_iterate(s0, geom, ("wall",))
+    with caplog.at_level(logging.INFO, logger="flightstack.planners.admm_escape"):
+        opt._escape_from_warm_start(it, s0, s0_np, s_ref, geom, WALL, ("wall",), _Stats(),
+                                    time.perf_counter() - 1.0)  # the deadline passed during the setup
+    tried = caplog.text.split("): ", 1)[1]
+    assert tried.startswith(f"{labels[0]} (1 it)") or tried.startswith(f"{labels[0]}: guide QP failed"), tried
+    assert f"{', '.join(labels[1:])}: no time left" in tried, tried  # only the first, past the deadline
+    assert opt._escape_next == 1  # the next tick starts with the second
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="flightstack.planners.admm_escape"):
+        opt._escape(s0, s0_np, s_ref, geom, WALL, ("wall",), None, _Stats(), 1e9, time.perf_counter() - 1.0)
+    assert f"{', '.join(labels[1:] + labels[:1])}: no time left" in caplog.text, caplog.text  # not guaranteed
+
+
 def test_blocked_tick_reserves_the_escape_share_for_the_escape() -> None:
     """On the tick where the vehicle becomes blocked, the plain ADMM only gets (1 - escape_share) of budget_s."""
     pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape_after=3))

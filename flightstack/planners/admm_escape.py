@@ -138,7 +138,8 @@ class LocalMinimumEscape:
         states = rollout_np(self.model, s0_np, inputs)
         report = self._check(states, geom)
         own_cost = self.tracking_cost(states, inputs, s_ref) if report.safe else math.inf
-        return self._escape(s0, s0_np, s_ref, geom, chosen, keys, report, stats, own_cost, deadline_s)
+        return self._escape(s0, s0_np, s_ref, geom, chosen, keys, report, stats, own_cost, deadline_s,
+                            guarantee_one=True)
 
     def _escape(
         self,
@@ -152,6 +153,7 @@ class LocalMinimumEscape:
         stats: ADMMStats,
         own_cost: float,
         deadline_s: float,
+        guarantee_one: bool = False,
     ):
         """Try the detour guides of :meth:`_escape_guides` around the obstacle that limits the plan as initial
         guesses: one obstacle-free QP toward the guide (a dynamically consistent guess), then up to
@@ -162,7 +164,13 @@ class LocalMinimumEscape:
         candidate gets an equal share of the time left (at most ``escape_budget_s``); the guides are tried in
         rotating order, so those skipped for lack of time come first on the next blocked tick. (Continuing an
         unfinished candidate on the next tick from its shifted iterate was tried: in front of the wall the
-        continued candidates turned unsafe while fresh ones with 1-2 iterations were already safe.)"""
+        continued candidates turned unsafe while fresh ones with 1-2 iterations were already safe.)
+
+        ``guarantee_one`` (the tick after one that had no time for any candidate): the first candidate runs even past
+        the deadline, for one iteration and its check. On a starved CPU the call's setup alone can use the budget,
+        and without this the vehicle held in front of the wall with "no time left" on every tick (wall + hog run 95,
+        297 ticks in 30 s); the overrun of about one iteration and one check comes only on blocked ticks, where the
+        vehicle is not moving on."""
         cfg = self.config
         if report is not None and report.worst is not None and report.worst[1] < len(chosen):
             j = report.worst[1]
@@ -184,7 +192,7 @@ class LocalMinimumEscape:
         for m, (label, guide) in enumerate(order):
             t_c = time.perf_counter()
             left = end_s - t_c
-            if left < iter_s + check_s:  # not even the guide QP, one iteration and the check: next tick
+            if left < iter_s + check_s and not (guarantee_one and m == 0):  # no time for even one: next tick
                 tried.append(f"{', '.join(g[0] for g in order[m:])}: no time left ({1e3 * left:.0f} ms left, "
                              f"iteration ~{1e3 * iter_s:.0f} ms, check ~{1e3 * check_s:.0f} ms)")
                 break
