@@ -339,14 +339,20 @@ def test_escape_leaves_the_local_minimum_in_front_of_a_wall() -> None:
         ScaleADMMConfig(escape_after=0)
 
 
-def _escape_call(pl: ScaleADMMPlanner, deadline_s: float):
-    """One direct escape attempt from the blocked hover of :func:`_plans_in_front_of_wall` (own cost 1e9)."""
+def _blocked_hover(pl: ScaleADMMPlanner):
+    """The blocked hover of :func:`_plans_in_front_of_wall`: (s0 as numpy and tensor, geometry, reference window,
+    the escape's guide labels)."""
     st = VehicleState(4.0, np.array([0.0, 4.3, 1.0]), np.zeros(3), np.zeros(3))
     s0_np = np.asarray(st.as_vector(), float)
     s0 = torch.as_tensor(s0_np, dtype=pl.dtype)
     geom = pl._geometry(WALL)
     s_ref = pl._reference(_straight((0, 0, 1), (0, 10, 1), 5.0), st.t_s, s0_np)
-    labels = [g[0] for g in pl._escape_guides(s0_np, s_ref, WALL[0])]
+    return s0_np, s0, geom, s_ref, [g[0] for g in pl._escape_guides(s0_np, s_ref, WALL[0])]
+
+
+def _escape_call(pl: ScaleADMMPlanner, deadline_s: float):
+    """One direct escape attempt from :func:`_blocked_hover` (own cost 1e9)."""
+    s0_np, s0, geom, s_ref, labels = _blocked_hover(pl)
     out = pl._escape(s0, s0_np, s_ref, geom, WALL, ("wall",), None, _Stats(), 1e9, deadline_s)
     return out, labels
 
@@ -377,12 +383,7 @@ def test_a_pending_escape_tries_one_candidate_even_past_the_deadline(caplog) -> 
     candidate (the pending escape, run from the warm start) still tries the first candidate, one at a time in
     rotation, instead of "no time left" on every tick (wall + hog run 95)."""
     pl = ScaleADMMPlanner(ScaleADMMConfig(budget_s=10.0, escape_after=3))
-    st = VehicleState(4.0, np.array([0.0, 4.3, 1.0]), np.zeros(3), np.zeros(3))
-    s0_np = np.asarray(st.as_vector(), float)
-    s0 = torch.as_tensor(s0_np, dtype=pl.dtype)
-    geom = pl._geometry(WALL)
-    s_ref = pl._reference(_straight((0, 0, 1), (0, 10, 1), 5.0), st.t_s, s0_np)
-    labels = [g[0] for g in pl._escape_guides(s0_np, s_ref, WALL[0])]
+    s0_np, s0, geom, s_ref, labels = _blocked_hover(pl)
     opt = pl.optimizer
     it = opt._cold_iterate(s0, geom, ("wall",))
     with caplog.at_level(logging.INFO, logger="flightstack.planners.admm_escape"):
