@@ -26,6 +26,11 @@ ROLL, PITCH, YAW = 6, 7, 8
 NAN3 = (math.nan, math.nan, math.nan)
 
 
+# how far before its start a plan's first state is carried back (Plan.setpoint_at): a latency-compensated plan
+# arriving earlier than expected
+MAX_EARLY_S = 0.5
+
+
 class PlanStatus(enum.IntEnum):
     """Outcome of one planning call."""
 
@@ -152,19 +157,22 @@ class Plan:
     def setpoint_at(self, t_s: float) -> TrajectorySetpoint:
         """The plan interpolated at ``t_s`` as a position/velocity/acceleration/yaw setpoint.
 
-        Before ``t0`` the first state is used; after the horizon the last state is held at zero velocity. With
-        :attr:`feedforward_scale`, velocity and acceleration are multiplied by the interval's smaller factors.
+        Before ``t0`` (a plan made from a state predicted ahead, arriving early) the first state is carried back
+        at its velocity, at most :data:`MAX_EARLY_S` (where the vehicle is, not a jump ahead to the first state);
+        after the horizon the last state is held at zero velocity. With :attr:`feedforward_scale`, velocity and
+        acceleration are multiplied by the interval's smaller factors.
         """
         k_f = (t_s - self.t0_s) / self.dt_s
         n = self.states.shape[0]
         if k_f >= n - 1:
             s = self.states[-1]
             return TrajectorySetpoint.hold(s[POS], float(s[YAW]))
+        early_s = max(0.0, min(self.t0_s - t_s, MAX_EARLY_S))
         k_f = max(k_f, 0.0)
         k = int(math.floor(k_f))
         a = k_f - k
         s0, s1 = self.states[k], self.states[k + 1]
-        pos = (1 - a) * s0[POS] + a * s1[POS]
+        pos = (1 - a) * s0[POS] + a * s1[POS] - early_s * s0[VEL]
         vel = (1 - a) * s0[VEL] + a * s1[VEL]
         acc = (s1[VEL] - s0[VEL]) / self.dt_s
         if self.feedforward_scale is not None:

@@ -77,3 +77,16 @@ def test_supervisor_plans_from_the_predicted_state_with_a_latency_scale() -> Non
     deterministic = make_planner("proposed")  # latency scale 0 (replay, compute_scale 0): no lead
     deterministic.plan(s_a, ref, [])
     assert deterministic.plan(s_a, ref, []).info["latency_lead_s"] == 0.0
+
+
+def test_a_plan_arriving_before_its_start_carries_its_first_state_back() -> None:
+    """A latency-compensated plan that arrives earlier than expected streams where the vehicle is (its first
+    state carried back at its velocity, at most MAX_EARLY_S), not a setpoint jumped ahead to its first state."""
+    from flightstack.types import MAX_EARLY_S
+
+    p = _cruise_plan(t0_s=10.0, speed_mps=2.0)
+    sp = p.setpoint_at(9.95)
+    np.testing.assert_allclose(sp.pos_enu_m, [-0.1, 0.0, 1.5], atol=1e-12)
+    np.testing.assert_allclose(sp.vel_enu_mps, [2.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(p.setpoint_at(8.0).pos_enu_m, [-2.0 * MAX_EARLY_S, 0.0, 1.5], atol=1e-12)
+    np.testing.assert_allclose(p.setpoint_at(10.05).pos_enu_m, [0.1, 0.0, 1.5], atol=1e-12)  # in the plan: as before
