@@ -246,7 +246,9 @@ class SupervisedPlanner:
         if s0.shape != (STATE_DIM,) or not np.all(np.isfinite(s0)):
             raise ValueError(f"state: expected 9 finite entries (p, v, rpy), got {s0!r}")
         lead_s = self.latency_scale * self.expected_call_s() if sc.latency_compensation and not self.bare else 0.0
-        if lead_s > 0.0 and self._last_plan is not None:
+        if self._last_plan is None:  # nothing in force to carry the state along
+            lead_s = 0.0
+        if lead_s > 0.0:
             state = predicted_state(self._last_plan, state, lead_s)
             s0 = np.asarray(state.as_vector(), dtype=float)
         s_ref = self._reference(reference, state.t_s, s0)
@@ -336,7 +338,7 @@ class SupervisedPlanner:
         info["reference_pace"] = self.governor.pace
         info["reference_pace_loss_s"] = self.governor.pace_loss_s
         info["supervision"] = sc.supervision
-        info["latency_lead_s"] = lead_s if self._before[0] is not None else 0.0  # the plan starts this far ahead
+        info["latency_lead_s"] = lead_s  # the plan starts this far ahead of the measured state
         info["plan_source"] = "fallback" if PlanStatus(status).is_fallback else "optimizer"  # what the vehicle flies
         info.update(self._clearance_info(report, clearance))
         plan = Plan(
